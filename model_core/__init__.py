@@ -1,0 +1,37 @@
+"""The Discrete-WAM model core: configuration, tokenizers, backbone, layouts, checkpoints, engine."""
+
+from .action_tokens import ActionTokenizer
+from .checkpoint import CheckpointError, save_checkpoint
+from .config import PRESETS, ModelConfig
+from .decisions import DecisionVocabulary
+from .engine import (
+    Actions,
+    EditOptions,
+    InputError,
+    PlanOptions,
+    Scene,
+    WorldActionModel,
+    load_checkpoint,
+)
+from .model import DiscreteWAM, build_model, count_parameters
+from .vision import VQVAE
+
+__all__ = [
+    "ActionTokenizer",
+    "Actions",
+    "CheckpointError",
+    "DecisionVocabulary",
+    "DiscreteWAM",
+    "EditOptions",
+    "InputError",
+    "ModelConfig",
+    "PRESETS",
+    "PlanOptions",
+    "Scene",
+    "VQVAE",
+    "WorldActionModel",
+    "build_model",
+    "count_parameters",
+    "load_checkpoint",
+    "save_checkpoint",
+]

@@ -1,0 +1,212 @@
+"""Model configuration: one dataclass and its named presets.
+
+Every number that shapes the model lives here. ``paper-1b`` follows the paper's appendix
+"Model Structure Design" and "Token Design"; ``tiny`` is the embedded default's size;
+``test`` is small enough that every unit test runs in well under a second.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+CONFIG_VERSION = 1
+
+
+@dataclass
+class ModelConfig:
+    name: str = "custom"
+    # backbone (Qwen3-style decoder)
+    d_model: int = 256
+    n_layers: int = 6
+    n_heads: int = 8
+    n_kv_heads: int = 4
+    head_dim: int | None = None  # derived: d_model // n_heads
+    ffn_dim: int = 768
+    rope_theta: float = 1_000_000.0
+    mrope_section: tuple[int, int, int] = (6, 5, 5)  # (t, h, w) frequency pairs, sums to head_dim/2
+    rms_eps: float = 1e-6
+    # vision tokenizer (VQ-VAE, downsampling 16)
+    image_height: int = 128
+    image_width: int = 256
+    patch_size: int = 16
+    codebook_size: int = 1024
+    codebook_dim: int = 8
+    vq_channels: int = 32
+    vq_channel_mult: tuple[int, ...] = (1, 2, 2, 4, 4)  # len-1 downsamplings: 2**4 = 16
+    vq_z_channels: int = 64
+    # context and horizon
+    n_context_frames: int = 3  # 2 history frames + the current one
+    context_frame_interval_s: float = 0.5
+    n_future_frames: int = 4
+    future_frame_interval_s: float = 1.0
+    # actions: 40 tokens at 10 Hz over a 60x60 grid of (a_x, a_y) in [-accel_max, accel_max]
+    n_action_tokens: int = 40
+    action_dt: float = 0.1
+    action_grid: int = 60
+    accel_max: float = 4.0
+    # decisions: N_lat lateral paths x N_lon speed profiles
+    n_lateral: int = 20
+    n_longitudinal: int = 20
+    top_d: int = 16
+    # factorised position heads (ego frame, metres)
+    pos_x_range: tuple[float, float] = (-2.0, 65.0)
+    pos_y_range: tuple[float, float] = (-25.0, 25.0)
+    pos_resolution: float = 0.02
+    # ego state features: vx, vy, ax, ay, yaw_rate
+    ego_state_dim: int = 5
+
+    def __post_init__(self) -> None:
+        self.mrope_section = tuple(int(s) for s in self.mrope_section)  # type: ignore[assignment]
+        self.vq_channel_mult = tuple(int(m) for m in self.vq_channel_mult)
+        self.pos_x_range = tuple(float(v) for v in self.pos_x_range)  # type: ignore[assignment]
+        self.pos_y_range = tuple(float(v) for v in self.pos_y_range)  # type: ignore[assignment]
+        if self.head_dim is None:
+            if self.d_model % self.n_heads:
+                raise ValueError(f"d_model={self.d_model} is not divisible by n_heads={self.n_heads}")
+            self.head_dim = self.d_model // self.n_heads
+        if self.n_heads % self.n_kv_heads:
+            raise ValueError(f"n_heads={self.n_heads} is not a multiple of n_kv_heads={self.n_kv_heads}")
+        if self.head_dim % 2:
+            raise ValueError(f"head_dim={self.head_dim} must be even for rotary embeddings")
+        if len(self.mrope_section) != 3 or sum(self.mrope_section) != self.head_dim // 2:
+            raise ValueError(
+                f"mrope_section={self.mrope_section} must have 3 entries summing to head_dim/2={self.head_dim // 2}"
+            )
+        pairs = self.head_dim // 2
+        if self.mrope_section[1] > len(range(1, pairs, 3)) or self.mrope_section[2] > len(range(2, pairs, 3)):
+            # interleaving gives h the pairs 1, 4, 7, ... and w the pairs 2, 5, 8, ...
+            raise ValueError(f"mrope_section={self.mrope_section}: h/w sections exceed the interleaved slots")
+        if 2 ** (len(self.vq_channel_mult) - 1) != self.patch_size:
+            raise ValueError(
+                f"vq_channel_mult has {len(self.vq_channel_mult)} levels, giving downsampling "
+                f"{2 ** (len(self.vq_channel_mult) - 1)}, but patch_size={self.patch_size}"
+            )
+        if self.image_height % self.patch_size or self.image_width % self.patch_size:
+            raise ValueError(
+                f"image {self.image_height}x{self.image_width} is not divisible by patch_size={self.patch_size}"
+            )
+        if self.n_action_tokens % self.n_future_frames:
+            raise ValueError(
+                f"n_action_tokens={self.n_action_tokens} must split evenly over n_future_frames={self.n_future_frames}"
+            )
+        horizon = self.n_action_tokens * self.action_dt
+        if not math.isclose(self.n_future_frames * self.future_frame_interval_s, horizon, rel_tol=1e-6):
+            raise ValueError(
+                f"{self.n_future_frames} future frames every {self.future_frame_interval_s} s "
+                f"do not cover the {horizon} s action horizon"
+            )
+
+    # derived sizes -------------------------------------------------------------
+    @property
+    def tokens_per_frame(self) -> int:
+        return self.grid_hw[0] * self.grid_hw[1]
+
+    @property
+    def grid_hw(self) -> tuple[int, int]:
+        return self.image_height // self.patch_size, self.image_width // self.patch_size
+
+    @property
+    def action_vocab(self) -> int:
+        return self.action_grid * self.action_grid
+
+    @property
+    def n_decisions(self) -> int:
+        return self.n_lateral * self.n_longitudinal
+
+    @property
+    def n_pos_x(self) -> int:
+        return round((self.pos_x_range[1] - self.pos_x_range[0]) / self.pos_resolution)
+
+    @property
+    def n_pos_y(self) -> int:
+        return round((self.pos_y_range[1] - self.pos_y_range[0]) / self.pos_resolution)
+
+    @property
+    def horizon_s(self) -> float:
+        return self.n_action_tokens * self.action_dt
+
+    @property
+    def actions_per_frame(self) -> int:
+        return self.n_action_tokens // self.n_future_frames
+
+    # (de)serialisation ---------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> ModelConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown model config fields: {unknown}")
+        return cls(**values)
+
+    @classmethod
+    def from_name(cls, name: str) -> ModelConfig:
+        if name not in PRESETS:
+            raise ValueError(f"unknown model preset {name!r}; known presets: {sorted(PRESETS)}")
+        return cls(name=name, **PRESETS[name])
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Tiny everything: unit tests.
+    "test": dict(
+        d_model=64,
+        n_layers=2,
+        n_heads=4,
+        n_kv_heads=2,
+        ffn_dim=128,
+        mrope_section=(4, 2, 2),
+        image_height=32,
+        image_width=64,
+        codebook_size=64,
+        codebook_dim=8,
+        vq_channels=8,
+        vq_channel_mult=(1, 1, 2, 2, 2),
+        vq_z_channels=16,
+        n_future_frames=2,
+        future_frame_interval_s=2.0,
+        action_grid=60,
+        n_lateral=20,
+        n_longitudinal=20,
+    ),
+    # The embedded default checkpoint's size.
+    "tiny": dict(
+        d_model=256,
+        n_layers=6,
+        n_heads=8,
+        n_kv_heads=4,
+        ffn_dim=768,
+        mrope_section=(6, 5, 5),
+        image_height=128,
+        image_width=256,
+        codebook_size=1024,
+        codebook_dim=8,
+        vq_channels=32,
+        vq_channel_mult=(1, 2, 2, 4, 4),
+        vq_z_channels=64,
+        n_future_frames=4,
+        future_frame_interval_s=1.0,
+    ),
+    # The paper's ~1B model (appendix "Model Structure Design", "Token Design").
+    "paper-1b": dict(
+        d_model=2048,
+        n_layers=18,
+        n_heads=16,
+        n_kv_heads=8,
+        ffn_dim=6144,
+        mrope_section=(24, 20, 20),
+        image_height=256,
+        image_width=512,
+        codebook_size=16384,
+        codebook_dim=8,
+        vq_channels=128,
+        vq_channel_mult=(1, 1, 2, 2, 4),
+        vq_z_channels=256,
+        n_future_frames=8,
+        future_frame_interval_s=0.5,
+    ),
+}

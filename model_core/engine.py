@@ -1,0 +1,842 @@
+"""WorldActionModel: batched ``plan()``, ``imagine()`` and ``surprise()`` (DESIGN.md section 3).
+
+Inference pattern. The context (task token, camera frames, ego state, navigation command) is
+causal and comes first, so its KV cache is exact: it is computed once per request and expanded
+over that request's decision samples or counterfactuals. Only the edited block (40 action tokens,
+or the future visual tokens) is run per round, against the cache; heads run only on the edited
+positions; softmax, entropy and KL are fp32 whatever the weights' dtype.
+
+Seeds. Every random draw (initial noise of an edited block, decision sampling, token sampling
+at a temperature) comes from a ``torch.Generator`` seeded by hashing the request's seed with the
+draw's purpose and sample index, so an answer never depends on the other requests in its batch.
+
+Units and frames: ego frame at the current time, x forward, y left; metres, seconds, radians,
+m/s and m/s^2.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from schedulers import DEFAULT_SCHEDULER, RoundInput, RoundStats, make_scheduler
+from schedulers import decode_autoregressive as _decode_ar
+from schedulers.base import normalized_entropy
+
+from .action_tokens import ActionTokenizer
+from .checkpoint import checkpoint_hash, load_model
+from .config import ModelConfig
+from .decisions import DecisionVocabulary
+from .layouts import TASK_TOKEN, Kind, Layout, Special, nav_token, policy_layout, world_layout
+from .model import DiscreteWAM
+from .transformer import KVCache
+
+MAX_ROUNDS = 30
+MAX_SAMPLES = 16
+TOPK_DECISIONS = 5
+
+
+class InputError(ValueError):
+    """Bad input to an engine call; ``field`` names where (for example ``scenes[1].frames``)."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+
+
+def derive_seed(seed: int, *keys: Any) -> int:
+    digest = hashlib.blake2b(repr((int(seed),) + keys).encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") & ((1 << 63) - 1)
+
+
+def generator(seed: int, *keys: Any) -> torch.Generator:
+    return torch.Generator().manual_seed(derive_seed(seed, *keys))
+
+
+def cpu_supports_bf16() -> bool:
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_dtype(dtype: str | torch.dtype, device: torch.device) -> torch.dtype:
+    if isinstance(dtype, torch.dtype):
+        return dtype
+    if dtype == "auto":
+        return torch.bfloat16 if device.type == "cuda" or cpu_supports_bf16() else torch.float32
+    table = {"bf16": torch.bfloat16, "bfloat16": torch.bfloat16, "fp32": torch.float32, "float32": torch.float32}
+    if dtype not in table:
+        raise ValueError(f"dtype must be auto, bf16 or fp32, got {dtype!r}")
+    return table[dtype]
+
+
+# ---------------------------------------------------------------------- inputs and outputs
+@dataclass
+class Scene:
+    """One driving scene. Give ``frames`` (uint8 RGB (n_context_frames, H, W, 3), oldest first,
+    the current frame last) or ``frame_tokens`` ((n_context_frames, tokens_per_frame) VQ ids)."""
+
+    velocity: tuple[float, float]  # (vx, vy) m/s, ego frame
+    acceleration: tuple[float, float] = (0.0, 0.0)  # (ax, ay) m/s^2, ego frame
+    yaw_rate: float = 0.0  # rad/s, counter-clockwise positive
+    command: str = "unknown"  # left | straight | right | unknown
+    frames: Any = None
+    frame_tokens: Any = None
+
+
+@dataclass
+class Actions:
+    """An action sequence: exactly one of a trajectory ((40|8, 2|3) ego-frame poses), accelerations
+    ((40, 2) a_x, a_y in m/s^2, instantaneous frame) or action tokens ((40,) ids)."""
+
+    trajectory: Any = None
+    accelerations: Any = None
+    tokens: Any = None
+
+
+@dataclass
+class PlanOptions:
+    scheduler: str = DEFAULT_SCHEDULER
+    scheduler_params: dict = field(default_factory=dict)
+    rounds: int = 3
+    decision: str | int = "argmax"  # "argmax" | "sample" (from the top-D) | a decision index
+    top_d: int | None = None  # None: the config's top_d
+    n_samples: int = 1
+    decoding: str = "expectation"  # "expectation" | "mode_aware"
+    temperature: float = 0.0  # 0: candidates are the argmax; > 0: sampled at this temperature
+    seed: int = 0
+    return_probabilities: bool = False
+
+
+@dataclass
+class EditOptions:
+    """Editing of the future visual block in ``imagine`` and ``surprise``."""
+
+    scheduler: str = "full_replace"
+    scheduler_params: dict = field(default_factory=dict)
+    rounds: int = 1
+    seed: int = 0
+
+
+@dataclass
+class PlanSample:
+    decision_index: int
+    decision_probability: float
+    poses: np.ndarray  # (40, 3) x, y, heading at 0.1 .. 4.0 s
+    navsim_poses: np.ndarray  # (8, 3) at 0.5 .. 4.0 s
+    accelerations: np.ndarray  # (40, 2) a_x, a_y
+    action_tokens: np.ndarray  # (40,)
+    confidence: np.ndarray  # (40,) probability of each final token
+    entropy: np.ndarray  # (40,) normalised entropy of each final distribution
+    rounds: list[RoundStats]
+    probabilities: np.ndarray | None = None  # (40, V) when asked for
+
+
+@dataclass
+class PlanResult:
+    samples: list[PlanSample]
+    decision_topk: list[tuple[int, float]]  # (index, probability), best first
+
+
+@dataclass
+class ImagineResult:
+    future_tokens: np.ndarray  # (n_future_frames, tokens_per_frame)
+    frames: np.ndarray | None  # uint8 (n_future_frames, H, W, 3) when decoded
+    rounds: list[RoundStats]
+    action_tokens: np.ndarray  # (40,) the conditioning actions' nearest tokens
+
+
+@dataclass
+class SurpriseResult:
+    per_frame: np.ndarray  # (n_counterfactuals, n_future_frames) KL in nats, mean over the frame's tokens
+    overall: np.ndarray  # (n_counterfactuals,) mean over frames
+    pixel_l1: np.ndarray | None  # (n_counterfactuals,) mean |decoded factual - decoded counterfactual| / 255
+
+
+@dataclass
+class _Context:
+    """Validated, tokenised scenes."""
+
+    frame_tokens: Tensor  # (B, F * N) long
+    ego: Tensor  # (B, 5) float32
+    nav: Tensor  # (B,) long
+    velocity: Tensor  # (B, 2) float64
+
+
+# ---------------------------------------------------------------------- the engine
+class WorldActionModel:
+    def __init__(
+        self,
+        model: DiscreteWAM,
+        *,
+        name: str = "discrete-wam",
+        checkpoint_id: str = "unsaved",
+        card: dict | None = None,
+    ) -> None:
+        self.model = model.eval()
+        self.cfg: ModelConfig = model.cfg
+        self.name, self.checkpoint_id, self.card = name, checkpoint_id, card or {}
+        self.tokenizer = ActionTokenizer(self.cfg)
+        self.decisions = DecisionVocabulary(self.cfg)
+        self.policy = policy_layout(self.cfg)
+        self.policy_ar = policy_layout(self.cfg, causal_actions=True)
+        self.world = world_layout(self.cfg)
+
+    @property
+    def device(self) -> torch.device:
+        return self.model.action_head.weight.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.model.action_head.weight.dtype
+
+    # ------------------------------------------------------------------ validation
+    def _scene_tokens(self, i: int, s: Scene) -> tuple[Tensor | None, Tensor | None]:
+        cfg = self.cfg
+        F, N = cfg.n_context_frames, cfg.tokens_per_frame
+        where = f"scenes[{i}]"
+        if (s.frames is None) == (s.frame_tokens is None):
+            raise InputError(where, "give exactly one of frames or frame_tokens")
+        if s.frame_tokens is not None:
+            t = torch.as_tensor(np.asarray(s.frame_tokens))
+            if t.shape != (F, N):
+                raise InputError(f"{where}.frame_tokens", f"must have shape ({F}, {N}), got {tuple(t.shape)}")
+            if t.is_floating_point() or t.dtype == torch.bool:
+                raise InputError(f"{where}.frame_tokens", "must be integers")
+            if int(t.min()) < 0 or int(t.max()) >= cfg.codebook_size:
+                raise InputError(f"{where}.frame_tokens", f"ids must lie in [0, {cfg.codebook_size})")
+            return t.long().reshape(-1), None
+        fr = torch.as_tensor(np.asarray(s.frames))
+        if fr.dim() != 4 or fr.shape[0] != F or fr.shape[-1] != 3:
+            raise InputError(f"{where}.frames", f"needs {F} RGB frames (oldest first), got shape {tuple(fr.shape)}")
+        if fr.dtype != torch.uint8:
+            raise InputError(f"{where}.frames", "must be uint8 RGB")
+        try:
+            self.model.vq.prepare(fr[:1])  # size / aspect check only
+        except ValueError as e:
+            raise InputError(f"{where}.frames", str(e)) from None
+        return None, fr
+
+    def _context(self, scenes: list[Scene]) -> _Context:
+        if not scenes:
+            raise InputError("scenes", "at least one scene is required")
+        tokens: list[Tensor | None] = []
+        to_encode: list[tuple[int, Tensor]] = []
+        ego, nav, vel = [], [], []
+        for i, s in enumerate(scenes):
+            t, fr = self._scene_tokens(i, s)
+            tokens.append(t)
+            if fr is not None:
+                to_encode.append((i, fr))
+            values = [
+                *_pair(s.velocity, f"scenes[{i}].velocity"),
+                *_pair(s.acceleration, f"scenes[{i}].acceleration"),
+                _finite(s.yaw_rate, f"scenes[{i}].yaw_rate"),
+            ]
+            try:
+                nav.append(nav_token(s.command))
+            except ValueError as e:
+                raise InputError(f"scenes[{i}].command", str(e)) from None
+            ego.append(values)
+            vel.append(values[:2])
+        if to_encode:
+            # one batched pass of the tokenizer over every frame that came as pixels
+            frames = [self.model.vq.prepare(fr) for _, fr in to_encode]
+            with torch.inference_mode():
+                ids = self._encode_prepared(torch.cat(frames))
+            per = ids.view(len(to_encode), -1)
+            for (i, _), row in zip(to_encode, per, strict=True):
+                tokens[i] = row.cpu()
+        return _Context(
+            frame_tokens=torch.stack(tokens).to(self.device),  # type: ignore[arg-type]
+            ego=torch.tensor(ego, dtype=torch.float32, device=self.device)[:, : self.cfg.ego_state_dim],
+            nav=torch.tensor(nav, dtype=torch.long, device=self.device),
+            velocity=torch.tensor(vel, dtype=torch.float64),
+        )
+
+    def _encode_prepared(self, x: Tensor) -> Tensor:
+        vq = self.model.vq
+        _, ids, _ = vq.quantize(vq.quant_conv(vq.encoder(x.to(self.device, self.dtype))))
+        return ids
+
+    def encode_frames(self, frames) -> np.ndarray:
+        """uint8 RGB (B, H, W, 3) -> VQ ids (B, tokens_per_frame)."""
+        with torch.inference_mode():
+            return self.model.vq.encode(torch.as_tensor(np.asarray(frames))).cpu().numpy()
+
+    def decode_frames(self, tokens) -> np.ndarray:
+        """VQ ids (B, tokens_per_frame) -> uint8 RGB (B, H, W, 3)."""
+        with torch.inference_mode():
+            return self.model.vq.decode(torch.as_tensor(np.asarray(tokens)).long()).numpy()
+
+    def _actions(self, where: str, a: Actions, velocity: Tensor) -> tuple[Tensor, Tensor]:
+        """An ``Actions`` -> (ids (40, 4), weights (40, 4)) soft action tokens."""
+        given = [x is not None for x in (a.trajectory, a.accelerations, a.tokens)]
+        if sum(given) != 1:
+            raise InputError(where, "give exactly one of trajectory, accelerations or tokens")
+        n = self.cfg.n_action_tokens
+        if a.tokens is not None:
+            t = torch.as_tensor(np.asarray(a.tokens))
+            if t.shape != (n,) or t.is_floating_point():
+                raise InputError(f"{where}.tokens", f"must be {n} integer ids")
+            if int(t.min()) < 0 or int(t.max()) >= self.cfg.action_vocab:
+                raise InputError(f"{where}.tokens", f"ids must lie in [0, {self.cfg.action_vocab})")
+            ids = torch.zeros(n, 4, dtype=torch.long)
+            w = torch.zeros(n, 4, dtype=torch.float64)
+            ids[:, 0], w[:, 0] = t.long(), 1.0
+            return ids, w
+        if a.accelerations is not None:
+            acc = np.asarray(a.accelerations, dtype=np.float64)
+            if acc.shape != (n, 2):
+                raise InputError(f"{where}.accelerations", f"must have shape ({n}, 2), got {acc.shape}")
+            if not np.isfinite(acc).all():
+                raise InputError(f"{where}.accelerations", "must be finite")
+            return self.tokenizer.soft_labels(torch.from_numpy(acc))
+        try:
+            return self.tokenizer.encode(a.trajectory, velocity.numpy())
+        except ValueError as e:
+            raise InputError(f"{where}.trajectory", str(e)) from None
+
+    @staticmethod
+    def _check_edit(where: str, scheduler: str, params: dict, rounds: int):
+        if isinstance(rounds, bool) or not isinstance(rounds, int) or not 1 <= rounds <= MAX_ROUNDS:
+            raise InputError(f"{where}.rounds", f"must be an integer in [1, {MAX_ROUNDS}], got {rounds!r}")
+        try:
+            return make_scheduler(scheduler, params)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"{where}.scheduler", str(e)) from None
+
+    # ------------------------------------------------------------------ running the model
+    def _segment_embeds(self, layout: Layout, ctx: _Context, rows: Tensor | None = None) -> Tensor:
+        """Embeddings of the context segments [task, frames, ego, nav] of ``layout``."""
+        m = self.model
+        B = ctx.nav.shape[0]
+        task = torch.full((B, 1), int(TASK_TOKEN[layout.mode]), dtype=torch.long, device=self.device)
+        parts = [
+            m.embed(Kind.SPECIAL, task),
+            m.embed(Kind.VISION, ctx.frame_tokens),
+            m.embed(Kind.EGO, ctx.ego),
+            m.embed(Kind.SPECIAL, ctx.nav[:, None]),
+        ]
+        x = torch.cat(parts, dim=1)
+        return x if rows is None else x.index_select(0, rows)
+
+    def _special(self, n: int, token) -> Tensor:
+        return self.model.embed(Kind.SPECIAL, torch.full((n, 1), int(token), dtype=torch.long, device=self.device))
+
+    def _run(self, layout: Layout, x: Tensor, first: str, last: str, cache: KVCache | None) -> Tensor:
+        """Run segments ``first``..``last`` (embeddings ``x``) against the cache (or alone when
+        ``cache`` is None and ``first`` is the layout's first segment). Returns hidden states."""
+        start, end = layout.starts[first], layout.end_of(last)
+        if x.shape[1] != end - start:
+            raise AssertionError(f"embeddings cover {x.shape[1]} positions, segments {first}..{last} {end - start}")
+        mask = layout.mask()[start:end, :end]
+        mask = None if bool(mask.all()) else mask.to(self.device)
+        pos = layout.positions()[:, start:end].to(self.device)
+        return self.model.hidden(x, pos, mask, cache, start)
+
+    def _prefill(self, layout: Layout, x: Tensor, last: str) -> tuple[KVCache, Tensor]:
+        cache = KVCache.empty(self.cfg, x.shape[0], layout.length, self.device, self.dtype)
+        h = self._run(layout, x, layout.segments[0].name, last, cache)
+        cache.length = layout.end_of(last)
+        return cache, h
+
+    def _probs(self, head, h: Tensor) -> Tensor:
+        return torch.softmax(self.model.logits(head, h), dim=-1)
+
+    def _edit(
+        self,
+        step_fn,
+        init_tokens: Tensor,
+        schedulers: list,
+        row_groups: list[Tensor],
+        rounds: list[int],
+        temperatures: list[float],
+        gens: list[torch.Generator],
+    ) -> tuple[Tensor, Tensor, list[list[RoundStats]]]:
+        """The editing loop shared by every stream. ``step_fn(tokens) -> probs (R, N, V)``; rows of
+        group g are edited by ``schedulers[g]`` for up to ``rounds[g]`` rounds. Returns the final
+        tokens, the committed distributions (those of each position's last accepted prediction)
+        and the per-row round statistics."""
+        tokens = init_tokens
+        R = tokens.shape[0]
+        committed: Tensor | None = None
+        prev: Tensor | None = None
+        stats: list[list[RoundStats]] = [[] for _ in range(R)]
+        active = [True] * len(schedulers)
+        for r in range(1, max(rounds) + 1):
+            probs = step_fn(tokens)
+            if committed is None:
+                committed = torch.empty_like(probs)
+            new_tokens = tokens.clone()
+            for g, rows in enumerate(row_groups):
+                if not active[g]:
+                    continue
+                p = probs[rows]
+                cand = _candidates(p, temperatures[g], gens[g])
+                out = schedulers[g].step(RoundInput(r, p, cand, tokens[rows], None if prev is None else prev[rows]))
+                new_tokens[rows] = out.tokens
+                committed[rows] = torch.where(out.accept[..., None], p, committed[rows]) if r > 1 else p
+                for row, st in zip(rows.tolist(), out.stats, strict=True):
+                    stats[row].append(st)
+                if r == rounds[g] or (r > 1 and not bool(out.accept.any())):
+                    active[g] = False
+            tokens, prev = new_tokens, probs
+            if not any(active):
+                break
+        assert committed is not None
+        return tokens, committed, stats
+
+    # ------------------------------------------------------------------ plan
+    def plan(
+        self, scenes: list[Scene], options: list[PlanOptions] | PlanOptions | None = None, use_cache: bool = True
+    ) -> list[PlanResult]:
+        """Plan a 4 s trajectory for each scene.
+
+        Hierarchical: the decision head at the decision-query position gives p(D | C); a decision
+        is chosen (argmax, sampled from the top-D, or given), then the 40 action tokens start
+        from seeded uniform noise and are edited for up to ``rounds`` rounds under the request's
+        scheduler. Trajectories are decoded from the committed distributions (expectation or
+        mode-aware) and integrated from the scene's current velocity. Poses are ego-frame
+        (x forward, y left, metres; heading in radians) at 0.1 .. 4.0 s, and NAVSIM's 8 poses
+        at 0.5 .. 4.0 s. ``use_cache=False`` recomputes the whole sequence every round (the
+        benchmark's reference; results agree with the cached path).
+        """
+        opts = _per_request(options, len(scenes), PlanOptions)
+        ctx = self._context(scenes)
+        cfg, L = self.cfg, self.policy
+        scheds = []
+        for i, o in enumerate(opts):
+            scheds_i = self._check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
+            _check_plan_options(i, o, cfg)
+            scheds.append(scheds_i)
+        with torch.inference_mode():
+            x_ctx = torch.cat([self._segment_embeds(L, ctx), self._special(len(scenes), Special.DECISION_QUERY)], dim=1)
+            if use_cache:
+                cache, h = self._prefill(L, x_ctx, "decision_query")
+            else:
+                h = self._run(L, x_ctx, "task", "decision_query", None)
+            dprobs = self._probs(self.model.decision_head, h[:, -1])  # (B, n_decisions)
+            # choose decisions per sample; expand rows over samples
+            row_req, row_sample, decisions = [], [], []
+            for i, o in enumerate(opts):
+                chosen = self._choose_decisions(dprobs[i].cpu(), o)
+                for s, d in enumerate(chosen):
+                    row_req.append(i)
+                    row_sample.append(s)
+                    decisions.append(d)
+            rows = torch.tensor(row_req, device=self.device)
+            dec = torch.tensor(decisions, dtype=torch.long, device=self.device)
+            x_dec = self.model.embed(Kind.DECISION, dec[:, None])
+            if use_cache:
+                cache = cache.select(rows)
+                self._run(L, x_dec, "decision", "decision", cache)
+                step_fn = self._action_step_cached(L, cache)
+            else:
+                prefix = torch.cat([x_ctx.index_select(0, rows), x_dec], dim=1)
+                step_fn = self._action_step_full(L, prefix)
+            n, V = cfg.n_action_tokens, cfg.action_vocab
+            init = torch.stack(
+                [
+                    torch.randint(0, V, (n,), generator=generator(opts[i].seed, "plan-noise", s))
+                    for i, s in zip(row_req, row_sample, strict=True)
+                ]
+            ).to(self.device)
+            groups = _row_groups(row_req, len(opts), self.device)
+            tokens, committed, stats = self._edit(
+                step_fn,
+                init,
+                scheds,
+                groups,
+                [o.rounds for o in opts],
+                [o.temperature for o in opts],
+                [generator(o.seed, "plan-sample") for o in opts],
+            )
+            return self._plan_results(opts, ctx, dprobs, rows, row_req, decisions, tokens, committed, stats)
+
+    def _choose_decisions(self, probs: Tensor, o: PlanOptions) -> list[int]:
+        if isinstance(o.decision, int) and not isinstance(o.decision, bool):
+            return [o.decision] * o.n_samples
+        if o.decision == "argmax":
+            return [int(probs.argmax())] * o.n_samples
+        top = torch.as_tensor(self.decisions.top_d(probs.numpy(), o.top_d))
+        p = probs[top].double()
+        draws = torch.multinomial(p / p.sum(), o.n_samples, replacement=True, generator=generator(o.seed, "decision"))
+        return top[draws].tolist()
+
+    def _action_step_cached(self, L: Layout, cache: KVCache):
+        def step(tokens: Tensor) -> Tensor:
+            h = self._run(L, self.model.embed(Kind.ACTION, tokens), "actions", "actions", cache)
+            return self._probs(self.model.action_head, h)
+
+        return step
+
+    def _action_step_full(self, L: Layout, prefix: Tensor):
+        def step(tokens: Tensor) -> Tensor:
+            x = torch.cat([prefix, self.model.embed(Kind.ACTION, tokens)], dim=1)
+            h = self._run(L, x, "task", "actions", None)
+            return self._probs(self.model.action_head, h[:, L.starts["actions"] :])
+
+        return step
+
+    def _plan_results(self, opts, ctx, dprobs, rows, row_req, decisions, tokens, committed, stats):
+        o_mode = [o.decoding for o in opts]
+        vel = ctx.velocity.index_select(0, rows.cpu())
+        accel = torch.empty(tokens.shape[0], tokens.shape[1], 2, dtype=torch.float64)
+        for mode in set(o_mode):
+            sel = torch.tensor([j for j, i in enumerate(row_req) if o_mode[i] == mode])
+            probs = committed[sel.to(self.device)].cpu()
+            accel[sel] = (
+                self.tokenizer.expectation(probs) if mode == "expectation" else self.tokenizer.mode_aware(probs)
+            )
+        poses = self.tokenizer.integrate(accel, vel)
+        navsim = self.tokenizer.navsim_poses(poses)
+        conf = committed.gather(-1, tokens[..., None]).squeeze(-1).cpu()
+        ent = normalized_entropy(committed).cpu()
+        dprobs = dprobs.cpu()
+        results = []
+        for i, o in enumerate(opts):
+            top = dprobs[i].topk(TOPK_DECISIONS)
+            samples = []
+            for j in (j for j, r in enumerate(row_req) if r == i):
+                samples.append(
+                    PlanSample(
+                        decision_index=decisions[j],
+                        decision_probability=float(dprobs[i, decisions[j]]),
+                        poses=poses[j].numpy(),
+                        navsim_poses=navsim[j].numpy(),
+                        accelerations=accel[j].numpy(),
+                        action_tokens=tokens[j].cpu().numpy(),
+                        confidence=conf[j].numpy(),
+                        entropy=ent[j].numpy(),
+                        rounds=stats[j],
+                        probabilities=committed[j].cpu().numpy() if o.return_probabilities else None,
+                    )
+                )
+            results.append(PlanResult(samples, [(int(k), float(v)) for v, k in zip(top.values, top.indices, strict=True)]))
+        return results
+
+    # ------------------------------------------------------------------ autoregressive baseline
+    def plan_autoregressive(self, scenes: list[Scene], use_cache: bool = True) -> list[np.ndarray]:
+        """The paper's AR latency baseline: argmax decision, then 40 action tokens one at a time
+        under a causal action mask; with the KV cache (one token per step) or without it (the
+        whole sequence rerun every step, as the paper times it). Returns poses (40, 3) per scene."""
+        ctx = self._context(scenes)
+        L = self.policy_ar
+        B = len(scenes)
+        with torch.inference_mode():
+            x_ctx = torch.cat([self._segment_embeds(L, ctx), self._special(B, Special.DECISION_QUERY)], dim=1)
+            cache, h = self._prefill(L, x_ctx, "decision_query")
+            dec = self._probs(self.model.decision_head, h[:, -1]).argmax(-1)
+            x_dec = self.model.embed(Kind.DECISION, dec[:, None])
+            engine = self
+            a0 = L.starts["actions"]
+
+            class Cached:
+                def first_logits(self):
+                    hd = engine._run(L, x_dec, "decision", "decision", cache)
+                    return engine.model.logits(engine.model.action_head, hd[:, -1])
+
+                def next_logits(self, toks):
+                    t = toks.shape[1] - 1
+                    x = engine.model.embed(Kind.ACTION, toks[:, -1:])
+                    pos = L.positions()[:, a0 + t : a0 + t + 1].to(engine.device)
+                    hd = engine.model.hidden(x, pos, None, cache, a0 + t)
+                    return engine.model.logits(engine.model.action_head, hd[:, -1])
+
+            class Uncached:
+                def first_logits(self):
+                    hd = engine._run(L, torch.cat([x_ctx, x_dec], 1), "task", "decision", None)
+                    return engine.model.logits(engine.model.action_head, hd[:, -1])
+
+                def next_logits(self, toks):
+                    x = torch.cat([x_ctx, x_dec, engine.model.embed(Kind.ACTION, toks)], 1)
+                    end = a0 + toks.shape[1]
+                    mask = L.mask()[:end, :end].to(engine.device)
+                    hd = engine.model.hidden(x, L.positions()[:, :end].to(engine.device), mask)
+                    return engine.model.logits(engine.model.action_head, hd[:, -1])
+
+            tokens, probs = _decode_ar(Cached() if use_cache else Uncached(), self.cfg.n_action_tokens)
+            acc = self.tokenizer.expectation(probs.cpu())
+            poses = self.tokenizer.integrate(acc, ctx.velocity)
+        return [p.numpy() for p in poses]
+
+    # ------------------------------------------------------------------ world model
+    def _action_payload(
+        self, where: str, a: Actions | None, req: int, ctx: _Context, plans: dict[int, Tensor]
+    ) -> tuple[Tensor, Tensor]:
+        """Soft action tokens (ids (40, 4), weights (40, 4)) on the device; None = the own plan."""
+        if a is None:
+            ids, w = self.tokenizer.soft_labels(plans[req])
+        else:
+            ids, w = self._actions(where, a, ctx.velocity[req])
+        return ids.to(self.device), w.to(self.device)
+
+    def _own_plans(self, scenes: list[Scene], need: list[int], seed_of) -> dict[int, Tensor]:
+        if not need:
+            return {}
+        res = self.plan([scenes[i] for i in need], [PlanOptions(seed=seed_of(i)) for i in need])
+        return {i: torch.from_numpy(r.samples[0].accelerations) for i, r in zip(need, res, strict=True)}
+
+    def _world_rollout(
+        self,
+        ctx: _Context,
+        rows: Tensor,
+        ids: Tensor,
+        ws: Tensor,
+        opts: list[EditOptions],
+        scheds: list,
+        row_groups: list[Tensor],
+        noise_keys: list[tuple],
+    ):
+        """Prefill the world context once per request, expand over ``rows``, append the clean
+        action blocks and edit the future visual block. Returns (tokens, committed probs, stats)."""
+        L, cfg = self.world, self.cfg
+        cache, _ = self._prefill(L, self._segment_embeds(L, ctx), "nav")
+        cache = cache.select(rows)
+        self._run(L, self.model.embed(Kind.ACTION, (ids, ws)), "actions", "actions", cache)
+        n = cfg.n_future_frames * cfg.tokens_per_frame
+        init = torch.stack([torch.randint(0, cfg.codebook_size, (n,), generator=generator(*k)) for k in noise_keys])
+
+        def step(tokens: Tensor) -> Tensor:
+            h = self._run(L, self.model.embed(Kind.VISION, tokens), "future", "future", cache)
+            return self._probs(self.model.vision_head, h)
+
+        gens = [generator(o.seed, "imagine-sample") for o in opts]
+        return self._edit(
+            step, init.to(self.device), scheds, row_groups, [o.rounds for o in opts], [0.0] * len(opts), gens
+        )
+
+    def imagine(
+        self, scenes: list[Scene], actions: list[Actions | None], options=None, decode: bool = True
+    ) -> list[ImagineResult]:
+        """Action-conditioned future frames: p(V_future | C, A). ``actions[i]`` None means the
+        model's own plan (default plan options, the request's seed). The future block starts
+        from seeded uniform noise and is edited for ``rounds`` rounds; ``decode`` also returns
+        the frames as uint8 RGB through the VQ decoder."""
+        if len(actions) != len(scenes):
+            raise InputError("actions", f"one action sequence per scene: {len(scenes)} scenes, {len(actions)} actions")
+        opts = _per_request(options, len(scenes), EditOptions)
+        ctx = self._context(scenes)
+        scheds = [
+            self._check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds) for i, o in enumerate(opts)
+        ]
+        with torch.inference_mode():
+            rows = torch.arange(len(scenes), device=self.device)
+            plans = self._own_plans(scenes, [i for i, a in enumerate(actions) if a is None], lambda i: opts[i].seed)
+            pay = [self._action_payload(f"actions[{i}]", a, i, ctx, plans) for i, a in enumerate(actions)]
+            ids, ws = torch.stack([p[0] for p in pay]), torch.stack([p[1] for p in pay])
+            groups = _row_groups(list(range(len(scenes))), len(scenes), self.device)
+            tokens, _, stats = self._world_rollout(
+                ctx, rows, ids, ws, opts, scheds, groups, [(o.seed, "imagine-noise") for o in opts]
+            )
+            frames = None
+            if decode:
+                F, N = self.cfg.n_future_frames, self.cfg.tokens_per_frame
+                frames = self.model.vq.decode(tokens.reshape(-1, N)).reshape(
+                    len(scenes), F, self.cfg.image_height, self.cfg.image_width, 3
+                )
+        out = []
+        for i in range(len(scenes)):
+            nearest = ids[i].gather(-1, ws[i].argmax(-1, keepdim=True)).squeeze(-1)
+            out.append(
+                ImagineResult(
+                    future_tokens=tokens[i].reshape(self.cfg.n_future_frames, -1).cpu().numpy(),
+                    frames=None if frames is None else frames[i].numpy(),
+                    rounds=stats[i],
+                    action_tokens=nearest.cpu().numpy(),
+                )
+            )
+        return out
+
+    def surprise(
+        self,
+        scenes: list[Scene],
+        factual: list[Actions | None],
+        counterfactuals: list[list[Actions]],
+        options=None,
+        pixel_l1: bool = False,
+    ) -> list[SurpriseResult]:
+        """Surprise of counterfactual action sequences, S = KL(p(V_future | A, C) || p(V_future | A~, C)).
+
+        Precisely: for each request one seeded uniform-noise future visual block V~ is drawn; the
+        factual actions A and every counterfactual A~ each condition an edit of that same block
+        over the shared context cache for ``rounds`` rounds (default 1: the one-step predictions
+        from V~). At every future visual position the final committed distributions are compared
+        with KL(p_A || p_A~) in nats (fp32); a frame's surprise is the mean over its tokens and
+        the overall surprise the mean over frames. S(A, A) = 0 exactly (identical sequences share
+        one computation), S >= 0, and it is deterministic for a seed and independent of batch.
+        ``pixel_l1`` adds the mean absolute difference of the decoded futures, in [0, 1].
+        ``factual[i]`` None means the model's own plan.
+        """
+        if len(factual) != len(scenes) or len(counterfactuals) != len(scenes):
+            raise InputError("factual", "one factual sequence and one list of counterfactuals per scene")
+        opts = _per_request(options, len(scenes), EditOptions)
+        ctx = self._context(scenes)
+        scheds_proto = [(o.scheduler, o.scheduler_params) for o in opts]
+        for i, o in enumerate(opts):
+            self._check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
+        for i, cfs in enumerate(counterfactuals):
+            if not cfs:
+                raise InputError(f"counterfactuals[{i}]", "at least one counterfactual is required")
+        with torch.inference_mode():
+            plans = self._own_plans(scenes, [i for i, a in enumerate(factual) if a is None], lambda i: opts[i].seed)
+            # unique action sequences per request: row 0 of each request is the factual
+            row_req: list[int] = []
+            ids_rows, ws_rows = [], []
+            alias: list[list[int]] = []  # per request, per counterfactual: its row
+            for i in range(len(scenes)):
+                seqs = [self._action_payload(f"factual[{i}]", factual[i], i, ctx, plans)]
+                alias.append([])
+                for k, a in enumerate(counterfactuals[i]):
+                    ci, cw = self._action_payload(f"counterfactuals[{i}][{k}]", a, i, ctx, plans)
+                    found = next(
+                        (j for j, (si, sw) in enumerate(seqs) if torch.equal(si, ci) and torch.equal(sw, cw)), None
+                    )
+                    if found is None:
+                        seqs.append((ci, cw))
+                        found = len(seqs) - 1
+                    alias[i].append(found)
+                row_req += [i] * len(seqs)
+                ids_rows += [si for si, _ in seqs]
+                ws_rows += [sw for _, sw in seqs]
+            rows = torch.tensor(row_req, device=self.device)
+            first_row = [row_req.index(i) for i in range(len(scenes))]
+            # every row gets its own scheduler state; rows of one request share options and noise
+            scheds = [make_scheduler(*scheds_proto[r]) for r in row_req]
+            groups = [torch.tensor([j], device=self.device) for j in range(len(row_req))]
+            tokens, committed, _ = self._world_rollout(
+                ctx,
+                rows,
+                torch.stack(ids_rows),
+                torch.stack(ws_rows),
+                [opts[r] for r in row_req],
+                scheds,
+                groups,
+                [(opts[r].seed, "surprise-noise") for r in row_req],
+            )
+            F, N = self.cfg.n_future_frames, self.cfg.tokens_per_frame
+            logp = committed.clamp_min(1e-30).log()
+            images = None
+            if pixel_l1:
+                images = self.model.vq.decode(tokens.reshape(-1, N)).reshape(len(row_req), F, -1).float()
+            results = []
+            for i in range(len(scenes)):
+                f = first_row[i]
+                per_frame, l1 = [], []
+                for k in alias[i]:
+                    j = f + k
+                    if k == 0:
+                        kl = torch.zeros(F)
+                    else:
+                        kl = (committed[f] * (logp[f] - logp[j])).sum(-1).clamp_min(0).view(F, N).mean(-1).cpu()
+                    per_frame.append(kl)
+                    if images is not None:
+                        l1.append(float((images[f] - images[j]).abs().mean() / 255.0))
+                pf = torch.stack(per_frame).double().numpy()
+                results.append(
+                    SurpriseResult(
+                        per_frame=pf, overall=pf.mean(-1), pixel_l1=np.array(l1) if images is not None else None
+                    )
+                )
+        return results
+
+    # ------------------------------------------------------------------ misc
+    def warmup(self) -> None:
+        """One tiny call of each kind so the first request does not pay for lazy initialisation."""
+        cfg = self.cfg
+        scene = Scene(velocity=(10.0, 0.0), frame_tokens=np.zeros((cfg.n_context_frames, cfg.tokens_per_frame), int))
+        self.plan([scene], PlanOptions(rounds=2))
+        self.surprise(
+            [scene],
+            [Actions(accelerations=np.zeros((cfg.n_action_tokens, 2)))],
+            [[Actions(accelerations=np.full((cfg.n_action_tokens, 2), 0.5))]],
+        )
+
+    def describe(self) -> dict:
+        return {
+            "name": self.name,
+            "checkpoint": self.checkpoint_id,
+            "device": str(self.device),
+            "dtype": str(self.dtype).replace("torch.", ""),
+            "config": self.cfg.to_dict(),
+            "card": self.card,
+        }
+
+
+# ---------------------------------------------------------------------- helpers
+def load_checkpoint(
+    path: str | os.PathLike, device: str = "cpu", dtype: str | torch.dtype = "auto"
+) -> WorldActionModel:
+    """Load a checkpoint directory as a ``WorldActionModel`` (bf16 where the CPU or GPU supports it)."""
+    dev = torch.device(device)
+    dt = resolve_dtype(dtype, dev)
+    model, raw = load_model(path, device=dev, dtype=dt)
+    name = raw.get("card", {}).get("name") or raw.get("preset") or "discrete-wam"
+    return WorldActionModel(model, name=name, checkpoint_id=checkpoint_hash(path), card=raw.get("card", {}))
+
+
+def _per_request(options, n: int, cls):
+    if options is None:
+        return [cls() for _ in range(n)]
+    if isinstance(options, cls):
+        return [options] * n
+    options = list(options)
+    if len(options) != n:
+        raise InputError("options", f"one options object per scene: {n} scenes, {len(options)} options")
+    return options
+
+
+def _row_groups(row_req: list[int], n_groups: int, device) -> list[Tensor]:
+    return [torch.tensor([j for j, r in enumerate(row_req) if r == g], device=device) for g in range(n_groups)]
+
+
+def _candidates(probs: Tensor, temperature: float, gen: torch.Generator) -> Tensor:
+    if temperature <= 0:
+        return probs.argmax(-1)
+    p = probs.clamp_min(1e-30).log().div(temperature).softmax(-1).reshape(-1, probs.shape[-1])
+    return torch.multinomial(p.cpu(), 1, generator=gen).view(probs.shape[:-1]).to(probs.device)
+
+
+def _finite(v, where: str) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise InputError(where, "must be a number") from None
+    if not np.isfinite(f):
+        raise InputError(where, "must be finite")
+    return f
+
+
+def _pair(v, where: str) -> tuple[float, float]:
+    try:
+        a, b = v
+    except (TypeError, ValueError):
+        raise InputError(where, "must be a pair of numbers") from None
+    return _finite(a, where), _finite(b, where)
+
+
+def _check_plan_options(i: int, o: PlanOptions, cfg: ModelConfig) -> None:
+    where = f"options[{i}]"
+    if isinstance(o.n_samples, bool) or not isinstance(o.n_samples, int) or not 1 <= o.n_samples <= MAX_SAMPLES:
+        raise InputError(f"{where}.n_samples", f"must be an integer in [1, {MAX_SAMPLES}]")
+    if isinstance(o.decision, bool) or not (o.decision in ("argmax", "sample") or isinstance(o.decision, int)):
+        raise InputError(f"{where}.decision", "must be 'argmax', 'sample' or a decision index")
+    if isinstance(o.decision, int) and not 0 <= o.decision < cfg.n_decisions:
+        raise InputError(f"{where}.decision", f"decision index must lie in [0, {cfg.n_decisions})")
+    if o.top_d is not None and not 1 <= o.top_d <= cfg.n_decisions:
+        raise InputError(f"{where}.top_d", f"must lie in [1, {cfg.n_decisions}]")
+    if o.decoding not in ("expectation", "mode_aware"):
+        raise InputError(f"{where}.decoding", "must be 'expectation' or 'mode_aware'")
+    if not np.isfinite(o.temperature) or not 0 <= o.temperature <= 10:
+        raise InputError(f"{where}.temperature", "must lie in [0, 10]")

@@ -1,0 +1,201 @@
+import numpy as np
+import pytest
+import torch
+from conftest import make_scene
+
+from model_core import Actions, EditOptions, InputError, PlanOptions, Scene, WorldActionModel, build_model
+
+
+def test_plan_answer_shapes(engine, test_cfg):
+    """A plan has 40 poses at 10 Hz, NAVSIM's 8 at 0.5 s, accelerations, tokens and per-token stats."""
+    (res,) = engine.plan([make_scene(test_cfg)], PlanOptions(rounds=3, return_probabilities=True))
+    s = res.samples[0]
+    assert s.poses.shape == (40, 3) and s.navsim_poses.shape == (8, 3) and s.accelerations.shape == (40, 2)
+    assert np.array_equal(s.navsim_poses, s.poses[4::5])
+    assert s.action_tokens.shape == (40,) and s.confidence.shape == (40,) and s.entropy.shape == (40,)
+    assert 1 <= len(s.rounds) <= 3 and s.rounds[0].accept_ratio == 1.0
+    assert s.probabilities.shape == (40, test_cfg.action_vocab)
+    assert np.allclose(s.probabilities.sum(-1), 1.0, atol=1e-4)
+    assert len(res.decision_topk) == 5 and res.decision_topk[0][1] >= res.decision_topk[-1][1]
+
+
+def test_pixels_and_tokens_give_the_same_plan(engine, test_cfg):
+    """Frames given as pixels go through the VQ tokenizer; as its tokens they plan identically."""
+    scene = make_scene(test_cfg, pixels=True)
+    tokens = engine.encode_frames(scene.frames)
+    as_tokens = Scene(
+        velocity=scene.velocity, acceleration=scene.acceleration, frame_tokens=tokens, command=scene.command
+    )
+    a, b = engine.plan([scene, as_tokens])
+    assert np.array_equal(a.samples[0].action_tokens, b.samples[0].action_tokens)
+
+
+def test_cached_and_uncached_plans_agree(engine, test_cfg):
+    """The context cache reused over rounds gives the result of recomputing everything (fp32)."""
+    scenes = [make_scene(test_cfg, 1), make_scene(test_cfg, 2, speed=4.0)]
+    opts = [
+        PlanOptions(
+            rounds=4, scheduler="replace_js_entropy", return_probabilities=True, n_samples=2, decision="sample", seed=5
+        ),
+        PlanOptions(rounds=2, return_probabilities=True),
+    ]
+    fast, slow = engine.plan(scenes, opts), engine.plan(scenes, opts, use_cache=False)
+    for rf, rs in zip(fast, slow, strict=True):
+        for a, b in zip(rf.samples, rs.samples, strict=True):
+            assert np.array_equal(a.action_tokens, b.action_tokens)
+            assert np.abs(a.probabilities - b.probabilities).max() < 1e-5
+
+
+def test_batch_invariance_fp32(engine, test_cfg):
+    """A request's tokens do not depend on its batch-mates (other schedulers, rounds, seeds)."""
+    target = make_scene(test_cfg, 3)
+    opt = PlanOptions(rounds=3, seed=11, n_samples=2, decision="sample", temperature=0.7)
+    (alone,) = engine.plan([target], [opt])
+    others = [make_scene(test_cfg, 4), make_scene(test_cfg, 5, speed=2.0)]
+    batch = engine.plan(
+        [others[0], target, others[1]],
+        [PlanOptions(rounds=5, scheduler="full_replace"), opt, PlanOptions(rounds=1, seed=2)],
+    )
+    for a, b in zip(alone.samples, batch[1].samples, strict=True):
+        assert np.array_equal(a.action_tokens, b.action_tokens) and a.decision_index == b.decision_index
+
+
+def test_batch_invariance_bf16(test_cfg):
+    """In bf16, a request's trajectory alone and in a batch agree within 1 cm."""
+    eng = WorldActionModel(build_model(test_cfg, seed=1, dtype=torch.bfloat16))
+    target = make_scene(test_cfg, 3)
+    (alone,) = eng.plan([target], PlanOptions(seed=4))
+    batch = eng.plan([make_scene(test_cfg, 9), target, make_scene(test_cfg, 8)], PlanOptions(seed=4))
+    assert np.abs(alone.samples[0].poses[:, :2] - batch[1].samples[0].poses[:, :2]).max() < 0.01
+
+
+def test_seeds_are_per_request(engine, test_cfg):
+    """The same seed repeats the answer; another seed draws other noise."""
+    scene = make_scene(test_cfg)
+    a = engine.plan([scene], PlanOptions(seed=1, rounds=1))[0].samples[0]
+    b = engine.plan([scene], PlanOptions(seed=1, rounds=1))[0].samples[0]
+    c = engine.plan([scene], PlanOptions(seed=2, rounds=1))[0].samples[0]
+    assert np.array_equal(a.action_tokens, b.action_tokens) and np.array_equal(a.poses, b.poses)
+    assert not np.array_equal(a.probabilities if a.probabilities is not None else a.confidence, c.confidence)
+
+
+def test_given_decision_and_sampling(engine, test_cfg):
+    """A given decision index is used; sampling draws from the top-D only."""
+    scene = make_scene(test_cfg)
+    (r,) = engine.plan([scene], PlanOptions(decision=123, n_samples=3))
+    assert [s.decision_index for s in r.samples] == [123] * 3
+    (r,) = engine.plan([scene], PlanOptions(decision="sample", top_d=2, n_samples=8, seed=3))
+    top2 = {k for k, _ in r.decision_topk[:2]}
+    assert {s.decision_index for s in r.samples} <= top2
+
+
+def test_editing_stops_when_a_round_accepts_nothing(engine, test_cfg):
+    """With an unreachable confidence threshold round 2 accepts nothing, and editing ends there."""
+    (r,) = engine.plan([make_scene(test_cfg)], PlanOptions(rounds=10, scheduler_params={"threshold": 1.0}))
+    rounds = r.samples[0].rounds
+    assert len(rounds) == 2 and rounds[1].accept_ratio == 0.0
+
+
+def test_mode_aware_decoding_runs(engine, test_cfg):
+    """Mode-aware decoding returns a finite trajectory of the same shape."""
+    (r,) = engine.plan([make_scene(test_cfg)], PlanOptions(decoding="mode_aware"))
+    assert np.isfinite(r.samples[0].poses).all()
+
+
+def test_autoregressive_baseline_with_and_without_cache(engine, test_cfg):
+    """The AR baseline decodes the same trajectory with and without its KV cache."""
+    scenes = [make_scene(test_cfg, 1), make_scene(test_cfg, 2)]
+    a, b = engine.plan_autoregressive(scenes, True), engine.plan_autoregressive(scenes, False)
+    assert a[0].shape == (40, 3) and np.abs(a[0] - b[0]).max() < 1e-4 and np.abs(a[1] - b[1]).max() < 1e-4
+
+
+def test_imagine_returns_frames_and_tokens(engine, test_cfg):
+    """imagine gives n_future_frames of tokens and decoded RGB frames, with or without given actions."""
+    scenes = [make_scene(test_cfg, 1), make_scene(test_cfg, 2)]
+    res = engine.imagine(scenes, [None, Actions(accelerations=np.zeros((40, 2)))], EditOptions(rounds=2))
+    F, N = test_cfg.n_future_frames, test_cfg.tokens_per_frame
+    for r in res:
+        assert r.future_tokens.shape == (F, N)
+        assert r.frames.shape == (F, test_cfg.image_height, test_cfg.image_width, 3) and r.frames.dtype == np.uint8
+
+
+def _straight(speed=10.0):
+    t = np.arange(1, 41) * 0.1
+    return np.stack([speed * t, 0 * t], 1)
+
+
+def test_surprise_properties(engine, test_cfg):
+    """S(A, A) = 0, S >= 0, deterministic for a seed, and independent of the batch."""
+    scene = make_scene(test_cfg, 6)
+    tok = engine.tokenizer
+    fact = Actions(trajectory=_straight())
+    cfs = [
+        Actions(trajectory=_straight()),
+        Actions(trajectory=tok.shift_laterally(_straight(), 3.0)),
+        Actions(accelerations=np.full((40, 2), -3.0)),
+    ]
+    (a,) = engine.surprise([scene], [fact], [cfs], EditOptions(seed=3), pixel_l1=True)
+    assert a.overall[0] == 0.0 and (a.per_frame[0] == 0).all() and a.pixel_l1[0] == 0.0
+    assert (a.overall >= 0).all() and a.overall[1] > 0 and a.per_frame.shape == (3, test_cfg.n_future_frames)
+    (b,) = engine.surprise([scene], [fact], [cfs], EditOptions(seed=3), pixel_l1=True)
+    assert np.array_equal(a.overall, b.overall)
+    batch = engine.surprise(
+        [make_scene(test_cfg, 7), scene],
+        [None, fact],
+        [[Actions(accelerations=np.ones((40, 2)))], cfs],
+        [EditOptions(seed=9), EditOptions(seed=3)],
+    )
+    assert np.allclose(batch[1].overall, a.overall, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "bad, field",
+    [
+        (dict(frame_tokens=np.zeros((2, 8), int)), "scenes[0].frame_tokens"),
+        (dict(frame_tokens=np.full((3, 8), 64)), "scenes[0].frame_tokens"),
+        (dict(frames=np.zeros((3, 30, 30, 3), np.uint8)), "scenes[0].frames"),
+        (dict(frames=np.zeros((2, 32, 64, 3), np.uint8)), "scenes[0].frames"),
+        (dict(frame_tokens=np.zeros((3, 8), int), velocity=(float("nan"), 0.0)), "scenes[0].velocity"),
+        (dict(frame_tokens=np.zeros((3, 8), int), command="north"), "scenes[0].command"),
+        (dict(), "scenes[0]"),
+    ],
+)
+def test_bad_scenes_raise_value_errors_naming_the_field(engine, bad, field):
+    """Engine calls check their inputs and name the problem."""
+    kw = dict(velocity=(10.0, 0.0))
+    kw.update(bad)
+    with pytest.raises(InputError) as e:
+        engine.plan([Scene(**kw)])
+    assert e.value.field == field and isinstance(e.value, ValueError)
+
+
+@pytest.mark.parametrize(
+    "opt, field",
+    [
+        (PlanOptions(rounds=0), "options[0].rounds"),
+        (PlanOptions(rounds=31), "options[0].rounds"),
+        (PlanOptions(scheduler="nope"), "options[0].scheduler"),
+        (PlanOptions(scheduler_params={"threshold": 2}), "options[0].scheduler"),
+        (PlanOptions(decision=400), "options[0].decision"),
+        (PlanOptions(n_samples=17), "options[0].n_samples"),
+        (PlanOptions(decoding="median"), "options[0].decoding"),
+    ],
+)
+def test_bad_options_raise(engine, test_cfg, opt, field):
+    """Options out of range are refused with the field named."""
+    with pytest.raises(InputError) as e:
+        engine.plan([make_scene(test_cfg)], [opt])
+    assert e.value.field == field
+
+
+def test_bad_actions_raise(engine, test_cfg):
+    """Action sequences of the wrong shape, range or kind are refused naming the sequence."""
+    scene = make_scene(test_cfg)
+    with pytest.raises(InputError, match=r"counterfactuals\[0\]\[1\].tokens"):
+        engine.surprise([scene], [None], [[Actions(tokens=np.zeros(40, int)), Actions(tokens=np.full(40, 3600))]])
+    with pytest.raises(InputError, match=r"actions\[0\].accelerations"):
+        engine.imagine([scene], [Actions(accelerations=np.zeros((39, 2)))])
+    with pytest.raises(InputError, match=r"actions\[0\]: give exactly one"):
+        engine.imagine([scene], [Actions()])
+    with pytest.raises(InputError, match=r"counterfactuals\[0\]"):
+        engine.surprise([scene], [None], [[]])
