@@ -523,7 +523,8 @@ class WorldActionModel:
                         probabilities=committed[j].cpu().numpy() if o.return_probabilities else None,
                     )
                 )
-            results.append(PlanResult(samples, [(int(k), float(v)) for v, k in zip(top.values, top.indices, strict=True)]))
+            topk = [(int(k), float(v)) for v, k in zip(top.values, top.indices, strict=True)]
+            results.append(PlanResult(samples, topk))
         return results
 
     # ------------------------------------------------------------------ autoregressive baseline
