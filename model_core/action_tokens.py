@@ -182,20 +182,23 @@ class ActionTokenizer:
         return {"accelerations": acc, "poses": self.integrate(acc, velocity)}
 
     def integrate(self, accel: Tensor, velocity: Tensor) -> Tensor:
-        """accel (B, N, 2) in the instantaneous frame, velocity (B, 2) now -> poses (B, N, 3) (x, y, heading)."""
-        accel = accel.to(torch.float64)
-        v = velocity.to(torch.float64).reshape(-1, 2).to(accel.device)
-        p = torch.zeros_like(v)
-        heading = torch.zeros(v.shape[0], dtype=torch.float64, device=accel.device)
-        poses = []
-        for k in range(accel.shape[1]):
-            heading = _heading_step(v, heading)
-            c, s = heading.cos(), heading.sin()
-            a = torch.stack([c * accel[:, k, 0] - s * accel[:, k, 1], s * accel[:, k, 0] + c * accel[:, k, 1]], -1)
-            v = v + a * self.dt
+        """accel (B, N, 2) in the instantaneous frame, velocity (B, 2) now -> poses (B, N, 3) (x, y, heading).
+        Runs in float64 numpy: 40 sequential small steps cost far less there than as tensor ops."""
+        acc = accel.detach().cpu().double().numpy()
+        v = velocity.detach().cpu().double().numpy().reshape(-1, 2).copy()
+        B, N = acc.shape[:2]
+        p = np.zeros((B, 2))
+        heading = np.zeros(B)
+        poses = np.empty((B, N, 3))
+        for k in range(N):
+            heading = _heading_step_np(v, heading)
+            c, s = np.cos(heading), np.sin(heading)
+            ax, ay = acc[:, k, 0], acc[:, k, 1]
+            v = v + np.stack([c * ax - s * ay, s * ax + c * ay], -1) * self.dt
             p = p + v * self.dt
-            poses.append(torch.cat([p, _heading_step(v, heading)[:, None]], dim=-1))
-        return torch.stack(poses, dim=1)
+            poses[:, k, :2] = p
+            poses[:, k, 2] = _heading_step_np(v, heading)
+        return torch.from_numpy(poses)
 
     # ------------------------------------------------------------------ helpers
     def navsim_poses(self, poses: Tensor) -> Tensor:
@@ -217,6 +220,13 @@ def _heading_step(v: Tensor, carry: Tensor) -> Tensor:
     speed = v.norm(dim=-1)
     forward = v[:, 0] * carry.cos() + v[:, 1] * carry.sin()
     return torch.where((speed > STOPPED_SPEED) & (forward > 0), torch.atan2(v[:, 1], v[:, 0]), carry)
+
+
+def _heading_step_np(v: np.ndarray, carry: np.ndarray) -> np.ndarray:
+    """``_heading_step`` in numpy, the same rule."""
+    speed = np.hypot(v[:, 0], v[:, 1])
+    forward = v[:, 0] * np.cos(carry) + v[:, 1] * np.sin(carry)
+    return np.where((speed > STOPPED_SPEED) & (forward > 0), np.arctan2(v[:, 1], v[:, 0]), carry)
 
 
 def headings_from_velocity(vel: Tensor) -> Tensor:

@@ -21,12 +21,12 @@ class ModelConfig:
     # backbone (Qwen3-style decoder)
     d_model: int = 256
     n_layers: int = 6
-    n_heads: int = 8
-    n_kv_heads: int = 4
+    n_heads: int = 4
+    n_kv_heads: int = 2
     head_dim: int | None = None  # derived: d_model // n_heads
     ffn_dim: int = 768
     rope_theta: float = 1_000_000.0
-    mrope_section: tuple[int, int, int] = (6, 5, 5)  # (t, h, w) frequency pairs, sums to head_dim/2
+    mrope_section: tuple[int, int, int] = (12, 10, 10)  # (t, h, w) frequency pairs, sums to head_dim/2
     rms_eps: float = 1e-6
     # vision tokenizer (VQ-VAE, downsampling 16)
     image_height: int = 128
@@ -177,10 +177,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(
         d_model=256,
         n_layers=6,
-        n_heads=8,
-        n_kv_heads=4,
+        n_heads=4,  # head_dim 64: the CPU attention kernel runs twice as fast as with 8 x 32
+        n_kv_heads=2,
         ffn_dim=768,
-        mrope_section=(6, 5, 5),
+        mrope_section=(12, 10, 10),
         image_height=128,
         image_width=256,
         codebook_size=1024,

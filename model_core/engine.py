@@ -36,6 +36,7 @@ from .config import ModelConfig
 from .decisions import DecisionVocabulary
 from .layouts import TASK_TOKEN, Kind, Layout, Special, nav_token, policy_layout, world_layout
 from .model import DiscreteWAM
+from .runtime import tune_allocator
 from .transformer import KVCache
 
 MAX_ROUNDS = 30
@@ -183,6 +184,7 @@ class WorldActionModel:
         checkpoint_id: str = "unsaved",
         card: dict | None = None,
     ) -> None:
+        tune_allocator()
         self.model = model.eval()
         self.cfg: ModelConfig = model.cfg
         self.name, self.checkpoint_id, self.card = name, checkpoint_id, card or {}
@@ -354,45 +356,62 @@ class WorldActionModel:
     def _probs(self, head, h: Tensor) -> Tensor:
         return torch.softmax(self.model.logits(head, h), dim=-1)
 
-    def _edit(
-        self,
-        step_fn,
-        init_tokens: Tensor,
-        schedulers: list,
-        row_groups: list[Tensor],
-        rounds: list[int],
-        temperatures: list[float],
-        gens: list[torch.Generator],
-    ) -> tuple[Tensor, Tensor, list[list[RoundStats]]]:
-        """The editing loop shared by every stream. ``step_fn(tokens) -> probs (R, N, V)``; rows of
-        group g are edited by ``schedulers[g]`` for up to ``rounds[g]`` rounds. Returns the final
-        tokens, the committed distributions (those of each position's last accepted prediction)
-        and the per-row round statistics."""
+    def _groups(self, row_req: list[int], opts: list, where: str = "options") -> list[_EditGroup]:
+        """Rows sharing scheduler, parameters and rounds (and drawing no random candidates) are
+        edited as one group by one scheduler; a row's answer is the same in any group."""
+        by_key: dict[Any, list[int]] = {}
+        for row, req in enumerate(row_req):
+            o = opts[req]
+            temperature = getattr(o, "temperature", 0.0)
+            key = (o.scheduler, tuple(sorted(o.scheduler_params.items())), o.rounds) if temperature <= 0 else req
+            by_key.setdefault(key, []).append(row)
+        groups = []
+        for rows in by_key.values():
+            o = opts[row_req[rows[0]]]
+            sched = self._check_edit(f"{where}[{row_req[rows[0]]}]", o.scheduler, o.scheduler_params, o.rounds)
+            temperature = getattr(o, "temperature", 0.0)
+            index = slice(0, len(row_req)) if len(rows) == len(row_req) else torch.tensor(rows, device=self.device)
+            groups.append(_EditGroup(sched, rows, index, o.rounds, temperature, generator(o.seed, "edit-sample")))
+        return groups
+
+    def _edit(self, step_fn, init_tokens: Tensor, groups: list[_EditGroup]):
+        """The editing loop shared by every stream. ``step_fn(tokens) -> probs (R, N, V)``. A row
+        stops when its rounds are spent or when one of its rounds (after the first) accepts
+        nothing; its input is then unchanged, so further rounds could not change it either.
+        Returns the final tokens, the committed distributions (each position's last accepted
+        prediction) and the per-row round statistics."""
         tokens = init_tokens
         R = tokens.shape[0]
         committed: Tensor | None = None
         prev: Tensor | None = None
         stats: list[list[RoundStats]] = [[] for _ in range(R)]
-        active = [True] * len(schedulers)
-        for r in range(1, max(rounds) + 1):
+        live = torch.ones(R, dtype=torch.bool, device=tokens.device)
+        for r in range(1, max(g.rounds for g in groups) + 1):
             probs = step_fn(tokens)
             if committed is None:
-                committed = torch.empty_like(probs)
+                committed = probs.clone()
             new_tokens = tokens.clone()
-            for g, rows in enumerate(row_groups):
-                if not active[g]:
+            for g in groups:
+                if r > g.rounds:
+                    live[g.index] = False
                     continue
-                p = probs[rows]
-                cand = _candidates(p, temperatures[g], gens[g])
-                out = schedulers[g].step(RoundInput(r, p, cand, tokens[rows], None if prev is None else prev[rows]))
-                new_tokens[rows] = out.tokens
-                committed[rows] = torch.where(out.accept[..., None], p, committed[rows]) if r > 1 else p
-                for row, st in zip(rows.tolist(), out.stats, strict=True):
-                    stats[row].append(st)
-                if r == rounds[g] or (r > 1 and not bool(out.accept.any())):
-                    active[g] = False
+                g_live = live[g.index]
+                if not bool(g_live.any()):
+                    continue
+                p = probs[g.index]
+                cand = _candidates(p, g.temperature, g.generator)
+                out = g.scheduler.step(RoundInput(r, p, cand, tokens[g.index], None if prev is None else prev[g.index]))
+                accept = out.accept & g_live[:, None]
+                new_tokens[g.index] = torch.where(accept, out.tokens, tokens[g.index])
+                if r > 1:
+                    committed[g.index] = torch.where(accept[..., None], p, committed[g.index])
+                for row, alive, st in zip(g.rows, g_live.tolist(), out.stats, strict=True):
+                    if alive:
+                        stats[row].append(st)
+                if r > 1:
+                    live[g.index] = g_live & accept.any(-1)
             tokens, prev = new_tokens, probs
-            if not any(active):
+            if not bool(live.any()):
                 break
         assert committed is not None
         return tokens, committed, stats
@@ -415,11 +434,9 @@ class WorldActionModel:
         opts = _per_request(options, len(scenes), PlanOptions)
         ctx = self._context(scenes)
         cfg, L = self.cfg, self.policy
-        scheds = []
         for i, o in enumerate(opts):
-            scheds_i = self._check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
+            self._check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
             _check_plan_options(i, o, cfg)
-            scheds.append(scheds_i)
         with torch.inference_mode():
             x_ctx = torch.cat([self._segment_embeds(L, ctx), self._special(len(scenes), Special.DECISION_QUERY)], dim=1)
             if use_cache:
@@ -452,16 +469,7 @@ class WorldActionModel:
                     for i, s in zip(row_req, row_sample, strict=True)
                 ]
             ).to(self.device)
-            groups = _row_groups(row_req, len(opts), self.device)
-            tokens, committed, stats = self._edit(
-                step_fn,
-                init,
-                scheds,
-                groups,
-                [o.rounds for o in opts],
-                [o.temperature for o in opts],
-                [generator(o.seed, "plan-sample") for o in opts],
-            )
+            tokens, committed, stats = self._edit(step_fn, init, self._groups(row_req, opts))
             return self._plan_results(opts, ctx, dprobs, rows, row_req, decisions, tokens, committed, stats)
 
     def _choose_decisions(self, probs: Tensor, o: PlanOptions) -> list[int]:
@@ -596,12 +604,11 @@ class WorldActionModel:
         ids: Tensor,
         ws: Tensor,
         opts: list[EditOptions],
-        scheds: list,
-        row_groups: list[Tensor],
         noise_keys: list[tuple],
     ):
-        """Prefill the world context once per request, expand over ``rows``, append the clean
-        action blocks and edit the future visual block. Returns (tokens, committed probs, stats)."""
+        """Prefill the world context once per request, expand over ``rows`` (row j belongs to
+        request ``rows[j]``), append the clean action blocks and edit the future visual block with
+        each request's options. Returns (tokens, committed probs, stats)."""
         L, cfg = self.world, self.cfg
         cache, _ = self._prefill(L, self._segment_embeds(L, ctx), "nav")
         cache = cache.select(rows)
@@ -613,10 +620,7 @@ class WorldActionModel:
             h = self._run(L, self.model.embed(Kind.VISION, tokens), "future", "future", cache)
             return self._probs(self.model.vision_head, h)
 
-        gens = [generator(o.seed, "imagine-sample") for o in opts]
-        return self._edit(
-            step, init.to(self.device), scheds, row_groups, [o.rounds for o in opts], [0.0] * len(opts), gens
-        )
+        return self._edit(step, init.to(self.device), self._groups(rows.tolist(), opts))
 
     def imagine(
         self, scenes: list[Scene], actions: list[Actions | None], options=None, decode: bool = True
@@ -629,18 +633,14 @@ class WorldActionModel:
             raise InputError("actions", f"one action sequence per scene: {len(scenes)} scenes, {len(actions)} actions")
         opts = _per_request(options, len(scenes), EditOptions)
         ctx = self._context(scenes)
-        scheds = [
-            self._check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds) for i, o in enumerate(opts)
-        ]
+        for i, o in enumerate(opts):
+            self._check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
         with torch.inference_mode():
             rows = torch.arange(len(scenes), device=self.device)
             plans = self._own_plans(scenes, [i for i, a in enumerate(actions) if a is None], lambda i: opts[i].seed)
             pay = [self._action_payload(f"actions[{i}]", a, i, ctx, plans) for i, a in enumerate(actions)]
             ids, ws = torch.stack([p[0] for p in pay]), torch.stack([p[1] for p in pay])
-            groups = _row_groups(list(range(len(scenes))), len(scenes), self.device)
-            tokens, _, stats = self._world_rollout(
-                ctx, rows, ids, ws, opts, scheds, groups, [(o.seed, "imagine-noise") for o in opts]
-            )
+            tokens, _, stats = self._world_rollout(ctx, rows, ids, ws, opts, [(o.seed, "imagine-noise") for o in opts])
             frames = None
             if decode:
                 F, N = self.cfg.n_future_frames, self.cfg.tokens_per_frame
@@ -684,7 +684,6 @@ class WorldActionModel:
             raise InputError("factual", "one factual sequence and one list of counterfactuals per scene")
         opts = _per_request(options, len(scenes), EditOptions)
         ctx = self._context(scenes)
-        scheds_proto = [(o.scheduler, o.scheduler_params) for o in opts]
         for i, o in enumerate(opts):
             self._check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
         for i, cfs in enumerate(counterfactuals):
@@ -713,17 +712,13 @@ class WorldActionModel:
                 ws_rows += [sw for _, sw in seqs]
             rows = torch.tensor(row_req, device=self.device)
             first_row = [row_req.index(i) for i in range(len(scenes))]
-            # every row gets its own scheduler state; rows of one request share options and noise
-            scheds = [make_scheduler(*scheds_proto[r]) for r in row_req]
-            groups = [torch.tensor([j], device=self.device) for j in range(len(row_req))]
+            # rows of one request share its options and its noise
             tokens, committed, _ = self._world_rollout(
                 ctx,
                 rows,
                 torch.stack(ids_rows),
                 torch.stack(ws_rows),
-                [opts[r] for r in row_req],
-                scheds,
-                groups,
+                opts,
                 [(opts[r].seed, "surprise-noise") for r in row_req],
             )
             F, N = self.cfg.n_future_frames, self.cfg.tokens_per_frame
@@ -798,8 +793,14 @@ def _per_request(options, n: int, cls):
     return options
 
 
-def _row_groups(row_req: list[int], n_groups: int, device) -> list[Tensor]:
-    return [torch.tensor([j for j, r in enumerate(row_req) if r == g], device=device) for g in range(n_groups)]
+@dataclass
+class _EditGroup:
+    scheduler: Any
+    rows: list[int]
+    index: slice | Tensor  # selects the group's rows
+    rounds: int
+    temperature: float
+    generator: torch.Generator
 
 
 def _candidates(probs: Tensor, temperature: float, gen: torch.Generator) -> Tensor:

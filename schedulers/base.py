@@ -61,19 +61,23 @@ def js_divergence(p: Tensor, q: Tensor) -> Tensor:
 
 
 def row_stats(round_index: int, confidence: Tensor, accept: Tensor, entropy: Tensor) -> list[RoundStats]:
-    out = []
-    for c, a, h in zip(confidence, accept, entropy, strict=True):
-        n_acc = int(a.sum())
-        out.append(
-            RoundStats(
-                round_index=round_index,
-                accept_ratio=n_acc / a.numel(),
-                accepted_confidence=float(c[a].mean()) if n_acc else None,
-                rejected_confidence=float(c[~a].mean()) if n_acc < a.numel() else None,
-                mean_normalized_entropy=float(h.mean()),
-            )
+    """Per-row statistics of one round, computed for all rows at once."""
+    n = accept.shape[-1]
+    acc = accept.float()
+    n_acc = acc.sum(-1)
+    conf_acc = (confidence * acc).sum(-1) / n_acc.clamp_min(1)
+    conf_rej = (confidence * (1 - acc)).sum(-1) / (n - n_acc).clamp_min(1)
+    table = torch.stack([n_acc, conf_acc, conf_rej, entropy.mean(-1)], dim=-1).tolist()
+    return [
+        RoundStats(
+            round_index=round_index,
+            accept_ratio=k / n,
+            accepted_confidence=ca if k > 0 else None,
+            rejected_confidence=cr if k < n else None,
+            mean_normalized_entropy=h,
         )
-    return out
+        for k, ca, cr, h in table
+    ]
 
 
 @dataclass

@@ -118,7 +118,7 @@ def test_not_a_checkpoint(tmp_path):
 def test_lora_adapter_is_merged_at_load(tmp_path, model, test_cfg):
     """W + (alpha/r) B A is what the loaded model holds for an adapted weight."""
     d = tmp_path / "ck"
-    name = "backbone.layers.0.attn.wq.weight"
+    name = "backbone.layers.0.attn.wqkv.weight"
     W = model.state_dict()[name]
     r = 4
     A, B = torch.randn(r, W.shape[1]), torch.randn(W.shape[0], r)
@@ -127,14 +127,14 @@ def test_lora_adapter_is_merged_at_load(tmp_path, model, test_cfg):
     )
     loaded, _ = load_model(d)
     assert torch.allclose(loaded.state_dict()[name], W + 2.0 * (B @ A), atol=1e-5)
-    other = "backbone.layers.1.attn.wq.weight"
+    other = "backbone.layers.1.attn.wqkv.weight"
     assert torch.equal(loaded.state_dict()[other], model.state_dict()[other])
 
 
 def test_lora_adapter_that_does_not_fit_is_named(tmp_path, model):
     """An adapter with wrong shapes fails naming the adapter file and the weight."""
     d = tmp_path / "ck"
-    name = "backbone.layers.0.attn.wq.weight"
+    name = "backbone.layers.0.attn.wqkv.weight"
     save_checkpoint(
         model,
         d,

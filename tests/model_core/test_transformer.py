@@ -23,8 +23,8 @@ def test_mrope_equals_1d_rope_when_t_h_w_agree():
     inv = (1.0 / (1e6 ** (torch.arange(0, 128, 2, dtype=torch.float64) / 128))).float()
     freqs = pos[:, None].float() * inv[None]
     emb = torch.cat([freqs, freqs], -1)
-    assert torch.allclose(cos[0, 0], emb.cos(), atol=1e-6)
-    assert torch.allclose(sin[0, 0], emb.sin(), atol=1e-6)
+    assert torch.allclose(cos[0, :, 0], emb.cos(), atol=1e-6)
+    assert torch.allclose(sin[0, :, 0], emb.sin(), atol=1e-6)
 
 
 def test_mrope_uses_each_axis():
