@@ -38,6 +38,9 @@ class ModelConfig:
     vq_channel_mult: tuple[int, ...] = (1, 2, 2, 4, 4)  # len-1 downsamplings: 2**4 = 16
     vq_z_channels: int = 64
     # context and horizon
+    # camera: a bird's-eye render centred on the ego, x forward to the right of the image
+    camera_px_per_m: float = 4.0
+    camera_ego_px: tuple[float, float] = (64.0, 64.0)  # (column, row) of the ego in a frame
     n_context_frames: int = 3  # 2 history frames + the current one
     context_frame_interval_s: float = 0.5
     n_future_frames: int = 4
@@ -61,6 +64,7 @@ class ModelConfig:
     def __post_init__(self) -> None:
         self.mrope_section = tuple(int(s) for s in self.mrope_section)  # type: ignore[assignment]
         self.vq_channel_mult = tuple(int(m) for m in self.vq_channel_mult)
+        self.camera_ego_px = tuple(float(v) for v in self.camera_ego_px)  # type: ignore[assignment]
         self.pos_x_range = tuple(float(v) for v in self.pos_x_range)  # type: ignore[assignment]
         self.pos_y_range = tuple(float(v) for v in self.pos_y_range)  # type: ignore[assignment]
         if self.head_dim is None:
@@ -167,6 +171,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         vq_channels=8,
         vq_channel_mult=(1, 1, 2, 2, 2),
         vq_z_channels=16,
+        camera_px_per_m=1.0,
+        camera_ego_px=(16.0, 16.0),
         n_future_frames=2,
         future_frame_interval_s=2.0,
         action_grid=60,
@@ -206,6 +212,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         vq_channels=128,
         vq_channel_mult=(1, 1, 2, 2, 4),
         vq_z_channels=256,
+        camera_px_per_m=8.0,
+        camera_ego_px=(128.0, 128.0),
         n_future_frames=8,
         future_frame_interval_s=0.5,
     ),

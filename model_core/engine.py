@@ -106,6 +106,14 @@ class Actions:
 
 
 @dataclass
+class LateralShift:
+    """A counterfactual: the factual trajectory moved ``offset_m`` metres left (negative: right),
+    ramped in smoothly over the horizon."""
+
+    offset_m: float
+
+
+@dataclass
 class PlanOptions:
     scheduler: str = DEFAULT_SCHEDULER
     scheduler_params: dict = field(default_factory=dict)
@@ -203,10 +211,26 @@ class WorldActionModel:
         return self.model.action_head.weight.dtype
 
     # ------------------------------------------------------------------ validation
-    def _scene_tokens(self, i: int, s: Scene) -> tuple[Tensor | None, Tensor | None]:
+    def check_scene(self, scene: Scene, where: str = "scene") -> None:
+        """Validate one scene without running the model; raises InputError naming the field
+        (``scene.frames``, ``scene.velocity`` ...)."""
+        self._scene_tokens(where, scene)
+        self._scene_state(where, scene)
+
+    def _scene_state(self, where: str, s: Scene) -> tuple[list[float], int]:
+        values = [
+            *_pair(s.velocity, f"{where}.velocity"),
+            *_pair(s.acceleration, f"{where}.acceleration"),
+            _finite(s.yaw_rate, f"{where}.yaw_rate"),
+        ]
+        try:
+            return values, nav_token(s.command)
+        except ValueError as e:
+            raise InputError(f"{where}.command", str(e)) from None
+
+    def _scene_tokens(self, where: str, s: Scene) -> tuple[Tensor | None, Tensor | None]:
         cfg = self.cfg
         F, N = cfg.n_context_frames, cfg.tokens_per_frame
-        where = f"scenes[{i}]"
         if (s.frames is None) == (s.frame_tokens is None):
             raise InputError(where, "give exactly one of frames or frame_tokens")
         if s.frame_tokens is not None:
@@ -236,19 +260,12 @@ class WorldActionModel:
         to_encode: list[tuple[int, Tensor]] = []
         ego, nav, vel = [], [], []
         for i, s in enumerate(scenes):
-            t, fr = self._scene_tokens(i, s)
+            t, fr = self._scene_tokens(f"scenes[{i}]", s)
             tokens.append(t)
             if fr is not None:
                 to_encode.append((i, fr))
-            values = [
-                *_pair(s.velocity, f"scenes[{i}].velocity"),
-                *_pair(s.acceleration, f"scenes[{i}].acceleration"),
-                _finite(s.yaw_rate, f"scenes[{i}].yaw_rate"),
-            ]
-            try:
-                nav.append(nav_token(s.command))
-            except ValueError as e:
-                raise InputError(f"scenes[{i}].command", str(e)) from None
+            values, nav_id = self._scene_state(f"scenes[{i}]", s)
+            nav.append(nav_id)
             ego.append(values)
             vel.append(values[:2])
         if to_encode:
@@ -591,6 +608,16 @@ class WorldActionModel:
             ids, w = self._actions(where, a, ctx.velocity[req])
         return ids.to(self.device), w.to(self.device)
 
+    def _shifted(self, where: str, factual: tuple[Tensor, Tensor], offset_m: float, velocity: Tensor):
+        """Soft tokens of the factual trajectory shifted sideways by ``offset_m``."""
+        offset = _finite(offset_m, f"{where}.offset_m")
+        ids, w = factual
+        dense = torch.zeros(ids.shape[0], self.cfg.action_vocab, dtype=torch.float64)
+        dense.scatter_add_(-1, ids.cpu(), w.cpu().double())
+        poses = self.tokenizer.integrate(self.tokenizer.expectation(dense)[None], velocity[None])[0].numpy()
+        si, sw = self.tokenizer.encode(self.tokenizer.shift_laterally(poses, offset), velocity.numpy())
+        return si.to(self.device), sw.to(self.device)
+
     def _own_plans(self, scenes: list[Scene], need: list[int], seed_of) -> dict[int, Tensor]:
         if not need:
             return {}
@@ -664,7 +691,7 @@ class WorldActionModel:
         self,
         scenes: list[Scene],
         factual: list[Actions | None],
-        counterfactuals: list[list[Actions]],
+        counterfactuals: list[list[Actions | LateralShift]],
         options=None,
         pixel_l1: bool = False,
     ) -> list[SurpriseResult]:
@@ -678,7 +705,8 @@ class WorldActionModel:
         the overall surprise the mean over frames. S(A, A) = 0 exactly (identical sequences share
         one computation), S >= 0, and it is deterministic for a seed and independent of batch.
         ``pixel_l1`` adds the mean absolute difference of the decoded futures, in [0, 1].
-        ``factual[i]`` None means the model's own plan.
+        ``factual[i]`` None means the model's own plan; a ``LateralShift`` counterfactual is the
+        factual trajectory moved sideways.
         """
         if len(factual) != len(scenes) or len(counterfactuals) != len(scenes):
             raise InputError("factual", "one factual sequence and one list of counterfactuals per scene")
@@ -699,7 +727,10 @@ class WorldActionModel:
                 seqs = [self._action_payload(f"factual[{i}]", factual[i], i, ctx, plans)]
                 alias.append([])
                 for k, a in enumerate(counterfactuals[i]):
-                    ci, cw = self._action_payload(f"counterfactuals[{i}][{k}]", a, i, ctx, plans)
+                    if isinstance(a, LateralShift):
+                        ci, cw = self._shifted(f"counterfactuals[{i}][{k}]", seqs[0], a.offset_m, ctx.velocity[i])
+                    else:
+                        ci, cw = self._action_payload(f"counterfactuals[{i}][{k}]", a, i, ctx, plans)
                     found = next(
                         (j for j, (si, sw) in enumerate(seqs) if torch.equal(si, ci) and torch.equal(sw, cw)), None
                     )

@@ -199,3 +199,13 @@ def test_bad_actions_raise(engine, test_cfg):
         engine.imagine([scene], [Actions()])
     with pytest.raises(InputError, match=r"counterfactuals\[0\]"):
         engine.surprise([scene], [None], [[]])
+
+
+def test_lateral_shift_counterfactuals(engine, test_cfg):
+    """A zero shift is the factual itself (surprise 0); a shift of the factual changes the future."""
+    from model_core import LateralShift
+
+    scene = make_scene(test_cfg, 6)
+    fact = Actions(trajectory=_straight())
+    (r,) = engine.surprise([scene], [fact], [[LateralShift(0.0), LateralShift(4.0), LateralShift(-4.0)]])
+    assert r.overall[0] < 1e-9 and r.overall[1] > 0 and r.overall[2] > 0

@@ -1,0 +1,325 @@
+"""Engine benchmark: prints tables and writes JSON (benchmarks/results/engine.json by default).
+
+Measured in one run, medians of repeated calls, random weights in bf16 (fp32 where the CPU has
+no bf16 support):
+- plan latency at batch 1 for rounds 1, 2, 3, 5, 10 with and without the context cache;
+- token editing (replace_confidence, 3 rounds) against autoregressive decoding with and without
+  a KV cache;
+- throughput (plans/s) at batch 1, 8, 32;
+- achieved TFLOP/s of the model's matmuls against the bf16 matmul peak measured in the same run;
+- ``--paper``: paper-1b at batch 1 (cached vs uncached 3-round plans), its backbone's prefill
+  against Hugging Face transformers' ``Qwen3Model`` at the same shapes and context length
+  (``pip install -e '.[bench]'``), and the memory of saving then loading a paper-1b checkpoint;
+- peak RSS of loading and planning with ``tiny`` (each memory figure in a fresh process).
+
+Editing rounds: with random weights no token is ever confident, so ``replace_confidence`` would
+stop after round 2. Latency rows therefore use ``full_replace`` (every round runs) and the
+editing-vs-AR row uses ``replace_confidence`` with threshold 0 (every token accepted, every round
+runs); the cost of a round does not depend on what it accepts.
+
+    python benchmarks/engine.py [--paper] [--repeats N] [--out PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from model_core import ModelConfig, PlanOptions, Scene, WorldActionModel, build_model  # noqa: E402
+from model_core.engine import resolve_dtype  # noqa: E402
+from model_core.layouts import policy_layout  # noqa: E402
+
+
+def median_time(fn, repeats: int, warmup: int = 1) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def matmul_peak(dtype: torch.dtype, n: int = 4096, repeats: int = 5) -> float:
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    t = median_time(lambda: a @ b, repeats)
+    return 2 * n**3 / t / 1e12
+
+
+def backbone_flops_per_token(cfg: ModelConfig, keys: int) -> float:
+    """Matmul FLOPs of one token through the backbone attending to ``keys`` keys."""
+    hd = cfg.head_dim
+    proj = cfg.d_model * (cfg.n_heads + 2 * cfg.n_kv_heads) * hd + cfg.n_heads * hd * cfg.d_model
+    mlp = 3 * cfg.d_model * cfg.ffn_dim
+    attn = 2 * cfg.n_heads * hd * keys
+    return 2 * cfg.n_layers * (proj + mlp) + 2 * cfg.n_layers * attn
+
+
+def plan_flops(cfg: ModelConfig, rounds: int, batch: int) -> float:
+    L = policy_layout(cfg)
+    ctx = L.end_of("decision_query")
+    prefill = sum(backbone_flops_per_token(cfg, k / 2) for k in [ctx]) * ctx  # causal: half the keys on average
+    decision = backbone_flops_per_token(cfg, ctx + 1) + 2 * cfg.d_model * cfg.n_decisions
+    per_round = cfg.n_action_tokens * (backbone_flops_per_token(cfg, L.length) + 2 * cfg.d_model * cfg.action_vocab)
+    return batch * (prefill + decision + rounds * per_round)
+
+
+def scenes(cfg: ModelConfig, n: int, seed: int = 0) -> list[Scene]:
+    rng = np.random.default_rng(seed)
+    return [
+        Scene(
+            velocity=(10.0, 0.0),
+            acceleration=(0.2, 0.0),
+            command="straight",
+            frame_tokens=rng.integers(0, cfg.codebook_size, (cfg.n_context_frames, cfg.tokens_per_frame)),
+        )
+        for _ in range(n)
+    ]
+
+
+def bench_preset(name: str, dtype: torch.dtype, repeats: int, batches=(1, 8, 32), full: bool = True) -> dict:
+    cfg = ModelConfig.from_name(name)
+    eng = WorldActionModel(build_model(cfg, dtype=dtype))
+    one = scenes(cfg, 1)
+    out: dict = {"preset": name, "latency_ms": {}, "editing_vs_ar_ms": {}, "throughput": {}}
+    rounds_list = (1, 2, 3, 5, 10) if full else (3,)
+    for r in rounds_list:
+        opt = PlanOptions(rounds=r, scheduler="full_replace")
+        row = {}
+        for cached in (True, False):
+            row["cached" if cached else "uncached"] = 1e3 * median_time(
+                lambda c=cached, o=opt: eng.plan(one, o, c), repeats
+            )
+        row["speedup"] = row["uncached"] / row["cached"]
+        out["latency_ms"][r] = row
+    editing = PlanOptions(rounds=3, scheduler="replace_confidence", scheduler_params={"threshold": 0.0})
+    ed = 1e3 * median_time(lambda: eng.plan(one, editing), repeats)
+    ar_cache = 1e3 * median_time(lambda: eng.plan_autoregressive(one, True), repeats)
+    ar_nocache = 1e3 * median_time(lambda: eng.plan_autoregressive(one, False), max(1, repeats // 2))
+    out["editing_vs_ar_ms"] = {
+        "editing_r3": ed,
+        "ar_kv_cache": ar_cache,
+        "ar_no_cache": ar_nocache,
+        "speedup_vs_ar_cache": ar_cache / ed,
+        "speedup_vs_ar_no_cache": ar_nocache / ed,
+    }
+    opt3 = PlanOptions(rounds=3, scheduler="full_replace")
+    for b in batches:
+        batch = scenes(cfg, b, seed=b)
+        t = median_time(lambda bb=batch: eng.plan(bb, opt3), repeats if b < 32 else max(2, repeats // 2))
+        out["throughput"][b] = {"seconds": t, "plans_per_s": b / t, "tflops": plan_flops(cfg, 3, b) / t / 1e12}
+    if 1 in out["throughput"] and 32 in out["throughput"]:
+        out["batch32_over_batch1"] = out["throughput"][32]["plans_per_s"] / out["throughput"][1]["plans_per_s"]
+    return out
+
+
+def bench_hf_reference(cfg: ModelConfig, tokens: int, repeats: int) -> dict:
+    try:
+        from transformers import Qwen3Config, Qwen3Model
+    except ImportError:
+        return {"skipped": "transformers is not installed (pip install -e '.[bench]')"}
+    hf_cfg = Qwen3Config(
+        vocab_size=cfg.codebook_size,
+        hidden_size=cfg.d_model,
+        intermediate_size=cfg.ffn_dim,
+        num_hidden_layers=cfg.n_layers,
+        num_attention_heads=cfg.n_heads,
+        num_key_value_heads=cfg.n_kv_heads,
+        head_dim=cfg.head_dim,
+        max_position_embeddings=4096,
+        rope_parameters={"rope_type": "default", "rope_theta": cfg.rope_theta},
+    )
+    torch.set_default_dtype(torch.bfloat16)
+    try:
+        model = Qwen3Model(hf_cfg).eval()
+    finally:
+        torch.set_default_dtype(torch.float32)
+    ids = torch.randint(0, cfg.codebook_size, (1, tokens))
+    with torch.inference_mode():
+        t = median_time(lambda: model(input_ids=ids, use_cache=False), repeats)
+    flops = backbone_flops_per_token(cfg, tokens / 2) * tokens
+    return {"seconds": t, "tflops": flops / t / 1e12, "tokens": tokens}
+
+
+def bench_our_prefill(eng: WorldActionModel, tokens: int, repeats: int) -> dict:
+    cfg = eng.cfg
+    x = torch.randn(1, tokens, cfg.d_model, dtype=eng.dtype)
+    pos = torch.arange(tokens)[None].expand(3, -1)
+    mask = torch.ones(tokens, tokens, dtype=torch.bool).tril()
+    with torch.inference_mode():
+        t = median_time(lambda: eng.model.hidden(x, pos, mask), repeats)
+    return {"seconds": t, "tflops": backbone_flops_per_token(cfg, tokens / 2) * tokens / t / 1e12, "tokens": tokens}
+
+
+MEMORY_SCRIPT = r"""
+import json, resource, sys, time, torch
+sys.path.insert(0, {root!r})
+from model_core import ModelConfig, build_model, save_checkpoint, load_checkpoint, PlanOptions
+from benchmarks.engine import scenes
+mode, path = sys.argv[1], sys.argv[2]
+out = {{}}
+if mode == "save":
+    m = build_model(ModelConfig.from_name(sys.argv[3]), dtype=torch.bfloat16)
+    t = time.perf_counter(); save_checkpoint(m, path, dtype=torch.bfloat16); out["save_s"] = time.perf_counter() - t
+else:
+    t = time.perf_counter(); eng = load_checkpoint(path, dtype="bf16"); out["load_s"] = time.perf_counter() - t
+    out["rss_after_load_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if mode == "load_plan":
+        eng.plan(scenes(eng.cfg, 1), PlanOptions(rounds=3))
+        eng.plan(scenes(eng.cfg, 8), PlanOptions(rounds=3))
+out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(json.dumps(out))
+"""
+
+
+def memory_run(*args: str) -> dict:
+    code = MEMORY_SCRIPT.format(root=str(ROOT))
+    res = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, check=True)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def bench_memory(preset: str, tmp: Path, plan: bool) -> dict:
+    path = tmp / preset
+    saved = memory_run("save", str(path), preset)
+    loaded = memory_run("load_plan" if plan else "load", str(path))
+    size = sum(f.stat().st_size for f in path.iterdir())
+    return {"checkpoint_mib": size / 2**20, "save": saved, "load": loaded}
+
+
+def print_table(title: str, header: list[str], rows: list[list]) -> None:
+    print(f"\n{title}")
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *rows, strict=True)]
+    print("  ".join(str(h).ljust(w) for h, w in zip(header, widths, strict=True)))
+    for r in rows:
+        print("  ".join(str(x).ljust(w) for x, w in zip(r, widths, strict=True)))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--paper", action="store_true", help="also benchmark paper-1b (minutes, ~8 GB of RAM)")
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--dtype", default="auto")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "engine.json"))
+    args = ap.parse_args()
+    dtype = resolve_dtype(args.dtype, torch.device("cpu"))
+    result: dict = {
+        "hardware": {
+            "cpu": platform.processor() or platform.machine(),
+            "threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+        },
+        "dtype": str(dtype).replace("torch.", ""),
+    }
+    result["matmul_peak_tflops"] = {"bf16": matmul_peak(torch.bfloat16), "fp32": matmul_peak(torch.float32)}
+    print(
+        f"matmul peak (4096^3): bf16 {result['matmul_peak_tflops']['bf16']:.2f} TFLOP/s, "
+        f"fp32 {result['matmul_peak_tflops']['fp32']:.2f} TFLOP/s; {result['hardware']}"
+    )
+    tiny = bench_preset("tiny", dtype, args.repeats)
+    result["tiny"] = tiny
+    with tempfile.TemporaryDirectory() as tmp:
+        result["tiny"]["memory"] = bench_memory("tiny", Path(tmp), plan=True)
+        if args.paper:
+            cfg = ModelConfig.from_name("paper-1b")
+            eng = WorldActionModel(build_model(cfg, dtype=dtype))
+            one = scenes(cfg, 1)
+            pr = {}
+            for cached in (True, False):
+                opt = PlanOptions(rounds=3, scheduler="full_replace")
+                pr["cached" if cached else "uncached"] = 1e3 * median_time(
+                    lambda c=cached, o=opt: eng.plan(one, o, c), 2
+                )
+            pr["speedup"] = pr["uncached"] / pr["cached"]
+            ctx_len = policy_layout(cfg).end_of("decision_query")
+            paper = {"plan_r3_ms": pr, "prefill_ours": bench_our_prefill(eng, ctx_len, 3)}
+            del eng
+            paper["prefill_hf_qwen3"] = bench_hf_reference(cfg, ctx_len, 3)
+            paper["memory"] = bench_memory("paper-1b", Path(tmp), plan=False)
+            result["paper-1b"] = paper
+    peak = result["matmul_peak_tflops"]["bf16" if dtype == torch.bfloat16 else "fp32"]
+    print_table(
+        "tiny: plan latency at batch 1 (ms)",
+        ["rounds", "cached", "uncached", "uncached/cached"],
+        [
+            [r, f"{v['cached']:.1f}", f"{v['uncached']:.1f}", f"{v['speedup']:.2f}x"]
+            for r, v in tiny["latency_ms"].items()
+        ],
+    )
+    e = tiny["editing_vs_ar_ms"]
+    print_table(
+        "tiny: token editing vs autoregressive decoding, batch 1 (ms)",
+        ["editing R3", "AR + KV cache", "AR no cache", "vs AR cache", "vs AR no cache"],
+        [
+            [
+                f"{e['editing_r3']:.1f}",
+                f"{e['ar_kv_cache']:.1f}",
+                f"{e['ar_no_cache']:.1f}",
+                f"{e['speedup_vs_ar_cache']:.1f}x",
+                f"{e['speedup_vs_ar_no_cache']:.1f}x",
+            ]
+        ],
+    )
+    print_table(
+        "tiny: throughput, 3 rounds",
+        ["batch", "plans/s", "TFLOP/s", "of bf16 peak"],
+        [
+            [b, f"{v['plans_per_s']:.1f}", f"{v['tflops']:.3f}", f"{100 * v['tflops'] / peak:.1f}%"]
+            for b, v in tiny["throughput"].items()
+        ],
+    )
+    print(f"batch 32 / batch 1 plans/s: {tiny.get('batch32_over_batch1', float('nan')):.2f}x")
+    m = tiny["memory"]
+    print(
+        f"tiny memory: checkpoint {m['checkpoint_mib']:.1f} MiB, load {m['load']['load_s']:.2f} s, "
+        f"peak RSS loading+planning {m['load']['peak_rss_mib']:.0f} MiB"
+    )
+    if "paper-1b" in result:
+        p = result["paper-1b"]
+        print_table(
+            "paper-1b, batch 1",
+            ["what", "value"],
+            [
+                ["plan R3 cached (s)", f"{p['plan_r3_ms']['cached'] / 1e3:.2f}"],
+                ["plan R3 uncached (s)", f"{p['plan_r3_ms']['uncached'] / 1e3:.2f}"],
+                ["uncached / cached", f"{p['plan_r3_ms']['speedup']:.2f}x"],
+                [
+                    f"our prefill of {p['prefill_ours']['tokens']} tokens (s)",
+                    f"{p['prefill_ours']['seconds']:.2f} ({p['prefill_ours']['tflops']:.2f} TFLOP/s)",
+                ],
+                [
+                    "HF Qwen3Model prefill, same shapes (s)",
+                    p["prefill_hf_qwen3"].get("skipped")
+                    or f"{p['prefill_hf_qwen3']['seconds']:.2f} ({p['prefill_hf_qwen3']['tflops']:.2f} TFLOP/s)",
+                ],
+                ["checkpoint (MiB)", f"{p['memory']['checkpoint_mib']:.0f}"],
+                [
+                    "save (s) / its peak RSS (MiB)",
+                    f"{p['memory']['save']['save_s']:.1f} / {p['memory']['save']['peak_rss_mib']:.0f}",
+                ],
+                [
+                    "load (s) / peak RSS (MiB)",
+                    f"{p['memory']['load']['load_s']:.2f} / {p['memory']['load']['peak_rss_mib']:.0f}",
+                ],
+            ],
+        )
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=1))
+    print(f"\nwrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

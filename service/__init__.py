@@ -1,0 +1,1 @@
+"""The HTTP microservice: FastAPI app, schemas, dynamic batcher, metrics, settings, CLI, client."""

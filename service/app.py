@@ -1,0 +1,266 @@
+"""``create_app()``: the FastAPI application around a ``ModelRunner`` and a ``Batcher``."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import re
+import time
+import uuid
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from model_core import InputError, WorldActionModel
+
+from .batcher import Batcher, DeadlineExceeded, QueueFull
+from .convert import FieldError
+from .metrics import Metrics
+from .runner import KINDS, ModelRunner
+from .settings import Settings
+
+log = logging.getLogger("dwam.service")
+
+PROBES = ("/healthz", "/readyz", "/metrics")
+OPEN_PATHS = PROBES + ("/docs", "/redoc", "/openapi.json", "/docs/oauth2-redirect")
+REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
+
+
+@dataclass
+class ServiceState:
+    settings: Settings
+    runner: ModelRunner
+    metrics: Metrics
+    batcher: Batcher | None = None
+    ready: bool = False
+    draining: bool = False
+    load_error: str | None = None
+    tasks: list = field(default_factory=list)
+
+    @property
+    def engine(self) -> WorldActionModel:
+        assert self.runner.engine is not None
+        return self.runner.engine
+
+
+def create_app(settings: Settings | None = None, runner: ModelRunner | None = None) -> FastAPI:
+    settings = settings or Settings()
+    runner = runner or ModelRunner(str(settings.checkpoint), settings.device, settings.dtype)
+    state = ServiceState(settings, runner, Metrics())
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        batcher = Batcher(
+            runner,
+            max_batch_size=settings.max_batch_size if settings.batching else 1,
+            max_wait_ms=settings.max_wait_ms if settings.batching else 0.0,
+            queue_size=settings.queue_size,
+            on_batch=state.metrics.observe_batch,
+        )
+        batcher.start()
+        state.batcher = batcher
+        state.tasks.append(asyncio.create_task(_load(state)))
+        try:
+            yield
+        finally:
+            state.draining = True
+            await batcher.stop()
+
+    app = FastAPI(
+        title="discrete-wam",
+        version="0.1.0",
+        summary="Discrete-WAM world-policy model: plans, imagined futures and counterfactual surprise",
+        lifespan=lifespan,
+    )
+    app.state.svc = state
+    _register_errors(app)
+    from .routes import router
+
+    app.include_router(router)
+    app.add_middleware(ServiceMiddleware, state=state)  # type: ignore[arg-type]
+    return app
+
+
+async def _load(state: ServiceState) -> None:
+    """Load and warm up on the model thread, so the loop answers probes meanwhile."""
+    loop = asyncio.get_running_loop()
+    assert state.batcher is not None
+    try:
+        engine = await loop.run_in_executor(state.batcher.executor, state.runner.load)
+        if state.settings.warmup:
+            await loop.run_in_executor(state.batcher.executor, state.runner.warmup)
+        state.metrics.model_info.info(
+            {
+                "name": engine.name,
+                "checkpoint": engine.checkpoint_id,
+                "preset": str(engine.cfg.name),
+                "dtype": str(engine.dtype),
+                "device": str(engine.device),
+            }
+        )
+        state.ready = True
+        log.info("ready: %s on %s (%s)", engine.name, engine.device, engine.dtype)
+    except Exception as e:  # noqa: BLE001 - reported by /readyz, logged here
+        state.load_error = f"{type(e).__name__}: {e}"
+        log.exception("loading the model failed")
+
+
+# ----------------------------------------------------------------------------- errors
+def error_body(kind: str, message: str, fields: list[dict] | None = None) -> dict:
+    body: dict = {"error": {"type": kind, "message": message}}
+    if fields is not None:
+        body["error"]["fields"] = fields
+    return body
+
+
+def _loc(loc) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def _register_errors(app: FastAPI) -> None:
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError):
+        # built from exc.errors() without their "input": a payload is never echoed back
+        fields = [{"field": _loc(e.get("loc", ())), "message": str(e.get("msg", "invalid"))} for e in exc.errors()]
+        msg = "; ".join(f"{f['field']}: {f['message']}" for f in fields[:5])
+        return JSONResponse(error_body("invalid_request", msg, fields), status_code=422)
+
+    @app.exception_handler(FieldError)
+    async def _field(request: Request, exc: FieldError):
+        return JSONResponse(
+            error_body(
+                "invalid_request", f"{exc.field}: {exc.message}", [{"field": exc.field, "message": exc.message}]
+            ),
+            status_code=422,
+        )
+
+    @app.exception_handler(InputError)
+    async def _input(request: Request, exc: InputError):
+        field = f"body.{exc.field}"
+        return JSONResponse(
+            error_body("invalid_request", f"{field}: {exc.message}", [{"field": field, "message": exc.message}]),
+            status_code=422,
+        )
+
+    @app.exception_handler(QueueFull)
+    async def _full(request: Request, exc: QueueFull):
+        app.state.svc.metrics.rejections.labels("queue_full").inc()
+        return JSONResponse(
+            error_body("overloaded", str(exc)),
+            status_code=429,
+            headers={"Retry-After": str(int(round(exc.retry_after_s)) or 1)},
+        )
+
+    @app.exception_handler(DeadlineExceeded)
+    async def _deadline(request: Request, exc: DeadlineExceeded):
+        app.state.svc.metrics.rejections.labels("deadline").inc()
+        return JSONResponse(
+            error_body("deadline_exceeded", "the request's deadline passed before it was answered"), status_code=504
+        )
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException):
+        kinds = {401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 413: "payload_too_large"}
+        return JSONResponse(
+            error_body(kinds.get(exc.status_code, "http_error"), str(exc.detail)),
+            status_code=exc.status_code,
+            headers=getattr(exc, "headers", None),
+        )
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception):
+        log.exception("internal error on %s", request.url.path)
+        return JSONResponse(error_body("internal", "internal error"), status_code=500)
+
+
+# ----------------------------------------------------------------------------- middleware
+class BodyTooLarge(StarletteHTTPException):
+    def __init__(self, limit: int) -> None:
+        super().__init__(413, f"request body is over the limit of {limit} bytes")
+
+
+class ServiceMiddleware:
+    """Request ids, Server-Timing, body-size limit, readiness gate and metrics, as plain ASGI."""
+
+    def __init__(self, app, state: ServiceState) -> None:
+        self.app, self.state = app, state
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        st, m = self.state, self.state.metrics
+        start = time.perf_counter()
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        rid = headers.get("x-request-id", "")
+        rid = rid if REQUEST_ID.match(rid) else uuid.uuid4().hex
+        scope.setdefault("state", {})["request_id"] = rid
+        path = scope.get("path", "")
+        status_holder = {"status": 500}
+
+        async def send_wrapper(message):
+            if message["type"] == "http.response.start":
+                status_holder["status"] = message["status"]
+                timing = scope["state"].get("server_timing", {})
+                parts = [f"{k};dur={v:.2f}" for k, v in timing.items()]
+                parts.append(f"total;dur={(time.perf_counter() - start) * 1e3:.2f}")
+                extra = [(b"x-request-id", rid.encode()), (b"server-timing", ", ".join(parts).encode())]
+                message = {**message, "headers": list(message.get("headers", [])) + extra}
+            await send(message)
+
+        m.in_flight.inc()
+        try:
+            if path not in OPEN_PATHS and (not st.ready or st.draining):
+                reason = "draining" if st.draining else "not_ready"
+                m.rejections.labels(reason).inc()
+                msg = "the server is shutting down" if st.draining else "the model is still loading"
+                await _send_json(send_wrapper, 503, error_body("unavailable", msg), {"Retry-After": "1"})
+                return
+            limit = st.settings.max_body_bytes
+            length = headers.get("content-length")
+            if length is not None and length.isdigit() and int(length) > limit:
+                m.rejections.labels("body_too_large").inc()
+                await _send_json(
+                    send_wrapper,
+                    413,
+                    error_body("payload_too_large", f"request body is over the limit of {limit} bytes"),
+                )
+                return
+            received = 0
+
+            async def receive_limited():
+                nonlocal received
+                message = await receive()
+                if message["type"] == "http.request":
+                    received += len(message.get("body", b""))
+                    if received > limit:
+                        m.rejections.labels("body_too_large").inc()
+                        raise BodyTooLarge(limit)
+                return message
+
+            await self.app(scope, receive_limited, send_wrapper)
+        finally:
+            m.in_flight.dec()
+            route = scope.get("route")
+            template = getattr(route, "path", None) or "unmatched"
+            m.requests.labels(template, scope.get("method", ""), str(status_holder["status"])).inc()
+            m.request_seconds.labels(template).observe(time.perf_counter() - start)
+
+
+async def _send_json(send, status: int, body: dict, headers: dict | None = None) -> None:
+    import json
+
+    data = json.dumps(body).encode()
+    hdrs = [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode())]
+    hdrs += [(k.lower().encode(), v.encode()) for k, v in (headers or {}).items()]
+    await send({"type": "http.response.start", "status": status, "headers": hdrs})
+    await send({"type": "http.response.body", "body": data})
+
+
+__all__ = ["create_app", "ServiceState", "KINDS"]

@@ -1,0 +1,134 @@
+"""Dynamic batching per call kind on an asyncio loop, model work on one worker thread.
+
+Each kind has a bounded queue. A collector takes the first waiting item, then keeps taking
+until ``max_batch_size`` items or ``max_wait_ms`` have passed, drops items whose caller has
+gone or whose deadline has passed (answering them), and runs the batch on the single model
+thread. A full queue refuses at once (``QueueFull``), so overload is answered quickly.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from .runner import KINDS, ModelRunner, WorkItem
+
+
+class QueueFull(Exception):
+    def __init__(self, kind: str, retry_after_s: float) -> None:
+        super().__init__(f"the {kind} queue is full")
+        self.kind, self.retry_after_s = kind, retry_after_s
+
+
+class DeadlineExceeded(Exception):
+    pass
+
+
+@dataclass
+class _Entry:
+    item: WorkItem
+    future: asyncio.Future
+
+
+class Batcher:
+    def __init__(
+        self,
+        runner: ModelRunner,
+        *,
+        max_batch_size: int,
+        max_wait_ms: float,
+        queue_size: int,
+        on_batch: Callable[[str, int, float, list], None] | None = None,
+    ) -> None:
+        self.runner = runner
+        self.max_batch_size, self.max_wait_s, self.queue_size = max_batch_size, max_wait_ms / 1e3, queue_size
+        self.on_batch = on_batch
+        self.queues: dict[str, asyncio.Queue[_Entry]] = {}
+        self.arrived: dict[str, asyncio.Event] = {}
+        self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dwam-model")
+        self.tasks: list[asyncio.Task] = []
+        self.in_flight = 0  # items submitted and not yet answered
+        self.batch_seconds = 0.05  # running estimate of one batch's compute time, for Retry-After
+
+    def start(self) -> None:
+        for kind in KINDS:
+            self.queues[kind] = asyncio.Queue(maxsize=self.queue_size)
+            self.arrived[kind] = asyncio.Event()
+            self.tasks.append(asyncio.get_running_loop().create_task(self._collect(kind), name=f"batch-{kind}"))
+
+    async def stop(self) -> None:
+        for t in self.tasks:
+            t.cancel()
+        await asyncio.gather(*self.tasks, return_exceptions=True)
+        self.executor.shutdown(wait=True)
+
+    def depth(self, kind: str) -> int:
+        return self.queues[kind].qsize()
+
+    async def submit(self, item: WorkItem):
+        """Queue one item and wait for its result; raises QueueFull or DeadlineExceeded."""
+        q = self.queues[item.kind]
+        fut: asyncio.Future = asyncio.get_running_loop().create_future()
+        try:
+            q.put_nowait(_Entry(item, fut))
+        except asyncio.QueueFull:
+            waits = (q.qsize() / self.max_batch_size + 1) * self.batch_seconds
+            raise QueueFull(item.kind, max(1.0, waits)) from None
+        self.arrived[item.kind].set()
+        self.in_flight += 1
+        try:
+            return await fut
+        finally:
+            self.in_flight -= 1
+
+    async def _collect(self, kind: str) -> None:
+        q = self.queues[kind]
+        loop = asyncio.get_running_loop()
+        while True:
+            batch = [await q.get()]
+            end = time.monotonic() + self.max_wait_s
+            while len(batch) < self.max_batch_size:
+                try:
+                    batch.append(q.get_nowait())
+                    continue
+                except asyncio.QueueEmpty:
+                    pass
+                left = end - time.monotonic()
+                if left <= 0:
+                    break
+                # wait on an event, not on q.get(): a cancelled get could drop an item
+                self.arrived[kind].clear()
+                try:
+                    await asyncio.wait_for(self.arrived[kind].wait(), left)
+                except TimeoutError:
+                    break
+            now = time.monotonic()
+            live = []
+            for e in batch:
+                if e.future.done():  # the caller went away
+                    continue
+                if now > e.item.deadline:
+                    e.future.set_exception(DeadlineExceeded())
+                    continue
+                live.append(e)
+            if not live:
+                continue
+            started = time.monotonic()
+            try:
+                results = await loop.run_in_executor(self.executor, self.runner.run, kind, [e.item for e in live])
+            except Exception as exc:  # noqa: BLE001 - every caller of the batch gets the error
+                results = [exc] * len(live)
+            compute = time.monotonic() - started
+            self.batch_seconds = 0.8 * self.batch_seconds + 0.2 * compute
+            for e, r in zip(live, results, strict=True):
+                if e.future.done():
+                    continue
+                if isinstance(r, Exception):
+                    e.future.set_exception(r)
+                else:
+                    e.future.set_result((r, started - e.item.enqueued, compute))
+            if self.on_batch is not None:
+                self.on_batch(kind, len(live), compute, [started - e.item.enqueued for e in live])

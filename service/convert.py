@@ -1,0 +1,181 @@
+"""Requests -> engine inputs and engine results -> response bodies. Pure functions shared by the
+HTTP routes and the one-shot CLI; nothing here knows about the web framework."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from model_core import Actions, EditOptions, InputError, LateralShift, PlanOptions, Scene, WorldActionModel
+from model_core.engine import PlanResult
+
+from .images import ImageError, decode_image, encode_png
+from .schemas import ActionsIn, EditIn, PlanInclude, PlanOptionsIn, SceneIn
+
+TOPK_PROBABILITIES = 8
+
+
+class FieldError(ValueError):
+    """Bad input found outside the schema; ``field`` is a dotted path such as ``body.scene.frames[1]``."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field, self.message = field, message
+
+
+def rebase(err: InputError, engine_prefix: str, field: str) -> FieldError:
+    """An engine error about ``scenes[0]`` (say) restated about the request's ``field``."""
+    name = err.field
+    if name.startswith(engine_prefix):
+        name = field + name[len(engine_prefix) :]
+    else:
+        name = f"{field}.{name}"
+    return FieldError(name, err.message)
+
+
+def to_scene(s: SceneIn, field: str, engine: WorldActionModel, max_pixels: int) -> Scene:
+    """Decode and check a scene (pixels through the image checks, shapes and ranges through the
+    engine's own checks) so that errors name the request's field before anything is queued."""
+    frames = None
+    if s.frames is not None:
+        decoded = []
+        for k, data in enumerate(s.frames):
+            try:
+                decoded.append(decode_image(data, max_pixels))
+            except ImageError as e:
+                raise FieldError(f"{field}.frames[{k}]", str(e)) from None
+        shapes = {f.shape for f in decoded}
+        if len(shapes) > 1:
+            raise FieldError(f"{field}.frames", "all frames must have the same size")
+        frames = np.stack(decoded) if decoded else np.zeros((0, 1, 1, 3), np.uint8)
+    scene = Scene(
+        velocity=tuple(s.ego.velocity),
+        acceleration=tuple(s.ego.acceleration),
+        yaw_rate=s.ego.yaw_rate,
+        command=s.command,
+        frames=frames,
+        frame_tokens=None if s.frame_tokens is None else _token_array(s.frame_tokens, f"{field}.frame_tokens"),
+    )
+    try:
+        engine.check_scene(scene)
+    except InputError as e:
+        raise rebase(e, "scene", field) from None
+    return scene
+
+
+def _token_array(rows: list[list[int]], field: str) -> np.ndarray:
+    if len({len(r) for r in rows}) > 1:
+        raise FieldError(field, "every frame must have the same number of tokens")
+    return np.asarray(rows, dtype=np.int64)
+
+
+def to_actions(a: ActionsIn | None) -> Actions | None:
+    if a is None:
+        return None
+    return Actions(
+        trajectory=None if a.trajectory is None else _rect(a.trajectory),
+        accelerations=None if a.accelerations is None else np.asarray(a.accelerations, dtype=np.float64),
+        tokens=None if a.tokens is None else np.asarray(a.tokens, dtype=np.int64),
+    )
+
+
+def _rect(rows: list[list[float]]) -> np.ndarray:
+    width = min(len(r) for r in rows) if rows else 2
+    return np.asarray([r[:width] for r in rows], dtype=np.float64).reshape(len(rows), width)
+
+
+def plan_options(o: PlanOptionsIn, include: PlanInclude) -> PlanOptions:
+    return PlanOptions(
+        scheduler=o.scheduler,
+        scheduler_params=dict(o.scheduler_params),
+        rounds=o.rounds,
+        decision=o.decision,
+        top_d=o.top_d,
+        n_samples=o.n_samples,
+        decoding=o.decoding,
+        temperature=o.temperature,
+        seed=o.seed,
+        return_probabilities=include.probabilities,
+    )
+
+
+def edit_options(o: EditIn) -> EditOptions:
+    return EditOptions(scheduler=o.scheduler, scheduler_params=dict(o.scheduler_params), rounds=o.rounds, seed=o.seed)
+
+
+def counterfactual_list(cfs: list[ActionsIn], offsets: list[float]) -> list[Actions | LateralShift]:
+    return [to_actions(a) for a in cfs] + [LateralShift(float(x)) for x in offsets]  # type: ignore[misc]
+
+
+# ----------------------------------------------------------------------------- responses
+def _floats(a: np.ndarray, digits: int = 4) -> list:
+    return np.round(np.asarray(a, dtype=np.float64), digits).tolist()
+
+
+def decision_out(engine: WorldActionModel, index: int, probability: float) -> dict:
+    m = engine.decisions.meaning(index)
+    return {
+        "index": index,
+        "probability": round(float(probability), 6),
+        "lateral": m.lateral,
+        "longitudinal": m.longitudinal,
+        "lateral_offset_m": round(m.lateral_offset_m, 3),
+        "longitudinal_accel_mps2": round(m.longitudinal_accel_mps2, 3),
+    }
+
+
+def plan_result_out(engine: WorldActionModel, r: PlanResult, include: PlanInclude) -> dict:
+    samples = []
+    for s in r.samples:
+        out = {
+            "poses": _floats(s.poses),
+            "navsim_poses": _floats(s.navsim_poses),
+            "accelerations": _floats(s.accelerations),
+            "decision": decision_out(engine, s.decision_index, s.decision_probability),
+            "confidence": _floats(s.confidence),
+            "entropy": _floats(s.entropy),
+            "rounds_used": len(s.rounds),
+        }
+        if include.round_stats:
+            out["round_stats"] = [st.to_dict() for st in s.rounds]
+        if include.tokens:
+            out["action_tokens"] = s.action_tokens.tolist()
+        if include.probabilities and s.probabilities is not None:
+            top = np.argsort(-s.probabilities, axis=-1)[:, :TOPK_PROBABILITIES]
+            out["probabilities"] = [
+                {"tokens": t.tolist(), "probabilities": _floats(s.probabilities[i, t], 6)} for i, t in enumerate(top)
+            ]
+        samples.append(out)
+    return {"samples": samples, "decision_topk": [decision_out(engine, k, p) for k, p in r.decision_topk]}
+
+
+def future_frame_times(engine: WorldActionModel) -> list[float]:
+    cfg = engine.cfg
+    return [round((k + 1) * cfg.future_frame_interval_s, 3) for k in range(cfg.n_future_frames)]
+
+
+def imagine_out(engine: WorldActionModel, r, return_frames: bool, return_tokens: bool) -> dict:
+    return {
+        "frames_png": [encode_png(f) for f in r.frames] if return_frames and r.frames is not None else None,
+        "frame_times_s": future_frame_times(engine),
+        "visual_tokens": r.future_tokens.tolist() if return_tokens else None,
+        "action_tokens": r.action_tokens.tolist(),
+        "round_stats": [st.to_dict() for st in r.rounds],
+    }
+
+
+def surprise_out(engine: WorldActionModel, r, n_counterfactuals: int, offsets: list[float]) -> dict:
+    items = []
+    for k in range(len(r.overall)):
+        lateral = k >= n_counterfactuals
+        items.append(
+            {
+                "index": k,
+                "kind": "lateral_offset" if lateral else "counterfactual",
+                "lateral_offset_m": offsets[k - n_counterfactuals] if lateral else None,
+                "surprise": round(float(r.overall[k]), 8),
+                "per_frame": _floats(r.per_frame[k], 8),
+                "pixel_l1": None if r.pixel_l1 is None else round(float(r.pixel_l1[k]), 6),
+            }
+        )
+    items.sort(key=lambda it: -it["surprise"])
+    return {"items": items, "frame_times_s": future_frame_times(engine)}

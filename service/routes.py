@@ -1,0 +1,232 @@
+"""HTTP routes: thin. Decode -> queue -> encode; the work is in convert.py and the engine."""
+
+from __future__ import annotations
+
+import asyncio
+import secrets
+import time
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Request, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.exceptions import HTTPException
+
+from model_core import PRESETS
+from model_core.engine import MAX_ROUNDS
+from schedulers import DEFAULT_SCHEDULER, REGISTRY
+
+from . import convert
+from .app import ServiceState
+from .batcher import DeadlineExceeded
+from .runner import KINDS, WorkItem
+from .schemas import (
+    ImagineRequest,
+    ImagineResponse,
+    PlanRequest,
+    PlanResponse,
+    SurpriseRequest,
+    SurpriseResponse,
+)
+
+
+def svc(request: Request) -> ServiceState:
+    return request.app.state.svc
+
+
+State = Annotated[ServiceState, Depends(svc)]
+
+
+def require_api_key(request: Request, state: State) -> None:
+    key = state.settings.api_key
+    if key is None:
+        return
+    given = request.headers.get("x-api-key")
+    auth = request.headers.get("authorization", "")
+    if given is None and auth.lower().startswith("bearer "):
+        given = auth[7:]
+    if given is None or not secrets.compare_digest(given.encode(), key.get_secret_value().encode()):
+        state.metrics.rejections.labels("unauthorized").inc()
+        raise HTTPException(401, "missing or wrong API key", headers={"WWW-Authenticate": "Bearer"})
+
+
+probes = APIRouter(tags=["probes"])
+v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_api_key)], tags=["model"])
+
+
+# ----------------------------------------------------------------------------- helpers
+async def _run_items(request: Request, state: State, items: list[WorkItem], deadline_ms: float | None) -> list:
+    """Queue the items, wait for all of them within the deadline, give up if the client leaves."""
+    assert state.batcher is not None
+    budget = (deadline_ms or state.settings.default_deadline_ms) / 1e3
+    deadline = time.monotonic() + budget
+    for it in items:
+        it.deadline = deadline
+    gathered = asyncio.ensure_future(asyncio.gather(*(state.batcher.submit(it) for it in items)))
+    watcher = asyncio.ensure_future(_wait_disconnect(request))
+    try:
+        done, _ = await asyncio.wait({gathered, watcher}, timeout=budget, return_when=asyncio.FIRST_COMPLETED)
+        if gathered in done:
+            results = gathered.result()
+        elif watcher in done:
+            gathered.cancel()
+            state.metrics.rejections.labels("client_gone").inc()
+            raise HTTPException(499, "client closed the request")
+        else:
+            gathered.cancel()
+            raise DeadlineExceeded()
+    finally:
+        watcher.cancel()
+    queue_ms = max(r[1] for r in results) * 1e3
+    compute_ms = max(r[2] for r in results) * 1e3
+    request.state.server_timing = {"queue": queue_ms, "compute": compute_ms}
+    return [(r[0], {"queue_ms": round(queue_ms, 3), "compute_ms": round(compute_ms, 3)}) for r in results]
+
+
+async def _wait_disconnect(request: Request) -> None:
+    while not await request.is_disconnected():
+        await asyncio.sleep(0.05)
+
+
+def _model_id(state: ServiceState) -> dict:
+    return {"name": state.engine.name, "checkpoint": state.engine.checkpoint_id}
+
+
+async def _scenes(state: ServiceState, scenes: list, fields: list[str]) -> list:
+    max_px = state.settings.max_image_pixels
+    engine = state.engine
+    return await asyncio.to_thread(
+        lambda: [convert.to_scene(s, f, engine, max_px) for s, f in zip(scenes, fields, strict=True)]
+    )
+
+
+# ----------------------------------------------------------------------------- routes
+@v1.post("/plan", response_model=PlanResponse)
+async def plan(body: PlanRequest, request: Request, state: State) -> Any:
+    """Plan a 4 s ego trajectory for each scene: a decision token, then 40 action tokens edited
+    in parallel for up to ``options.rounds`` rounds. Poses are ego-frame (x forward, y left,
+    metres; heading in radians) at 0.1 .. 4.0 s, and NAVSIM's 8 poses at 0.5 .. 4.0 s."""
+    scenes_in = body.all_scenes()
+    fields = ["body.scene"] if body.scene is not None else [f"body.scenes[{i}]" for i in range(len(scenes_in))]
+    if len(scenes_in) > state.settings.max_scenes:
+        raise convert.FieldError("body.scenes", f"at most {state.settings.max_scenes} scenes per request")
+    if body.options.n_samples > state.settings.max_samples:
+        raise convert.FieldError("body.options.n_samples", f"at most {state.settings.max_samples}")
+    cfg = state.engine.cfg
+    if isinstance(body.options.decision, int) and body.options.decision >= cfg.n_decisions:
+        raise convert.FieldError("body.options.decision", f"decision index must lie in [0, {cfg.n_decisions})")
+    if body.options.top_d is not None and body.options.top_d > cfg.n_decisions:
+        raise convert.FieldError("body.options.top_d", f"must lie in [1, {cfg.n_decisions}]")
+    scenes = await _scenes(state, scenes_in, fields)
+    opts = convert.plan_options(body.options, body.include)
+    items = [WorkItem("plan", (s, opts)) for s in scenes]
+    results = await _run_items(request, state, items, body.deadline_ms)
+    out = []
+    for r, _ in results:
+        for smp in r.samples:
+            state.metrics.observe_rounds("plan", smp.rounds)
+        out.append(convert.plan_result_out(state.engine, r, body.include))
+    return JSONResponse({"model": _model_id(state), "results": out, "timings": results[0][1]})
+
+
+@v1.post("/imagine", response_model=ImagineResponse)
+async def imagine(body: ImagineRequest, request: Request, state: State) -> Any:
+    """Imagine the future camera frames (``n_future_frames``, at ``frame_times_s``) that the
+    given actions would lead to, or the model's own plan when ``actions`` is omitted."""
+    (scene,) = await _scenes(state, [body.scene], ["body.scene"])
+    item = WorkItem(
+        "imagine", (scene, convert.to_actions(body.actions), convert.edit_options(body.options), body.return_frames)
+    )
+    ((r, timings),) = await _run_items(request, state, [item], body.deadline_ms)
+    state.metrics.observe_rounds("imagine", r.rounds)
+    out = await asyncio.to_thread(convert.imagine_out, state.engine, r, body.return_frames, body.return_tokens)
+    return JSONResponse({"model": _model_id(state), **out, "timings": timings})
+
+
+@v1.post("/surprise", response_model=SurpriseResponse)
+async def surprise(body: SurpriseRequest, request: Request, state: State) -> Any:
+    """Surprise S = KL(p(V_future | A, C) || p(V_future | A~, C)) of each counterfactual action
+    sequence (and each lateral offset of the factual trajectory), in nats, per future frame and
+    overall; riskiest first."""
+    n = len(body.counterfactuals) + len(body.lateral_offsets)
+    if n > state.settings.max_counterfactuals:
+        raise convert.FieldError(
+            "body.counterfactuals", f"at most {state.settings.max_counterfactuals} counterfactuals and offsets together"
+        )
+    (scene,) = await _scenes(state, [body.scene], ["body.scene"])
+    cfs = convert.counterfactual_list(body.counterfactuals, body.lateral_offsets)
+    item = WorkItem(
+        "surprise", (scene, convert.to_actions(body.factual), cfs, convert.edit_options(body.options), body.pixel_l1)
+    )
+    ((r, timings),) = await _run_items(request, state, [item], body.deadline_ms)
+    out = convert.surprise_out(state.engine, r, len(body.counterfactuals), list(body.lateral_offsets))
+    return JSONResponse({"model": _model_id(state), **out, "timings": timings})
+
+
+@v1.get("/model")
+async def model_info(state: State) -> Any:
+    """The loaded model: config, presets, schedulers with their parameter schemas, limits."""
+    eng, s = state.engine, state.settings
+    return {
+        "name": eng.name,
+        "checkpoint": eng.checkpoint_id,
+        "device": str(eng.device),
+        "dtype": str(eng.dtype).replace("torch.", ""),
+        "config": eng.cfg.to_dict(),
+        "presets": sorted(PRESETS),
+        "card": eng.card,
+        "schedulers": {
+            name: {"description": cls.description, "parameters": cls.parameters()} for name, cls in REGISTRY.items()
+        },
+        "default_scheduler": DEFAULT_SCHEDULER,
+        "decisions": {
+            "count": eng.cfg.n_decisions,
+            "lateral": eng.cfg.n_lateral,
+            "longitudinal": eng.cfg.n_longitudinal,
+            "top_d": eng.cfg.top_d,
+        },
+        "future_frame_times_s": convert.future_frame_times(eng),
+        "limits": {
+            "max_scenes": s.max_scenes,
+            "max_counterfactuals": s.max_counterfactuals,
+            "max_samples": s.max_samples,
+            "max_rounds": MAX_ROUNDS,
+            "max_body_bytes": s.max_body_bytes,
+            "max_image_pixels": s.max_image_pixels,
+            "max_batch_size": s.max_batch_size,
+            "queue_size": s.queue_size,
+        },
+    }
+
+
+@probes.get("/healthz")
+async def healthz() -> dict:
+    """The process is alive."""
+    return {"status": "ok"}
+
+
+@probes.get("/readyz")
+async def readyz(state: State) -> Any:
+    """200 once the weights are loaded and warmed up; 503 while loading, after a failed load
+    and while draining."""
+    if state.draining:
+        return JSONResponse({"status": "draining"}, status_code=503)
+    if state.load_error:
+        return JSONResponse({"status": "failed", "reason": state.load_error}, status_code=503)
+    if not state.ready:
+        return JSONResponse({"status": "loading"}, status_code=503)
+    return {"status": "ready", "checkpoint": state.engine.checkpoint_id}
+
+
+@probes.get("/metrics")
+async def metrics(state: State) -> Response:
+    """Prometheus exposition."""
+    if state.batcher is not None:
+        for kind in KINDS:
+            state.metrics.queue_depth.labels(kind).set(state.batcher.depth(kind))
+    return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+
+router = APIRouter()
+router.include_router(probes)
+router.include_router(v1)

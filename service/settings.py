@@ -1,0 +1,58 @@
+"""Service settings from the environment (prefix ``DWAM_``) and the CLI (pydantic-settings)."""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+
+from pydantic import Field, SecretStr, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CHECKPOINT = ROOT / "checkpoints" / "default"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="DWAM_", extra="forbid")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    checkpoint: Path = DEFAULT_CHECKPOINT
+    device: str = "cpu"
+    dtype: str = Field("auto", pattern="^(auto|bf16|fp32)$")
+    # dynamic batching, per call kind; sizes count scenes
+    max_batch_size: int = Field(16, ge=1, le=256)
+    max_wait_ms: float = Field(5.0, ge=0, le=1000)
+    queue_size: int = Field(64, ge=1, le=100_000)
+    batching: bool = True  # False: every scene runs alone (for comparison)
+    # limits
+    max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)
+    max_image_pixels: int = Field(1024 * 1024, ge=1)
+    max_scenes: int = Field(16, ge=1, le=1024)
+    max_counterfactuals: int = Field(32, ge=1, le=1024)
+    max_samples: int = Field(16, ge=1, le=16)
+    default_deadline_ms: float = Field(30_000, gt=0)
+    drain_grace_s: float = Field(10.0, ge=0)
+    api_key: SecretStr | None = None
+    allow_remote_without_key: bool = False
+    warmup: bool = True
+
+    @model_validator(mode="after")
+    def _refuse_unsafe(self) -> Settings:
+        if self.api_key is not None and len(self.api_key.get_secret_value()) < 16:
+            raise ValueError("api_key must be at least 16 characters")
+        if not _is_loopback(self.host) and self.api_key is None and not self.allow_remote_without_key:
+            raise ValueError(
+                f"host {self.host!r} is reachable from other machines: set DWAM_API_KEY, or "
+                "DWAM_ALLOW_REMOTE_WITHOUT_KEY=true to serve without one"
+            )
+        return self
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
