@@ -217,6 +217,10 @@ class WorldActionModel:
         self._scene_tokens(where, scene)
         self._scene_state(where, scene)
 
+    def check_actions(self, actions: Actions, scene: Scene, where: str = "actions") -> None:
+        """Validate an action sequence for a scene; raises InputError naming the field."""
+        self._actions(where, actions, torch.tensor(_pair(scene.velocity, "scene.velocity"), dtype=torch.float64))
+
     def _scene_state(self, where: str, s: Scene) -> tuple[list[float], int]:
         values = [
             *_pair(s.velocity, f"{where}.velocity"),

@@ -16,12 +16,11 @@ DEFAULT_SCHEDULER = "replace_confidence"
 def make_scheduler(name: str, params: dict | None = None) -> Scheduler:
     """A fresh scheduler (its own state) from a name and parameters; ValueError names the problem."""
     if name not in REGISTRY:
-        raise ValueError(f"unknown scheduler {name!r}; known: {sorted(REGISTRY)}")
+        raise ValueError(f"unknown scheduler; known: {sorted(REGISTRY)}")
     cls = REGISTRY[name]
     params = dict(params or {})
-    unknown = sorted(set(params) - set(cls.parameters()))
-    if unknown:
-        raise ValueError(f"scheduler {name!r} has no parameter(s) {unknown}; it takes {sorted(cls.parameters())}")
+    if set(params) - set(cls.parameters()):
+        raise ValueError(f"unknown parameter for {name}; it takes {sorted(cls.parameters())}")
     return cls(**params)
 
 

@@ -80,6 +80,8 @@ def serve(args) -> int:
         def handle_exit(self, sig, frame) -> None:
             app.state.svc.draining = True  # readiness goes 503 and new requests are refused at once
             super().handle_exit(sig, frame)
+            # a drained shutdown is a clean exit (0), not a death by the signal uvicorn would re-raise
+            self._captured_signals.clear()
 
     DrainingServer(config).run()
     return 0
@@ -179,7 +181,9 @@ def one_shot(args) -> int:
         else:
             body = _read_body(args.scene, SurpriseRequest)
             scene = convert.to_scene(body.scene, "scene", engine, max_px)
-            cfs = convert.counterfactual_list(body.counterfactuals, body.lateral_offsets)
+            cfs = convert.counterfactual_list(
+                body.counterfactuals, body.lateral_offsets, "counterfactuals", engine, scene
+            )
             (r,) = engine.surprise(
                 [scene],
                 [convert.to_actions(body.factual)],

@@ -68,6 +68,17 @@ def _token_array(rows: list[list[int]], field: str) -> np.ndarray:
     return np.asarray(rows, dtype=np.int64)
 
 
+def checked_actions(a: ActionsIn | None, field: str, engine: WorldActionModel, scene: Scene) -> Actions | None:
+    """``to_actions`` plus the engine's checks, errors naming the request's field."""
+    actions = to_actions(a)
+    if actions is not None:
+        try:
+            engine.check_actions(actions, scene, field)
+        except InputError as e:
+            raise FieldError(e.field, e.message) from None
+    return actions
+
+
 def to_actions(a: ActionsIn | None) -> Actions | None:
     if a is None:
         return None
@@ -102,8 +113,14 @@ def edit_options(o: EditIn) -> EditOptions:
     return EditOptions(scheduler=o.scheduler, scheduler_params=dict(o.scheduler_params), rounds=o.rounds, seed=o.seed)
 
 
-def counterfactual_list(cfs: list[ActionsIn], offsets: list[float]) -> list[Actions | LateralShift]:
-    return [to_actions(a) for a in cfs] + [LateralShift(float(x)) for x in offsets]  # type: ignore[misc]
+def counterfactual_list(
+    cfs: list[ActionsIn], offsets: list[float], field: str, engine: WorldActionModel, scene: Scene
+) -> list[Actions | LateralShift]:
+    out: list[Actions | LateralShift] = [
+        checked_actions(a, f"{field}[{k}]", engine, scene)
+        for k, a in enumerate(cfs)  # type: ignore[misc]
+    ]
+    return out + [LateralShift(float(x)) for x in offsets]
 
 
 # ----------------------------------------------------------------------------- responses

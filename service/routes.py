@@ -134,9 +134,8 @@ async def imagine(body: ImagineRequest, request: Request, state: State) -> Any:
     """Imagine the future camera frames (``n_future_frames``, at ``frame_times_s``) that the
     given actions would lead to, or the model's own plan when ``actions`` is omitted."""
     (scene,) = await _scenes(state, [body.scene], ["body.scene"])
-    item = WorkItem(
-        "imagine", (scene, convert.to_actions(body.actions), convert.edit_options(body.options), body.return_frames)
-    )
+    actions = convert.checked_actions(body.actions, "body.actions", state.engine, scene)
+    item = WorkItem("imagine", (scene, actions, convert.edit_options(body.options), body.return_frames))
     ((r, timings),) = await _run_items(request, state, [item], body.deadline_ms)
     state.metrics.observe_rounds("imagine", r.rounds)
     out = await asyncio.to_thread(convert.imagine_out, state.engine, r, body.return_frames, body.return_tokens)
@@ -154,10 +153,10 @@ async def surprise(body: SurpriseRequest, request: Request, state: State) -> Any
             "body.counterfactuals", f"at most {state.settings.max_counterfactuals} counterfactuals and offsets together"
         )
     (scene,) = await _scenes(state, [body.scene], ["body.scene"])
-    cfs = convert.counterfactual_list(body.counterfactuals, body.lateral_offsets)
-    item = WorkItem(
-        "surprise", (scene, convert.to_actions(body.factual), cfs, convert.edit_options(body.options), body.pixel_l1)
-    )
+    eng = state.engine
+    cfs = convert.counterfactual_list(body.counterfactuals, body.lateral_offsets, "body.counterfactuals", eng, scene)
+    factual = convert.checked_actions(body.factual, "body.factual", eng, scene)
+    item = WorkItem("surprise", (scene, factual, cfs, convert.edit_options(body.options), body.pixel_l1))
     ((r, timings),) = await _run_items(request, state, [item], body.deadline_ms)
     out = convert.surprise_out(state.engine, r, len(body.counterfactuals), list(body.lateral_offsets))
     return JSONResponse({"model": _model_id(state), **out, "timings": timings})

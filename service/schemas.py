@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from model_core.engine import MAX_ROUNDS, MAX_SAMPLES
 from schedulers import DEFAULT_SCHEDULER, REGISTRY, make_scheduler
@@ -68,12 +68,20 @@ class EditIn(BaseModel):
     rounds: int = Field(3, ge=1, le=MAX_ROUNDS)
     seed: int = Field(0, ge=0, le=2**63 - 1)
 
-    @model_validator(mode="after")
-    def _known_scheduler(self):
-        if self.scheduler not in REGISTRY:
-            raise ValueError(f"unknown scheduler {self.scheduler!r}; known: {sorted(REGISTRY)}")
-        make_scheduler(self.scheduler, self.scheduler_params)  # raises ValueError naming the parameter
-        return self
+    @field_validator("scheduler")
+    @classmethod
+    def _known_scheduler(cls, v: str) -> str:
+        if v not in REGISTRY:
+            raise ValueError(f"unknown scheduler; known: {sorted(REGISTRY)}")
+        return v
+
+    @field_validator("scheduler_params")
+    @classmethod
+    def _valid_params(cls, v: dict, info: ValidationInfo) -> dict:
+        name = info.data.get("scheduler")
+        if name is not None:
+            make_scheduler(name, v)  # ValueError naming the parameter and its bounds
+        return v
 
 
 class VisualEditIn(EditIn):

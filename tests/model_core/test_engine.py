@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 import torch
-from conftest import make_scene
 
 from model_core import Actions, EditOptions, InputError, PlanOptions, Scene, WorldActionModel, build_model
+from tests.conftest import make_scene
 
 
 def test_plan_answer_shapes(engine, test_cfg):

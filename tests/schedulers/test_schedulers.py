@@ -118,9 +118,9 @@ def test_replace_js_freeze_resets_the_count_when_unsettled():
 
 def test_parameters_are_validated():
     """Unknown scheduler, unknown parameter and out-of-range values are ValueErrors naming them."""
-    with pytest.raises(ValueError, match="unknown scheduler 'greedy'"):
+    with pytest.raises(ValueError, match="unknown scheduler; known"):
         make_scheduler("greedy")
-    with pytest.raises(ValueError, match="no parameter.*'tau'"):
+    with pytest.raises(ValueError, match="unknown parameter for replace_confidence; it takes \\['threshold'\\]"):
         make_scheduler("replace_confidence", {"tau": 0.3})
     with pytest.raises(ValueError, match="threshold must lie in"):
         make_scheduler("replace_confidence", {"threshold": 1.5})

@@ -1,0 +1,224 @@
+"""Overload, deadlines, readiness, errors, auth and graceful shutdown, against real servers."""
+
+import concurrent.futures
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from model_core import ModelConfig
+from service.runner import ModelRunner
+
+from .conftest import scene_body, start_server
+
+CFG = ModelConfig.from_name("test")
+ROOT = Path(__file__).resolve().parents[2]
+
+
+class SlowRunner(ModelRunner):
+    """The real runner, with each batch taking at least 0.25 s."""
+
+    def run(self, kind, items):
+        time.sleep(0.25)
+        return super().run(kind, items)
+
+
+class FailingRunner(ModelRunner):
+    def run(self, kind, items):
+        raise RuntimeError("/secret/path/weights.bin exploded")
+
+
+class BlockedLoadRunner(ModelRunner):
+    release = threading.Event()
+
+    def load(self):
+        self.release.wait(30)
+        return super().load()
+
+
+def _plan(url, k=0, **kw):
+    return httpx.post(url + "/v1/plan", json={"scene": scene_body(CFG, k), **kw}, timeout=60)
+
+
+def test_full_queue_gives_429_quickly_and_nothing_accepted_is_lost(checkpoint):
+    """2x the queue capacity at once: every request answered, 200s for the accepted, fast 429s with
+    Retry-After for the rest."""
+    srv = start_server(checkpoint, SlowRunner, queue_size=4, max_batch_size=1, max_wait_ms=0)
+    try:
+        n = 2 * 4 + 2  # queue capacity 4, one batch running, plus margin
+        with concurrent.futures.ThreadPoolExecutor(n) as ex:
+
+            def call(k):
+                t = time.perf_counter()
+                r = _plan(srv.url, k)
+                return r.status_code, time.perf_counter() - t, r.headers.get("retry-after")
+
+            answers = list(ex.map(call, range(n)))
+        codes = [a[0] for a in answers]
+        assert len(answers) == n and set(codes) <= {200, 429}
+        assert codes.count(200) >= 4 and codes.count(429) >= 1
+        slowest_ok = max(sec for code, sec, _ in answers if code == 200)  # >= 5 batches of 0.25 s
+        for code, seconds, retry in answers:
+            if code == 429:  # refused at once, long before the queue drains
+                assert seconds < min(1.0, slowest_ok / 2) and int(retry) >= 1
+    finally:
+        srv.stop()
+
+
+def test_passed_deadline_gives_504(checkpoint):
+    """A deadline shorter than the work is answered 504."""
+    srv = start_server(checkpoint, SlowRunner)
+    try:
+        r = _plan(srv.url, deadline_ms=50)
+        assert r.status_code == 504 and r.json()["error"]["type"] == "deadline_exceeded"
+        assert _plan(srv.url, deadline_ms=20_000).status_code == 200
+    finally:
+        srv.stop()
+
+
+def test_not_ready_gives_503_then_serves(checkpoint):
+    """While the model loads, /readyz and the model routes answer 503; /healthz answers 200."""
+    BlockedLoadRunner.release.clear()
+    srv = start_server(checkpoint, BlockedLoadRunner, wait_ready=False)
+    try:
+        assert httpx.get(srv.url + "/healthz").status_code == 200
+        assert httpx.get(srv.url + "/readyz").json()["status"] == "loading"
+        r = _plan(srv.url)
+        assert r.status_code == 503 and r.headers["retry-after"] == "1"
+        BlockedLoadRunner.release.set()
+        deadline = time.time() + 30
+        while httpx.get(srv.url + "/readyz").status_code != 200 and time.time() < deadline:
+            time.sleep(0.05)
+        assert _plan(srv.url).status_code == 200
+    finally:
+        BlockedLoadRunner.release.set()
+        srv.stop()
+
+
+def test_internal_error_is_a_500_without_details(checkpoint):
+    """An exception inside the model gives a JSON 500 with no traceback or message leaked."""
+    srv = start_server(checkpoint, FailingRunner, warmup=False)
+    try:
+        r = _plan(srv.url)
+        assert r.status_code == 500 and r.json() == {"error": {"type": "internal", "message": "internal error"}}
+        assert "secret" not in r.text and "Traceback" not in r.text
+    finally:
+        srv.stop()
+
+
+def test_api_key_guards_model_routes_not_probes(checkpoint):
+    """With an API key every route but the probes needs it (Bearer or X-API-Key)."""
+    key = "k" * 24
+    srv = start_server(checkpoint, api_key=key)
+    try:
+        assert _plan(srv.url).status_code == 401
+        bad = httpx.post(srv.url + "/v1/plan", json={"scene": scene_body(CFG)}, headers={"X-API-Key": "x" * 24})
+        assert bad.status_code == 401
+        ok = httpx.post(
+            srv.url + "/v1/plan", json={"scene": scene_body(CFG)}, headers={"Authorization": f"Bearer {key}"}
+        )
+        assert ok.status_code == 200
+        assert httpx.get(srv.url + "/v1/model", headers={"X-API-Key": key}).status_code == 200
+        for probe in ("/healthz", "/readyz", "/metrics"):
+            assert httpx.get(srv.url + probe).status_code == 200
+    finally:
+        srv.stop()
+
+
+def test_client_gone_cancels_its_work(checkpoint):
+    """A client that hangs up is noticed and its queued work is dropped (counted as client_gone)."""
+    srv = start_server(checkpoint, SlowRunner, max_batch_size=1)
+    try:
+        with concurrent.futures.ThreadPoolExecutor(4) as ex:
+            futs = [
+                ex.submit(lambda k=k: httpx.post(srv.url + "/v1/plan", json={"scene": scene_body(CFG, k)}, timeout=0.1))
+                for k in range(4)
+            ]
+            for f in futs:
+                with pytest.raises(httpx.TimeoutException):
+                    f.result()
+        time.sleep(1.5)
+        text = httpx.get(srv.url + "/metrics").text
+        assert 'dwam_rejections_total{reason="client_gone"}' in text
+    finally:
+        srv.stop()
+
+
+def test_settings_refuse_remote_binding_without_a_key():
+    """Binding beyond loopback without an API key is refused unless explicitly allowed."""
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    with pytest.raises(ValidationError, match="DWAM_API_KEY"):
+        Settings(host="0.0.0.0")
+    assert Settings(host="0.0.0.0", api_key="a" * 16).host == "0.0.0.0"
+    with pytest.raises(ValidationError, match="at least 16"):
+        Settings(api_key="short")
+
+
+@pytest.mark.slow
+def test_sigterm_drains_and_exits_zero(checkpoint, tmp_path):
+    """SIGTERM: readiness goes 503 or the port closes, the in-flight request finishes, exit code 0."""
+    import socket
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "serve",
+            "--checkpoint",
+            str(checkpoint),
+            "--port",
+            str(port),
+            "--dtype",
+            "fp32",
+            "--log-level",
+            "warning",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            try:
+                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        body = {
+            "scenes": [scene_body(CFG, k) for k in range(4)],  # about 2 s of model work
+            "options": {"rounds": 30, "n_samples": 16, "scheduler": "full_replace"},
+        }
+        with concurrent.futures.ThreadPoolExecutor(1) as ex:
+            long = ex.submit(lambda: httpx.post(url + "/v1/plan", json=body, timeout=60))
+            time.sleep(0.3)
+            proc.send_signal(signal.SIGTERM)
+            time.sleep(0.1)
+            try:
+                refused = httpx.get(url + "/readyz", timeout=2).status_code == 503
+            except httpx.HTTPError:
+                refused = True  # the listening socket is already closed
+            assert refused
+            assert long.result().status_code == 200
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
