@@ -3,6 +3,8 @@ PYTHON ?= python3.11
 VENV ?= .venv
 PY := $(VENV)/bin/python
 TORCH ?= torch==2.13.0
+# extra pip flags for torch, e.g. TORCH_FLAGS="--index-url https://download.pytorch.org/whl/cpu" (Docker)
+TORCH_FLAGS ?=
 CHECKPOINT ?= checkpoints/default
 
 .PHONY: setup test serve checkpoint bench lint clean
@@ -10,7 +12,7 @@ CHECKPOINT ?= checkpoints/default
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q $(TORCH)
+	$(PY) -m pip install -q $(TORCH_FLAGS) $(TORCH)
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 

@@ -177,9 +177,9 @@ if mode == "save":
 else:
     t = time.perf_counter(); eng = load_checkpoint(path, dtype="bf16"); out["load_s"] = time.perf_counter() - t
     out["rss_after_load_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    if mode == "load_plan":
-        eng.plan(scenes(eng.cfg, 1), PlanOptions(rounds=3))
-        eng.plan(scenes(eng.cfg, 8), PlanOptions(rounds=3))
+    # planning touches every weight of the backbone and heads, so the peak counts them all
+    for batch in (1, 8)[: int(sys.argv[3])]:
+        eng.plan(scenes(eng.cfg, batch), PlanOptions(rounds=3))
 out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print(json.dumps(out))
 """
@@ -194,7 +194,7 @@ def memory_run(*args: str) -> dict:
 def bench_memory(preset: str, tmp: Path, plan: bool) -> dict:
     path = tmp / preset
     saved = memory_run("save", str(path), preset)
-    loaded = memory_run("load_plan" if plan else "load", str(path))
+    loaded = memory_run("load", str(path), "2" if plan else "1")
     size = sum(f.stat().st_size for f in path.iterdir())
     return {"checkpoint_mib": size / 2**20, "save": saved, "load": loaded}
 
@@ -248,7 +248,7 @@ def main() -> None:
             paper = {"plan_r3_ms": pr, "prefill_ours": bench_our_prefill(eng, ctx_len, 3)}
             del eng
             paper["prefill_hf_qwen3"] = bench_hf_reference(cfg, ctx_len, 3)
-            paper["memory"] = bench_memory("paper-1b", Path(tmp), plan=False)
+            paper["memory"] = bench_memory("paper-1b", Path(tmp), plan=False)  # plans at batch 1 only
             result["paper-1b"] = paper
     peak = result["matmul_peak_tflops"]["bf16" if dtype == torch.bfloat16 else "fp32"]
     print_table(

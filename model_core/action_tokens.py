@@ -131,11 +131,26 @@ class ActionTokenizer:
         generator: torch.Generator | None = None,
         iters: int = 12,
     ) -> Tensor:
-        """(..., V) -> (..., 2): fit 1-3 component GMMs over the grid, keep the best by
-        TV error + ``penalty`` per extra component, choose a mode by top-p on the mixture weights
-        (the heaviest without a generator, sampled within the top-p set with one), renormalise
-        the distribution inside that mode's support and return its expectation."""
-        shape = probs.shape[:-1]
+        support = self.mode_support(probs, top_p, penalty, generator, iters)
+        local = probs.to(torch.float64) * support
+        local = local / local.sum(-1, keepdim=True).clamp_min(1e-300)
+        return self.expectation(local)
+
+    @torch.no_grad()
+    def mode_support(
+        self,
+        probs: Tensor,
+        top_p: float = 0.9,
+        penalty: float = 0.05,
+        generator: torch.Generator | None = None,
+        iters: int = 12,
+    ) -> Tensor:
+        """(..., V) -> (..., V) bool: the support of one mode. Fit 1-3 component GMMs over the
+        grid, keep the best by TV error + ``penalty`` per extra component, choose a mode by top-p
+        on the mixture weights (the heaviest without a generator, sampled within the top-p set
+        with one); the support is the grid points that mode is most responsible for.
+        ``mode_aware`` returns the expectation of the distribution renormalised on it."""
+        shape = probs.shape
         q = probs.reshape(-1, self.vocab).float()
         # the fit runs on each distribution's heaviest grid points, which hold all but a negligible
         # share of the mass of any distribution a model produces, at a fraction of the cost
@@ -143,13 +158,12 @@ class ActionTokenizer:
         q = q / q.sum(-1, keepdim=True).clamp_min(1e-30)
         X = self.prototypes.to(q.device, torch.float32)[top]  # (M, P, 2)
         best_err = torch.full((q.shape[0],), math.inf, device=q.device)
-        best_out = torch.zeros(q.shape[0], 2, device=q.device)
+        best_support = torch.ones_like(q, dtype=torch.bool)
         for k in (1, 2, 3):
             logp, pi = _fit_gmm(q, X, k, iters, self.step)
             resp = torch.softmax(logp, dim=1)  # (M, k, P)
-            mix = torch.softmax(torch.logsumexp(logp, dim=1), dim=-1)  # the mixture on the grid, normalised
+            mix = torch.softmax(torch.logsumexp(logp, dim=1), dim=-1)  # the mixture on the points, normalised
             err = 0.5 * (q - mix).abs().sum(-1) + penalty * (k - 1)
-            # choose a mode: components ordered by weight, top-p set, greedy or sampled
             order = pi.argsort(dim=-1, descending=True)
             sorted_pi = pi.gather(-1, order)
             keep = (sorted_pi.cumsum(-1) - sorted_pi) < top_p
@@ -160,14 +174,13 @@ class ActionTokenizer:
                 choice = torch.multinomial(w / w.sum(-1, keepdim=True), 1, generator=generator).to(q.device)
                 pick = order.gather(-1, choice).squeeze(-1)
             support = resp.argmax(1) == pick[:, None]  # (M, P)
-            local = q * support
-            mass = local.sum(-1, keepdim=True)
-            local = torch.where(mass > 0, local / mass.clamp_min(1e-30), q)
-            out = (local[:, None, :] @ X).squeeze(1)
+            support |= ~(q * support).sum(-1, keepdim=True).gt(0)  # an empty mode keeps everything
             better = err < best_err
             best_err = torch.where(better, err, best_err)
-            best_out = torch.where(better[:, None], out, best_out)
-        return best_out.double().reshape(*shape, 2)
+            best_support = torch.where(better[:, None], support, best_support)
+        full = torch.zeros(q.shape[0], self.vocab, dtype=torch.bool, device=q.device)
+        full.scatter_(1, top, best_support)
+        return full.reshape(shape)
 
     def decode(
         self, probs: Tensor, velocity: Tensor, mode: str = "expectation", generator: torch.Generator | None = None
@@ -182,23 +195,21 @@ class ActionTokenizer:
         return {"accelerations": acc, "poses": self.integrate(acc, velocity)}
 
     def integrate(self, accel: Tensor, velocity: Tensor) -> Tensor:
-        """accel (B, N, 2) in the instantaneous frame, velocity (B, 2) now -> poses (B, N, 3) (x, y, heading).
-        Runs in float64 numpy: 40 sequential small steps cost far less there than as tensor ops."""
-        acc = accel.detach().cpu().double().numpy()
-        v = velocity.detach().cpu().double().numpy().reshape(-1, 2).copy()
-        B, N = acc.shape[:2]
-        p = np.zeros((B, 2))
-        heading = np.zeros(B)
-        poses = np.empty((B, N, 3))
-        for k in range(N):
-            heading = _heading_step_np(v, heading)
-            c, s = np.cos(heading), np.sin(heading)
-            ax, ay = acc[:, k, 0], acc[:, k, 1]
-            v = v + np.stack([c * ax - s * ay, s * ax + c * ay], -1) * self.dt
+        """accel (B, N, 2) in the instantaneous frame, velocity (B, 2) now -> poses (B, N, 3)
+        (x, y, heading). Differentiable (the training losses use it) and in the dtype of
+        ``accel`` (inference passes float64)."""
+        v = velocity.to(accel.device, accel.dtype).reshape(-1, 2)
+        p = torch.zeros_like(v)
+        heading = torch.zeros_like(v[:, 0])
+        poses = []
+        for k in range(accel.shape[1]):
+            heading = _heading_step(v, heading)
+            c, s = heading.cos(), heading.sin()
+            ax, ay = accel[:, k, 0], accel[:, k, 1]
+            v = v + torch.stack([c * ax - s * ay, s * ax + c * ay], -1) * self.dt
             p = p + v * self.dt
-            poses[:, k, :2] = p
-            poses[:, k, 2] = _heading_step_np(v, heading)
-        return torch.from_numpy(poses)
+            poses.append(torch.cat([p, _heading_step(v, heading)[:, None]], dim=-1))
+        return torch.stack(poses, dim=1)
 
     # ------------------------------------------------------------------ helpers
     def navsim_poses(self, poses: Tensor) -> Tensor:
@@ -217,16 +228,10 @@ class ActionTokenizer:
 
 def _heading_step(v: Tensor, carry: Tensor) -> Tensor:
     """Heading of velocity v (B, 2), keeping ``carry`` where nearly stopped or moving backwards."""
-    speed = v.norm(dim=-1)
-    forward = v[:, 0] * carry.cos() + v[:, 1] * carry.sin()
-    return torch.where((speed > STOPPED_SPEED) & (forward > 0), torch.atan2(v[:, 1], v[:, 0]), carry)
-
-
-def _heading_step_np(v: np.ndarray, carry: np.ndarray) -> np.ndarray:
-    """``_heading_step`` in numpy, the same rule."""
-    speed = np.hypot(v[:, 0], v[:, 1])
-    forward = v[:, 0] * np.cos(carry) + v[:, 1] * np.sin(carry)
-    return np.where((speed > STOPPED_SPEED) & (forward > 0), np.arctan2(v[:, 1], v[:, 0]), carry)
+    # the speed test is on detached values: the heading's gradient flows through atan2 only
+    vd = v.detach()
+    moving = (vd.norm(dim=-1) > STOPPED_SPEED) & (vd[:, 0] * carry.detach().cos() + vd[:, 1] * carry.detach().sin() > 0)
+    return torch.where(moving, torch.atan2(v[:, 1], v[:, 0]), carry)
 
 
 def headings_from_velocity(vel: Tensor) -> Tensor:

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import mmap
+import struct
 from pathlib import Path
 
 import torch
@@ -169,6 +171,53 @@ def _weight_files(path: Path, listed: dict[str, str]) -> list[str]:
     return names
 
 
+SAFETENSORS_DTYPES = {
+    "F64": torch.float64,
+    "F32": torch.float32,
+    "F16": torch.float16,
+    "BF16": torch.bfloat16,
+    "I64": torch.int64,
+    "I32": torch.int32,
+    "I16": torch.int16,
+    "I8": torch.int8,
+    "U8": torch.uint8,
+    "BOOL": torch.bool,
+}
+
+
+def mmap_safetensors(path: Path) -> dict[str, torch.Tensor]:
+    """Tensors of a safetensors file as views of a private (copy-on-write) memory map: nothing is
+    copied, pages are read on first touch and shared with the page cache, so the weights are held
+    once. Raises ValueError for a malformed file."""
+    with open(path, "rb") as f:
+        size = f.seek(0, 2)
+        if size < 8:
+            raise ValueError("file too short")
+        mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_COPY)
+    (n,) = struct.unpack("<Q", mm[:8])
+    if 8 + n > size:
+        raise ValueError("header runs past the end of the file")
+    header = json.loads(mm[8 : 8 + n])
+    base = 8 + n
+    out = {}
+    for name, info in header.items():
+        if name == "__metadata__":
+            continue
+        dtype = SAFETENSORS_DTYPES[info["dtype"]]
+        begin, end = info["data_offsets"]
+        shape = info["shape"]
+        count = 1
+        for d in shape:
+            count *= d
+        if base + end > size or end - begin != count * torch.empty(0, dtype=dtype).element_size():
+            raise ValueError(f"tensor {name!r} does not fit its data range")
+        if count == 0:
+            out[name] = torch.empty(shape, dtype=dtype)
+        else:
+            out[name] = torch.frombuffer(mm, dtype=dtype, count=count, offset=base + begin).view(shape)
+    return out
+
+
 def load_model(
     path: str | Path, device: str | torch.device = "cpu", dtype: torch.dtype | None = None
 ) -> tuple[DiscreteWAM, dict]:
@@ -183,21 +232,18 @@ def load_model(
     state: dict[str, torch.Tensor] = {}
     for fname in _weight_files(path, listed):
         try:
-            with safe_open(str(path / fname), framework="pt", device="cpu") as f:
-                for key in f.keys():
-                    if key not in expected:
-                        raise CheckpointError(f"{path / fname}: unexpected tensor {key!r}")
-                    t = f.get_tensor(key)
-                    if tuple(t.shape) != tuple(expected[key].shape):
-                        raise CheckpointError(
-                            f"{path / fname}: tensor {key!r} has shape {tuple(t.shape)}, "
-                            f"the config expects {tuple(expected[key].shape)}"
-                        )
-                    state[key] = t
-        except CheckpointError:
-            raise
+            tensors = mmap_safetensors(path / fname)
         except Exception as e:  # a corrupt or truncated safetensors file
             raise CheckpointError(f"{path / fname}: cannot be read as safetensors ({type(e).__name__})") from None
+        for key, t in tensors.items():
+            if key not in expected:
+                raise CheckpointError(f"{path / fname}: unexpected tensor {key!r}")
+            if tuple(t.shape) != tuple(expected[key].shape):
+                raise CheckpointError(
+                    f"{path / fname}: tensor {key!r} has shape {tuple(t.shape)}, "
+                    f"the config expects {tuple(expected[key].shape)}"
+                )
+            state[key] = t
     missing = sorted(set(expected) - set(state))
     if missing:
         raise CheckpointError(f"{path}: weights missing for {missing[:5]}{' ...' if len(missing) > 5 else ''}")

@@ -35,7 +35,8 @@ class ModelConfig:
     codebook_size: int = 1024
     codebook_dim: int = 8
     vq_channels: int = 32
-    vq_channel_mult: tuple[int, ...] = (1, 2, 2, 4, 4)  # len-1 downsamplings: 2**4 = 16
+    vq_patchify: int = 4  # pixel-unshuffle stem: the convolutions start at 1/4 resolution (CPU cost)
+    vq_channel_mult: tuple[int, ...] = (2, 4, 4)  # len-1 stride-2 downsamplings after the stem: 4 * 2**2 = 16
     vq_z_channels: int = 64
     # context and horizon
     # camera: a bird's-eye render centred on the ego, x forward to the right of the image
@@ -83,10 +84,10 @@ class ModelConfig:
         if self.mrope_section[1] > len(range(1, pairs, 3)) or self.mrope_section[2] > len(range(2, pairs, 3)):
             # interleaving gives h the pairs 1, 4, 7, ... and w the pairs 2, 5, 8, ...
             raise ValueError(f"mrope_section={self.mrope_section}: h/w sections exceed the interleaved slots")
-        if 2 ** (len(self.vq_channel_mult) - 1) != self.patch_size:
+        if self.vq_patchify * 2 ** (len(self.vq_channel_mult) - 1) != self.patch_size:
             raise ValueError(
-                f"vq_channel_mult has {len(self.vq_channel_mult)} levels, giving downsampling "
-                f"{2 ** (len(self.vq_channel_mult) - 1)}, but patch_size={self.patch_size}"
+                f"vq_patchify={self.vq_patchify} with {len(self.vq_channel_mult)} levels downsamples by "
+                f"{self.vq_patchify * 2 ** (len(self.vq_channel_mult) - 1)}, but patch_size={self.patch_size}"
             )
         if self.image_height % self.patch_size or self.image_width % self.patch_size:
             raise ValueError(
@@ -169,7 +170,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         codebook_size=64,
         codebook_dim=8,
         vq_channels=8,
-        vq_channel_mult=(1, 1, 2, 2, 2),
+        vq_patchify=2,
+        vq_channel_mult=(1, 1, 2, 2),
         vq_z_channels=16,
         camera_px_per_m=1.0,
         camera_ego_px=(16.0, 16.0),
@@ -192,7 +194,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         codebook_size=1024,
         codebook_dim=8,
         vq_channels=32,
-        vq_channel_mult=(1, 2, 2, 4, 4),
+        vq_patchify=4,
+        vq_channel_mult=(2, 4, 4),
         vq_z_channels=64,
         n_future_frames=4,
         future_frame_interval_s=1.0,
@@ -210,6 +213,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         codebook_size=16384,
         codebook_dim=8,
         vq_channels=128,
+        vq_patchify=1,
         vq_channel_mult=(1, 1, 2, 2, 4),
         vq_z_channels=256,
         camera_px_per_m=8.0,

@@ -340,19 +340,12 @@ class WorldActionModel:
             raise InputError(f"{where}.scheduler", str(e)) from None
 
     # ------------------------------------------------------------------ running the model
-    def _segment_embeds(self, layout: Layout, ctx: _Context, rows: Tensor | None = None) -> Tensor:
+    def _segment_embeds(self, layout: Layout, ctx: _Context) -> Tensor:
         """Embeddings of the context segments [task, frames, ego, nav] of ``layout``."""
-        m = self.model
         B = ctx.nav.shape[0]
         task = torch.full((B, 1), int(TASK_TOKEN[layout.mode]), dtype=torch.long, device=self.device)
-        parts = [
-            m.embed(Kind.SPECIAL, task),
-            m.embed(Kind.VISION, ctx.frame_tokens),
-            m.embed(Kind.EGO, ctx.ego),
-            m.embed(Kind.SPECIAL, ctx.nav[:, None]),
-        ]
-        x = torch.cat(parts, dim=1)
-        return x if rows is None else x.index_select(0, rows)
+        payloads = {"task": task, "frames": ctx.frame_tokens, "ego": ctx.ego, "nav": ctx.nav[:, None]}
+        return self.model.embed_segments(layout, payloads, "task", "nav")
 
     def _special(self, n: int, token) -> Tensor:
         return self.model.embed(Kind.SPECIAL, torch.full((n, 1), int(token), dtype=torch.long, device=self.device))

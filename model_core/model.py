@@ -43,17 +43,7 @@ class DiscreteWAM(nn.Module):
         self.register_buffer("ego_scale", torch.tensor(EGO_SCALE[: cfg.ego_state_dim]), persistent=False)
 
     def init_weights(self, seed: int = 0) -> None:
-        g = torch.Generator().manual_seed(seed)
-        for name, p in self.named_parameters():
-            if p.dim() == 1:
-                # norm gains start at one, biases at zero
-                p.data.fill_(0.0 if name.endswith("bias") else 1.0)
-            elif p.dim() == 4:  # convolutions: He init
-                p.data.copy_(torch.randn(p.shape, generator=g) * (2.0 / p[0].numel()) ** 0.5)
-            else:
-                residual = name.endswith(("wo.weight", "w_down.weight"))
-                std = 0.02 / (2 * self.cfg.n_layers) ** 0.5 if residual else 0.02
-                p.data.copy_(torch.randn(p.shape, generator=g) * std)
+        init_parameters(self, seed, self.cfg.n_layers)
 
     def reset_buffers(self) -> None:
         """Rebuild the non-persistent fp32 buffers (rotary tables, ego scales) on the weights'
@@ -91,6 +81,14 @@ class DiscreteWAM(nn.Module):
             return self.embed_actions(*payload) if isinstance(payload, tuple) else self.embed_actions(payload)
         raise ValueError(f"unknown token kind {kind}")
 
+    def embed_segments(self, layout, payloads: dict, first: str | None = None, last: str | None = None) -> Tensor:
+        """Embeddings of the layout's segments ``first``..``last`` (default: all), from
+        ``payloads[segment name]`` as ``embed`` takes them: (B, T, d)."""
+        names = [seg.name for seg in layout.segments]
+        i = names.index(first) if first else 0
+        j = names.index(last) + 1 if last else len(names)
+        return torch.cat([self.embed(seg.kind, payloads[seg.name]) for seg in layout.segments[i:j]], dim=1)
+
     # ------------------------------------------------------------------ running
     def hidden(
         self,
@@ -106,6 +104,21 @@ class DiscreteWAM(nn.Module):
     def logits(head: nn.Linear, h: Tensor) -> Tensor:
         """Head logits in fp32 (softmax and KL downstream are fp32 whatever the weights' dtype)."""
         return F.linear(h, head.weight).float()
+
+
+def init_parameters(module: nn.Module, seed: int, n_layers: int) -> None:
+    """Norm gains 1, biases 0, convolutions He-normal, linear/embedding weights N(0, 0.02) with the
+    residual projections scaled by 1/sqrt(2 n_layers) (GPT-2)."""
+    g = torch.Generator().manual_seed(seed)
+    for name, p in module.named_parameters():
+        if p.dim() == 1:
+            p.data.fill_(0.0 if name.endswith("bias") else 1.0)
+        elif p.dim() == 4:
+            p.data.copy_(torch.randn(p.shape, generator=g) * (2.0 / p[0].numel()) ** 0.5)
+        else:
+            residual = name.endswith(("wo.weight", "w_down.weight"))
+            std = 0.02 / (2 * n_layers) ** 0.5 if residual else 0.02
+            p.data.copy_(torch.randn(p.shape, generator=g) * std)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -1,9 +1,11 @@
 """VQ-VAE image tokenizer in the style of LlamaGen's VQ-16 (Sun et al., 2024).
 
-Conv encoder with ``len(vq_channel_mult) - 1`` stride-2 downsamplings (16x), a projection to a
-low-dimensional code space, an l2-normalised codebook (nearest code by cosine similarity) with a
-straight-through estimator, and a mirrored decoder. LlamaGen's attention in the middle block is
-left out to keep CPU encoding cheap at this scale.
+Conv encoder downsampling by 16 (an optional pixel-unshuffle stem by ``vq_patchify``, then
+``len(vq_channel_mult) - 1`` stride-2 convolutions), a projection to a low-dimensional code
+space, an l2-normalised codebook (nearest code by cosine similarity) with a straight-through
+estimator, and a mirrored decoder ending in a pixel shuffle. LlamaGen's attention in the middle
+block is left out, and the stem replaces its full-resolution convolutions in the small presets,
+to keep CPU training and encoding cheap at this scale.
 
 Image size: ``encode`` takes uint8 RGB (B, H, W, 3). Images of the model's size are used as they
 are; images with the same aspect ratio (within 1%) are resized to it (bilinear, antialiased);
@@ -43,7 +45,8 @@ class Encoder(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         chs = [cfg.vq_channels * m for m in cfg.vq_channel_mult]
-        self.conv_in = nn.Conv2d(3, chs[0], 3, padding=1)
+        self.patchify = cfg.vq_patchify
+        self.conv_in = nn.Conv2d(3 * self.patchify**2, chs[0], 3, padding=1)
         blocks: list[nn.Module] = []
         for i in range(len(chs)):
             blocks.append(ResBlock(chs[max(i - 1, 0)], chs[i]))
@@ -55,6 +58,8 @@ class Encoder(nn.Module):
         self.conv_out = nn.Conv2d(chs[-1], cfg.vq_z_channels, 3, padding=1)
 
     def forward(self, x: Tensor) -> Tensor:
+        if self.patchify > 1:
+            x = F.pixel_unshuffle(x, self.patchify)
         h = self.mid(self.blocks(self.conv_in(x)))
         return self.conv_out(F.silu(self.norm_out(h)))
 
@@ -73,11 +78,13 @@ class Decoder(nn.Module):
                 blocks.append(nn.Conv2d(chs[i], chs[i], 3, padding=1))
         self.blocks = nn.Sequential(*blocks)
         self.norm_out = _norm(chs[-1])
-        self.conv_out = nn.Conv2d(chs[-1], 3, 3, padding=1)
+        self.patchify = cfg.vq_patchify
+        self.conv_out = nn.Conv2d(chs[-1], 3 * self.patchify**2, 3, padding=1)
 
     def forward(self, z: Tensor) -> Tensor:
         h = self.blocks(self.mid(self.conv_in(z)))
-        return self.conv_out(F.silu(self.norm_out(h)))
+        out = self.conv_out(F.silu(self.norm_out(h)))
+        return F.pixel_shuffle(out, self.patchify) if self.patchify > 1 else out
 
 
 class VQVAE(nn.Module):

@@ -1,0 +1,249 @@
+"""Driving logs from highway-env, driven by an IDM + MOBIL expert (format: ``training/logs.py``).
+
+    python -m training.collect --out data/logs --episodes 40 --workers 2
+
+Scenarios: highway at three traffic densities, merge, roundabout, racetrack. The expert is
+highway-env's ``IDMVehicle`` (IDM longitudinal control, MOBIL lane changes, the scenario's own
+route) put in the place of the ego, so it ignores the action passed to ``step``. Each episode is
+deterministic per seed, written atomically, and skipped when it already exists (resumable).
+Rendering is headless (``SDL_VIDEODRIVER=offscreen``, ``offscreen_rendering``; the ``dummy``
+driver renders black frames).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .logs import DT, FRAME_EVERY, RASTER, split_of
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+
+IMAGE_H, IMAGE_W = 128, 256
+PX_PER_M = 4.0
+EGO_PX = (64.0, 64.0)  # (column, row) of the ego in a frame; the config's camera geometry
+RENDER = 448  # square render around the ego before rotation and cropping
+MAX_AGENTS = 32
+AGENT_RADIUS_M = 150.0
+EGO_COLOUR = (50, 200, 0)
+
+SCENARIOS: dict[str, dict] = {
+    "highway-sparse": {
+        "env": "highway-v0",
+        "config": {"vehicles_density": 0.8, "lanes_count": 4, "vehicles_count": 30, "duration": 40},
+    },
+    "highway-dense": {
+        "env": "highway-v0",
+        "config": {"vehicles_density": 1.6, "lanes_count": 4, "vehicles_count": 45, "duration": 40},
+    },
+    "highway-3lane": {
+        "env": "highway-v0",
+        "config": {"vehicles_density": 1.2, "lanes_count": 3, "vehicles_count": 35, "duration": 40},
+    },
+    "merge": {"env": "merge-v0", "config": {"duration": 30}},
+    "roundabout": {"env": "roundabout-v0", "config": {"duration": 30}},
+    "racetrack": {"env": "racetrack-v0", "config": {"duration": 40, "other_vehicles": 4}},
+}
+
+
+def make_env(name: str):
+    import gymnasium as gym
+    import highway_env  # noqa: F401 - registers the environments
+
+    spec = SCENARIOS[name]
+    config = {
+        "action": {"type": "ContinuousAction"},
+        "observation": {"type": "Kinematics", "vehicles_count": 5},
+        "policy_frequency": round(1 / DT),
+        "simulation_frequency": round(1 / DT),
+        "offscreen_rendering": True,
+        "screen_width": RENDER,
+        "screen_height": RENDER,
+        "scaling": PX_PER_M,
+        "centering_position": [0.5, 0.5],
+        "show_trajectories": False,
+        "render_agent": True,
+        **spec["config"],
+    }
+    # merge-v0 and roundabout-v0 compute rewards with `action in [0, 2]`, which fails for a
+    # continuous action array (already in the constructor's reset); the logs need no reward,
+    # so this process's copies of the classes report none
+    cls = gym.envs.registration.load_env_creator(gym.spec(spec["env"]).entry_point)
+    cls._reward = lambda self, action: 0.0
+    cls._rewards = lambda self, action: {}
+    env = gym.make(spec["env"], render_mode="rgb_array", config=config)
+    return env, config
+
+
+def install_expert(env) -> None:
+    """Put an IDM + MOBIL vehicle in the ego's place, keeping its lane and route."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    u = env.unwrapped
+    ego = u.vehicle
+    expert = IDMVehicle(
+        u.road,
+        ego.position.copy(),
+        heading=ego.heading,
+        speed=ego.speed,
+        target_lane_index=getattr(ego, "target_lane_index", None) or ego.lane_index,
+        route=list(getattr(ego, "route", None) or []) or None,
+    )
+    expert.color = EGO_COLOUR
+    u.road.vehicles[u.road.vehicles.index(ego)] = expert
+    u.controlled_vehicles[0] = expert
+
+
+def _lane_local(lane, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised lane-local (longitudinal, lateral) of world points for the lane kinds used here."""
+    from highway_env.road.lane import CircularLane, SineLane, StraightLane
+
+    if isinstance(lane, StraightLane):
+        d = pts - lane.start
+        lon, lat = d @ lane.direction, d @ lane.direction_lateral
+        if isinstance(lane, SineLane):
+            lat = lat - lane.amplitude * np.sin(lane.pulsation * lon + lane.phase)
+        return lon, lat
+    if isinstance(lane, CircularLane):
+        d = pts - lane.center
+        phi = np.arctan2(d[:, 1], d[:, 0])
+        phi = lane.start_phase + ((phi - lane.start_phase + np.pi) % (2 * np.pi) - np.pi)
+        return lane.direction * (phi - lane.start_phase) * lane.radius, lane.direction * (
+            lane.radius - np.linalg.norm(d, axis=1)
+        )
+    coords = np.array([lane.local_coordinates(p) for p in pts])
+    return coords[:, 0], coords[:, 1]
+
+
+def drivable_raster(road, ego_xy: np.ndarray, ego_heading: float) -> np.ndarray:
+    """Bit-packed drivable area around the ego, in its frame (see logs.py)."""
+    g = RASTER
+    xs = g["raster_x0"] + g["raster_res"] * (np.arange(g["raster_nx"]) + 0.5)
+    ys = g["raster_y0"] + g["raster_res"] * (np.arange(g["raster_ny"]) + 0.5)
+    ex, ey = np.meshgrid(xs, ys, indexing="ij")
+    c, s = np.cos(ego_heading), np.sin(ego_heading)
+    # ego (forward, left) -> world: left is -right, right = (-s, c)
+    wx = ego_xy[0] + c * ex.ravel() + s * ey.ravel()
+    wy = ego_xy[1] + s * ex.ravel() - c * ey.ravel()
+    pts = np.stack([wx, wy], axis=1)
+    on = np.zeros(len(pts), dtype=bool)
+    for _, tos in road.network.graph.items():
+        for _, lanes in tos.items():
+            for lane in lanes:
+                lon, lat = _lane_local(lane, pts)
+                on |= (
+                    (np.abs(lat) <= lane.width / 2)
+                    & (lon >= -lane.VEHICLE_LENGTH)
+                    & (lon < lane.length + lane.VEHICLE_LENGTH)
+                )
+    return np.packbits(on)
+
+
+def ego_frame_image(img: np.ndarray, heading: float) -> np.ndarray:
+    """Rotate the square render so the ego drives to the right and crop the model's frame."""
+    from PIL import Image
+
+    pil = Image.fromarray(img)
+    c = RENDER / 2
+    # highway-env's screen has y down and heading clockwise; rotate counter-clockwise by heading
+    pil = pil.rotate(np.degrees(heading), center=(c, c), resample=Image.BILINEAR, fillcolor=(100, 100, 100))
+    left, top = int(c - EGO_PX[0]), int(c - EGO_PX[1])
+    return np.asarray(pil.crop((left, top, left + IMAGE_W, top + IMAGE_H)), dtype=np.uint8)
+
+
+def run_episode(scenario: str, seed: int) -> dict:
+    env, config = make_env(scenario)
+    env.reset(seed=seed)
+    install_expert(env)
+    u = env.unwrapped
+    n_steps = int(round(config["duration"] / DT))
+    ego_rows, agent_rows, crashed, frames, frame_steps, rasters = [], [], [], [], [], []
+    for step in range(n_steps + 1):
+        v = u.vehicle
+        ego_rows.append([*v.position, v.heading, *v.velocity, v.speed])
+        agents = np.full((MAX_AGENTS, 6), np.nan, dtype=np.float32)
+        others = [o for o in u.road.vehicles if o is not v and np.linalg.norm(o.position - v.position) < AGENT_RADIUS_M]
+        others.sort(key=lambda o: np.linalg.norm(o.position - v.position))
+        for k, o in enumerate(others[:MAX_AGENTS]):
+            agents[k] = [*o.position, o.heading, o.speed, o.LENGTH, o.WIDTH]
+        agent_rows.append(agents)
+        crashed.append(bool(v.crashed))
+        if step % FRAME_EVERY == 0:
+            frames.append(ego_frame_image(env.render(), v.heading))
+            frame_steps.append(step)
+            rasters.append(drivable_raster(u.road, v.position, v.heading))
+        if step == n_steps:
+            break
+        _, _, terminated, truncated, _ = env.step(np.zeros(2, dtype=np.float32))
+        if terminated or truncated:
+            break
+    env.close()
+    meta = {
+        "scenario": scenario,
+        "seed": seed,
+        "split": split_of(seed),
+        "dt": DT,
+        "frame_every": FRAME_EVERY,
+        "camera_px_per_m": PX_PER_M,
+        "camera_ego_px": list(EGO_PX),
+        "image": [IMAGE_H, IMAGE_W],
+        **RASTER,
+        "env": SCENARIOS[scenario]["env"],
+        "config": SCENARIOS[scenario]["config"],
+    }
+    return {
+        "meta": json.dumps(meta),
+        "ego": np.array(ego_rows),
+        "agents": np.stack(agent_rows),
+        "crashed": np.array(crashed),
+        "frame_steps": np.array(frame_steps),
+        "frames": np.stack(frames),
+        "drivable": np.stack(rasters),
+    }
+
+
+def episode_path(root: Path, scenario: str, seed: int) -> Path:
+    return root / split_of(seed) / f"{scenario}-{seed:05d}.npz"
+
+
+def _job(args: tuple[str, int, str]) -> tuple[str, int, int]:
+    scenario, seed, root = args
+    path = episode_path(Path(root), scenario, seed)
+    if path.exists():
+        return scenario, seed, -1
+    np.random.seed(seed)
+    data = run_episode(scenario, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **data)
+    tmp.replace(path)
+    return scenario, seed, len(data["ego"])
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="data/logs")
+    ap.add_argument("--episodes", type=int, default=40, help="episodes per scenario")
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
+    ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
+    args = ap.parse_args(argv)
+    from tqdm import tqdm
+
+    jobs = [(sc, args.first_seed + k, args.out) for k in range(args.episodes) for sc in args.scenarios]
+    steps = 0
+    with mp.get_context("spawn").Pool(args.workers) as pool, tqdm(total=len(jobs), desc="episodes") as bar:
+        for scenario, seed, n in pool.imap_unordered(_job, jobs):
+            steps += max(n, 0)
+            bar.set_postfix_str(f"{scenario}-{seed} {'exists' if n < 0 else f'{n} steps'}")
+            bar.update()
+    print(f"done: {len(jobs)} episodes in {args.out} ({steps} new steps)")
+
+
+if __name__ == "__main__":
+    main()

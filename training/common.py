@@ -1,0 +1,53 @@
+"""Shared pieces of the training stages: run directories, resumable state, progress logs."""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def cosine_lr(step: int, total: int, peak: float, warmup: int) -> float:
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    t = min(1.0, (step - warmup) / max(1, total - warmup))
+    return peak * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+class RunLog:
+    """Appends one JSON line per logged step to ``<run>/<stage>.jsonl`` (the loss curve) and
+    prints a progress line."""
+
+    def __init__(self, run: Path, stage: str, total: int) -> None:
+        self.path = run / f"{stage}.jsonl"
+        self.stage, self.total, self.start = stage, total, time.time()
+
+    def write(self, step: int, **values) -> None:
+        rec = {"step": step, "time_s": round(time.time() - self.start, 1), **{k: float(v) for k, v in values.items()}}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        eta = (time.time() - self.start) / max(step, 1) * (self.total - step)
+        parts = " ".join(f"{k}={v:.4g}" for k, v in values.items())
+        print(f"[{self.stage}] {step}/{self.total} {parts} eta {eta / 60:.1f} min", flush=True)
+
+
+def save_state(path: Path, **state) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+def load_state(path: Path) -> dict | None:
+    # resumable training state is written by this project only; weights_only keeps it pickle-free
+    return torch.load(path, weights_only=True) if path.exists() else None

@@ -1,0 +1,127 @@
+"""Scenes for training: logs -> VQ tokens, soft action labels and decision labels, one ``.npz``
+per split in the run directory (``scenes_<split>.npz``).
+
+    python -m training.dataset --logs data/logs --run runs/default
+
+Per scene (ego frame at the scene's time): the context frames' and the future frames' VQ tokens,
+the ego state (vx, vy, ax, ay, yaw rate), the navigation command, the log's 40 future poses, its
+accelerations and their soft action labels, the winner-take-all decision label (scored on the 64
+decisions nearest the log, see ``scoring.label_decision``) and the log's own PDMS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from model_core import ActionTokenizer, DecisionVocabulary, ModelConfig
+from model_core.layouts import NAV_COMMANDS
+from model_core.vision import VQVAE
+
+from .logs import SPLITS, Episode, episodes, scene_at
+from .scoring import ScoringScene, label_decision, score
+
+LABEL_CANDIDATES = 64
+
+
+def scene_records(ep: Episode, cfg: ModelConfig):
+    every = round(cfg.future_frame_interval_s / 0.5)
+    for f in range(len(ep.frame_steps)):
+        rec = scene_at(
+            ep,
+            f,
+            n_context=cfg.n_context_frames,
+            future_every=every,
+            n_future=cfg.n_future_frames,
+            horizon_steps=cfg.n_action_tokens,
+        )
+        if rec is not None:
+            yield rec
+
+
+def _label_episode(args: tuple[str, str]) -> dict:
+    path, preset = args
+    cfg = ModelConfig.from_name(preset)
+    tok, vocab = ActionTokenizer(cfg), DecisionVocabulary(cfg)
+    ep = Episode.load(path)
+    rows: dict[str, list] = {
+        k: []
+        for k in ("frame", "ctx", "fut", "ego", "command", "future", "accel", "ids", "weights", "decision", "log_pdms")
+    }
+    for rec in scene_records(ep, cfg):
+        scene = ScoringScene.from_record(rec)
+        acc = tok.trajectory_to_accelerations(rec.future, rec.velocity)
+        ids, w = tok.soft_labels(torch.from_numpy(acc))
+        label, _ = label_decision(vocab, scene, float(np.hypot(*rec.velocity)), LABEL_CANDIDATES)
+        rows["frame"].append(rec.frame)
+        rows["ctx"].append(rec.context_frames)
+        rows["fut"].append(rec.future_frames)
+        rows["ego"].append([*rec.velocity, *rec.acceleration, rec.yaw_rate])
+        rows["command"].append(NAV_COMMANDS.index(rec.command))
+        rows["future"].append(rec.future)
+        rows["accel"].append(np.clip(acc, -cfg.accel_max, cfg.accel_max))
+        rows["ids"].append(ids.numpy())
+        rows["weights"].append(w.numpy())
+        rows["decision"].append(label)
+        rows["log_pdms"].append(float(score(rec.future, scene)["pdms"][0]))
+    return {"episode": Path(path).stem, **{k: np.asarray(v) for k, v in rows.items()}}
+
+
+def encode_episode_frames(vq: VQVAE, ep: Episode, batch: int = 64) -> np.ndarray:
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(ep.frames), batch):
+            out.append(vq.encode(torch.from_numpy(ep.frames[i : i + batch])).numpy())
+    return np.concatenate(out).astype(np.int16)
+
+
+def build_split(logs: str, run: Path, split: str, cfg: ModelConfig, vq: VQVAE, workers: int) -> Path:
+    paths = episodes(logs, split)
+    with mp.get_context("spawn").Pool(workers) as pool:
+        labelled = pool.map(_label_episode, [(str(p), cfg.name) for p in paths])
+    parts: dict[str, list] = {}
+    for p, lab in zip(paths, labelled, strict=True):
+        if len(lab["frame"]) == 0:
+            continue
+        tokens = encode_episode_frames(vq, Episode.load(p))
+        n = len(lab["frame"])
+        parts.setdefault("episode", []).append(np.array([lab["episode"]] * n))
+        parts.setdefault("ctx_tokens", []).append(tokens[lab["ctx"]])
+        parts.setdefault("fut_tokens", []).append(tokens[lab["fut"]])
+        for k in ("frame", "ego", "command", "future", "accel", "ids", "weights", "decision", "log_pdms"):
+            parts.setdefault(k, []).append(lab[k])
+    data = {k: np.concatenate(v) for k, v in parts.items()}
+    out = run / f"scenes_{split}.npz"
+    np.savez(out, **data)
+    print(f"{split}: {len(data['frame'])} scenes from {len(paths)} episodes -> {out}")
+    return out
+
+
+def load_vq(cfg: ModelConfig, run: Path) -> VQVAE:
+    vq = VQVAE(cfg)
+    vq.load_state_dict(load_file(str(run / "vq.safetensors")))
+    return vq.eval()
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--logs", default="data/logs")
+    ap.add_argument("--run", default="runs/default")
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--splits", nargs="*", default=list(SPLITS))
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+    run = Path(args.run)
+    cfg = ModelConfig.from_name(args.preset)
+    vq = load_vq(cfg, run)
+    for split in args.splits:
+        build_split(args.logs, run, split, cfg, vq, args.workers)
+
+
+if __name__ == "__main__":
+    main()
