@@ -1,4 +1,4 @@
-# One virtual environment for everything; torch is pinned and installed first (CPU wheel).
+# One virtual environment; torch is pinned and installed first (a CPU wheel), then the project.
 PYTHON ?= python3.11
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -7,7 +7,7 @@ TORCH ?= torch==2.13.0
 TORCH_FLAGS ?=
 CHECKPOINT ?= checkpoints/default
 
-.PHONY: setup test serve checkpoint bench lint clean
+.PHONY: setup setup-train test serve checkpoint bench bench-paper bench-service data train evaluate lint clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -16,14 +16,21 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 
+$(VENV)/.installed-train: $(VENV)/.installed
+	$(PY) -m pip install -q -e '.[dev,train]'
+	touch $@
+
 setup: $(VENV)/.installed
 
+setup-train: $(VENV)/.installed-train
+
+# the embedded default: the trained checkpoint when it is committed, else a generated one
 $(CHECKPOINT)/MANIFEST.json: | $(VENV)/.installed
 	$(PY) -m service.cli make-checkpoint --out $(CHECKPOINT)
 
 checkpoint: $(CHECKPOINT)/MANIFEST.json
 
-test: setup
+test: setup-train
 	$(PY) -m pytest
 
 serve: setup checkpoint
@@ -31,6 +38,24 @@ serve: setup checkpoint
 
 bench: setup
 	$(PY) benchmarks/engine.py
+
+bench-paper: setup
+	$(VENV)/bin/pip install -q -e '.[bench]'
+	$(PY) benchmarks/engine.py --paper
+
+bench-service: setup checkpoint
+	$(PY) benchmarks/service.py --checkpoint $(CHECKPOINT)
+
+# the trained default, from nothing: logs, VQ-VAE, scenes, three stages, evaluation
+RUN ?= runs/default
+data: setup-train
+	$(PY) -m training.collect --out data/logs --episodes 40
+train: setup-train
+	$(PY) -m training.vq --logs data/logs --run $(RUN) --steps 800 --batch 16
+	$(PY) -m training.dataset --logs data/logs --run $(RUN)
+	$(PY) -m training.train --run $(RUN) --stage all --out $(RUN)/checkpoint
+evaluate: setup-train
+	$(PY) -m training.evaluate --checkpoint $(RUN)/checkpoint --logs data/logs --run $(RUN) --out $(RUN)/eval
 
 lint: setup
 	$(VENV)/bin/ruff check .

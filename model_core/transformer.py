@@ -29,7 +29,9 @@ class RMSNorm(nn.Module):
         # the sum of squares in fp32 straight from bf16 (one pass), then two cheap passes in the
         # activations' dtype: measured 2.5x faster than F.rms_norm on CPU, rounding as Qwen3 does
         ss = torch.linalg.vector_norm(x, dim=-1, keepdim=True, dtype=torch.float32)
-        scale = torch.rsqrt(ss.square_().div_(x.shape[-1]).add_(self.eps)).to(x.dtype)
+        scale = torch.rsqrt(ss.square() / x.shape[-1] + self.eps).to(x.dtype)
+        if torch.is_grad_enabled():
+            return x * scale * self.weight
         return (x * scale).mul_(self.weight)
 
 

@@ -3,7 +3,8 @@
 Sub-scores, each in {0, 1} except EP (NAVSIM v1, Dauner et al. 2024):
 - NC  no at-fault collision: the ego box never overlaps another vehicle's logged box at the same
       time; a vehicle whose centre is behind the ego (it drove into us) is not the ego's fault.
-- DAC drivable-area compliance: every corner of the ego box stays on the logged drivable raster.
+- DAC drivable-area compliance: every corner of the ego box stays on the logged drivable raster
+      (grown by 0.5 m, see ``ScoringScene.from_record``).
 - TTC time to collision: keeping its speed and heading for up to 1 s from any pose, the ego
       would not hit a vehicle ahead of it.
 - EP  ego progress: progress along the log's own path over the log's progress, clipped to [0, 1]
@@ -23,12 +24,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import binary_dilation
 from scipy.signal import savgol_filter
 
 EGO_LENGTH, EGO_WIDTH = 5.0, 2.0
 DT = 0.1
 TTC_HORIZONS_S = (0.2, 0.4, 0.6, 0.8, 1.0)
 MIN_PROGRESS_M = 5.0
+DAC_TOLERANCE_M = 0.5
 COMFORT = {
     "min_lon_accel": -4.05,
     "max_lon_accel": 2.40,
@@ -53,8 +56,12 @@ class ScoringScene:
 
     @classmethod
     def from_record(cls, rec) -> ScoringScene:
+        """From a logged scene; the raster is grown by DAC_TOLERANCE_M, which closes the slivers
+        between joined lane polygons (roundabout entries) that the log's own car cuts across."""
         g = rec.raster_geometry
-        return cls(rec.agents, rec.raster, g["raster_x0"], g["raster_y0"], g["raster_res"], rec.future, rec.velocity)
+        grow = max(0, round(DAC_TOLERANCE_M / g["raster_res"]))
+        raster = binary_dilation(rec.raster, iterations=grow) if grow else rec.raster
+        return cls(rec.agents, raster, g["raster_x0"], g["raster_y0"], g["raster_res"], rec.future, rec.velocity)
 
 
 def box_corners(x, y, heading, length, width) -> np.ndarray:

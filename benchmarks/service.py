@@ -1,0 +1,207 @@
+"""Service benchmark: direct engine call against HTTP at batch 1, and dynamic batching on against
+off at concurrency 1, 8 and 32, all in one run against real servers on 127.0.0.1; the server's
+RSS is sampled throughout. ``--soak SECONDS`` adds a long load run that reports RSS over time.
+
+    python benchmarks/service.py [--checkpoint checkpoints/default] [--seconds 15] [--soak 600]
+
+Prints tables and writes benchmarks/results/service.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from service.loadtest import run_load, synthetic_bodies  # noqa: E402
+
+
+def free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+class Server:
+    def __init__(self, checkpoint: str, *flags: str) -> None:
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        cmd = [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "serve",
+            "--checkpoint",
+            checkpoint,
+            "--port",
+            str(self.port),
+            "--log-level",
+            "warning",
+            *flags,
+        ]
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            try:
+                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        self.stop()
+        raise RuntimeError("server did not become ready")
+
+    def rss_mib(self) -> float:
+        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+        return float("nan")
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+def direct_vs_http(checkpoint: str, server: Server, n: int) -> dict:
+    from model_core import PlanOptions, Scene, load_checkpoint
+
+    body = synthetic_bodies(httpx.get(server.url + "/v1/model").json())["plan"]
+    eng = load_checkpoint(checkpoint)
+    s = body["scene"]
+    scene = Scene(
+        velocity=tuple(s["ego"]["velocity"]),
+        acceleration=tuple(s["ego"]["acceleration"]),
+        command=s["command"],
+        frame_tokens=np.array(s["frame_tokens"]),
+    )
+    opts = PlanOptions(rounds=body["options"]["rounds"])
+    for _ in range(3):
+        eng.plan([scene], opts)
+    direct = []
+    for _ in range(n):
+        t = time.perf_counter()
+        eng.plan([scene], opts)
+        direct.append(time.perf_counter() - t)
+    del eng
+    http = []
+    with httpx.Client(base_url=server.url, timeout=60) as c:
+        for _ in range(3):
+            c.post("/v1/plan", json=body)
+        for _ in range(n):
+            t = time.perf_counter()
+            r = c.post("/v1/plan", json=body)
+            http.append(time.perf_counter() - t)
+            assert r.status_code == 200
+    d, h = 1e3 * np.median(direct), 1e3 * np.median(http)
+    return {"direct_p50_ms": d, "http_p50_ms": h, "http_overhead_ms": h - d, "requests": n}
+
+
+def sample_rss(server: Server, stop: threading.Event, out: list, every: float = 1.0) -> None:
+    while not stop.is_set():
+        out.append((time.time(), server.rss_mib()))
+        stop.wait(every)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", default=str(ROOT / "checkpoints" / "default"))
+    ap.add_argument("--seconds", type=float, default=15.0, help="per load point")
+    ap.add_argument("--requests", type=int, default=40, help="sequential requests for direct vs HTTP")
+    ap.add_argument("--soak", type=float, default=0.0, help="seconds of extra load at concurrency 8, for RSS")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "service.json"))
+    args = ap.parse_args()
+    result: dict = {
+        "hardware": {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version()},
+        "checkpoint": args.checkpoint,
+    }
+    servers = {
+        "on": ("--max-batch-size", "32", "--max-wait-ms", "5", "--queue-size", "256"),
+        "off": ("--no-batching", "--queue-size", "256"),
+    }
+    load: dict = {}
+    for mode, flags in servers.items():
+        srv = Server(args.checkpoint, *flags)
+        rss: list = []
+        stop = threading.Event()
+        sampler = threading.Thread(target=sample_rss, args=(srv, stop, rss), daemon=True)
+        sampler.start()
+        try:
+            if mode == "on":
+                result["direct_vs_http"] = direct_vs_http(args.checkpoint, srv, args.requests)
+            for conc in (1, 8, 32):
+                res = asyncio.run(run_load(srv.url, "plan", args.seconds, concurrency=conc))
+                load[f"{mode}-{conc}"] = res["routes"]["plan"]
+            if mode == "on" and args.soak > 0:
+                t0 = len(rss)
+                res = asyncio.run(run_load(srv.url, "plan", args.soak, concurrency=8))
+                soak = [r for _, r in rss[t0:]]
+                result["soak"] = {
+                    "seconds": args.soak,
+                    "requests": res["routes"]["plan"]["ok"],
+                    "rss_first_min_mib": float(np.mean(soak[:60])),
+                    "rss_last_min_mib": float(np.mean(soak[-60:])),
+                    "rss_max_mib": float(max(soak)),
+                    "p50_ms": res["routes"]["plan"]["p50_ms"],
+                    "p99_ms": res["routes"]["plan"]["p99_ms"],
+                }
+        finally:
+            stop.set()
+            sampler.join()
+            srv.stop()
+        result[f"rss_batching_{mode}_max_mib"] = max(r for _, r in rss)
+    result["load"] = load
+    on32, off32 = load["on-32"]["throughput_rps"], load["off-32"]["throughput_rps"]
+    result["batching_gain_at_32"] = on32 / off32
+    result["p99_over_p50_at_8"] = load["on-8"]["p99_ms"] / load["on-8"]["p50_ms"]
+    d = result["direct_vs_http"]
+    print(
+        f"\ndirect engine p50 {d['direct_p50_ms']:.1f} ms, HTTP p50 {d['http_p50_ms']:.1f} ms, "
+        f"HTTP adds {d['http_overhead_ms']:.1f} ms"
+    )
+    print(f"\n{'batching':9} {'conc':>5} {'req/s':>8} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8}  errors")
+    for key, v in load.items():
+        mode, conc = key.split("-")
+        print(
+            f"{mode:9} {conc:>5} {v['throughput_rps']:8.1f} {v['p50_ms']:8.1f} {v['p95_ms']:8.1f} "
+            f"{v['p99_ms']:8.1f}  {v['errors'] or '-'}"
+        )
+    print(
+        f"\nbatching on / off at concurrency 32: {result['batching_gain_at_32']:.2f}x; "
+        f"p99/p50 at concurrency 8: {result['p99_over_p50_at_8']:.2f}"
+    )
+    print(
+        f"server RSS max: batching on {result['rss_batching_on_max_mib']:.0f} MiB, "
+        f"off {result['rss_batching_off_max_mib']:.0f} MiB"
+    )
+    if "soak" in result:
+        s = result["soak"]
+        print(
+            f"soak {s['seconds']:.0f} s: {s['requests']} requests, RSS first minute {s['rss_first_min_mib']:.0f} MiB,"
+            f" last minute {s['rss_last_min_mib']:.0f} MiB, max {s['rss_max_mib']:.0f} MiB"
+        )
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=1))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

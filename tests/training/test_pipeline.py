@@ -1,0 +1,45 @@
+"""The whole training pipeline on the test preset, tiny budgets: real highway-env logs, the
+VQ-VAE stage, the scene dataset with decision labels, three transformer stages, the exported
+checkpoint (LoRA merged at load) planning through the engine."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("highway_env")
+
+from model_core import PlanOptions, Scene, load_checkpoint  # noqa: E402
+from training import collect, dataset, train, vq  # noqa: E402
+from training.logs import Episode, scene_at, split_of  # noqa: E402
+
+
+@pytest.mark.slow
+def test_pipeline_end_to_end(tmp_path):
+    """collect -> vq -> dataset -> stages 1-3 -> checkpoint -> plan."""
+    logs, run = tmp_path / "logs", tmp_path / "run"
+    for seed in (2, 0, 1):  # one episode each for train, test, val
+        collect._job(("merge", seed, str(logs)))
+    path = collect.episode_path(logs, "merge", 2)
+    ep = Episode.load(path)
+    meta = json.loads(str(np.load(path)["meta"]))
+    assert meta["split"] == split_of(2) == "train" and ep.frames.shape[1:] == (128, 256, 3)
+    assert ep.frames.std() > 5  # real rendering, not black frames
+    assert len(ep.frame_steps) == len(ep.frames) == len(ep.drivable)
+    rec = scene_at(ep, 4)
+    assert rec is not None and rec.future.shape == (40, 3) and rec.raster.any()
+
+    vq.main(["--logs", str(logs), "--run", str(run), "--preset", "test", "--steps", "4", "--batch", "4"])
+    dataset.main(["--logs", str(logs), "--run", str(run), "--preset", "test", "--workers", "1"])
+    scenes = np.load(run / "scenes_train.npz")
+    assert scenes["ctx_tokens"].shape[1:] == (3, 8) and np.allclose(scenes["weights"].sum(-1), 1.0, atol=1e-5)
+    out = tmp_path / "checkpoint"
+    train.main(["--run", str(run), "--preset", "test", "--steps", "3", "3", "3", "--out", str(out)])
+    assert (out / "adapter_model.safetensors").is_file()
+    for stage in (1, 2, 3):
+        assert (run / f"stage{stage}.jsonl").read_text().strip()
+    engine = load_checkpoint(out)
+    assert engine.card["trained"] is True
+    scene = Scene(velocity=tuple(rec.velocity), command=rec.command, frames=ep.frames[rec.context_frames])
+    (res,) = engine.plan([scene], PlanOptions(rounds=2))
+    assert np.isfinite(res.samples[0].poses).all()

@@ -1,0 +1,383 @@
+"""Evaluation of a checkpoint on the test split: tables printed, JSON and PNG plots written.
+
+    python -m training.evaluate --checkpoint checkpoints/default --logs data/logs --out runs/default/eval
+
+- open loop: L2 at 1-4 s, a_x/a_y errors, PDMS (and sub-scores) of the model's plans against the
+  log's own trajectory and a constant-velocity baseline;
+- the paper's scheduler table: full_replace R1/R3, replace_confidence R1-R3, replace_js_entropy
+  R2-R3, replace_js_freeze R4/R6, mean L2 and PDMS;
+- closed loop: the model drives highway-env (replanning every 0.5 s, a pure-pursuit and speed
+  controller follows the plan), collisions, off-road, progress and mean speed, against the IDM
+  expert and constant velocity;
+- world model: imagined futures (the log's actions) against the real future frames: token
+  accuracy and PSNR, and a PNG strip;
+- surprise: lateral counterfactual sweeps of held-out scenes scored by PDMS and by surprise, and
+  the Spearman correlation between them.
+Everything goes through the engine's public calls, pixels through the checkpoint's tokenizer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.stats import spearmanr
+
+from model_core import Actions, EditOptions, LateralShift, PlanOptions, Scene, load_checkpoint
+
+from .logs import Episode, episodes, scene_at, to_ego
+from .scoring import ScoringScene, score
+
+SCHEDULER_TABLE = [
+    ("full_replace", 1),
+    ("full_replace", 3),
+    ("replace_confidence", 1),
+    ("replace_confidence", 2),
+    ("replace_confidence", 3),
+    ("replace_js_entropy", 2),
+    ("replace_js_entropy", 3),
+    ("replace_js_freeze", 4),
+    ("replace_js_freeze", 6),
+]
+HORIZONS = (1, 2, 3, 4)
+OFFSETS = (-6.0, -4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0, 6.0)
+
+
+def test_scenes(engine, logs: str, split: str, every: int, limit: int | None):
+    cfg = engine.cfg
+    out = []
+    for p in episodes(logs, split):
+        ep = Episode.load(p)
+        for f in range(0, len(ep.frame_steps), every):
+            rec = scene_at(
+                ep,
+                f,
+                cfg.n_context_frames,
+                round(cfg.future_frame_interval_s / 0.5),
+                cfg.n_future_frames,
+                cfg.n_action_tokens,
+            )
+            if rec is not None:
+                out.append((ep, rec))
+    if limit is not None and len(out) > limit:
+        pick = np.random.default_rng(0).choice(len(out), limit, replace=False)
+        out = [out[i] for i in sorted(pick)]
+    return out
+
+
+def to_scene(ep: Episode, rec) -> Scene:
+    return Scene(
+        velocity=tuple(rec.velocity),
+        acceleration=tuple(rec.acceleration),
+        yaw_rate=rec.yaw_rate,
+        command=rec.command,
+        frames=ep.frames[rec.context_frames],
+    )
+
+
+def constant_velocity(rec, steps: int = 40, dt: float = 0.1) -> np.ndarray:
+    t = dt * np.arange(1, steps + 1)
+    v = rec.velocity
+    return np.stack([v[0] * t, v[1] * t, np.zeros_like(t)], axis=1)
+
+
+def l2_at(poses: np.ndarray, ref: np.ndarray) -> dict[str, float]:
+    d = np.linalg.norm(poses[..., :2] - ref[..., :2], axis=-1)  # (S, 40)
+    return {f"l2_{h}s": float(d[:, 10 * h - 1].mean()) for h in HORIZONS}
+
+
+def plan_all(engine, scenes, options: PlanOptions, batch: int = 32) -> list:
+    out = []
+    for i in range(0, len(scenes), batch):
+        out.extend(engine.plan(scenes[i : i + batch], options))
+    return out
+
+
+def open_loop(engine, data) -> dict:
+    scenes = [to_scene(ep, rec) for ep, rec in data]
+    refs = np.stack([rec.future for _, rec in data])
+    t = time.time()
+    plans = plan_all(engine, scenes, PlanOptions(rounds=3))
+    elapsed = time.time() - t
+    model = np.stack([r.samples[0].poses for r in plans])
+    cv = np.stack([constant_velocity(rec) for _, rec in data])
+    tok = engine.tokenizer
+    log_acc = np.stack([np.clip(tok.trajectory_to_accelerations(rec.future, rec.velocity), -4, 4) for _, rec in data])
+    model_acc = np.stack([r.samples[0].accelerations for r in plans])
+    result = {}
+    for name, poses in (("model", model), ("log", refs), ("constant_velocity", cv)):
+        subs = [score(p, ScoringScene.from_record(rec)) for p, (_, rec) in zip(poses, data, strict=True)]
+        row = {k: float(np.mean([s[k][0] for s in subs])) for k in ("pdms", "nc", "dac", "ttc", "ep", "c")}
+        row.update(l2_at(poses, refs))
+        result[name] = row
+    result["model"]["ax_error"] = float(np.abs(model_acc[..., 0] - log_acc[..., 0]).mean())
+    result["model"]["ay_error"] = float(np.abs(model_acc[..., 1] - log_acc[..., 1]).mean())
+    result["scenes"] = len(data)
+    result["plans_per_s"] = len(data) / elapsed
+    return result
+
+
+def scheduler_table(engine, data) -> list[dict]:
+    scenes = [to_scene(ep, rec) for ep, rec in data]
+    refs = np.stack([rec.future for _, rec in data])
+    rows = []
+    for name, rounds in SCHEDULER_TABLE:
+        plans = plan_all(engine, scenes, PlanOptions(scheduler=name, rounds=rounds))
+        poses = np.stack([r.samples[0].poses for r in plans])
+        l2 = l2_at(poses, refs)
+        pdms = np.mean(
+            [score(p, ScoringScene.from_record(rec))["pdms"][0] for p, (_, rec) in zip(poses, data, strict=True)]
+        )
+        rows.append(
+            {
+                "scheduler": name,
+                "rounds": rounds,
+                "mean_l2": float(np.mean(list(l2.values()))),
+                "pdms": float(pdms),
+                "rounds_used": float(np.mean([len(r.samples[0].rounds) for r in plans])),
+                **l2,
+            }
+        )
+    return rows
+
+
+# ----------------------------------------------------------------------------- closed loop
+def pure_pursuit(poses: np.ndarray, speed: float, length: float) -> tuple[float, float]:
+    """Plan (40, 3) in the ego frame -> (acceleration m/s^2, steering rad) for highway-env's bicycle."""
+    dist = np.hypot(poses[:, 0], poses[:, 1])
+    look = max(4.0, 0.6 * speed)
+    k = int(np.searchsorted(dist, look)) if dist[-1] > look else len(poses) - 1
+    x, y = poses[k, 0], poses[k, 1]
+    ld = max(np.hypot(x, y), 1e-3)
+    steer = float(np.arctan(2 * length * (y / ld) / ld))
+    v_target = float(np.hypot(*(poses[5, :2] - poses[4, :2])) / 0.1)  # the plan's speed at 0.5 s
+    return float(np.clip((v_target - speed) / 0.5, -5.0, 5.0)), float(np.clip(steer, -np.pi / 4, np.pi / 4))
+
+
+def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0) -> dict:
+    from .collect import EGO_COLOUR, ego_frame_image, install_expert, make_env
+
+    env, config = make_env(scenario)
+    env.reset(seed=seed)
+    u = env.unwrapped
+    if policy == "expert":
+        install_expert(env)
+    u.vehicle.color = EGO_COLOUR
+    cfg = engine.cfg
+    tokens: deque = deque(maxlen=cfg.n_context_frames)
+    plan, plan_step = None, 0
+    crashed = offroad = False
+    dist, speeds, steps = 0.0, [], int(min(seconds, config["duration"]) / 0.1)
+    for step in range(steps):
+        v = u.vehicle
+        if step % 5 == 0:
+            tokens.append(engine.encode_frames(ego_frame_image(env.render(), v.heading)[None])[0])
+        action = np.zeros(2, dtype=np.float32)
+        if policy == "model":
+            if step % 5 == 0 and len(tokens) == cfg.n_context_frames:
+                vel = to_ego(np.asarray(v.velocity), np.zeros(2), v.heading)
+                scene = Scene(velocity=tuple(vel), command=_command(v), frame_tokens=np.stack(tokens))
+                plan, plan_step = engine.plan([scene], PlanOptions(rounds=3))[0].samples[0].poses, step
+            if plan is not None:
+                # the rest of the plan, seen from where the car should be now
+                rest = plan if step == plan_step else _reframe(plan, step - plan_step)
+                acc, steer = pure_pursuit(rest, v.speed, v.LENGTH / 2)
+                action = np.array([acc / 5.0, steer / (np.pi / 4)], dtype=np.float32)
+        _, _, terminated, truncated, _ = env.step(action)
+        v = u.vehicle
+        dist += v.speed * 0.1
+        speeds.append(v.speed)
+        crashed |= bool(v.crashed)
+        offroad |= not bool(v.on_road)
+        if terminated or truncated or crashed:
+            break
+    env.close()
+    return {
+        "collision": crashed,
+        "offroad": offroad,
+        "progress_m": dist,
+        "mean_speed": float(np.mean(speeds)),
+        "seconds": len(speeds) * 0.1,
+    }
+
+
+def _command(vehicle) -> str:
+    """A navigation command from the road ahead: the heading change of the current lane over the
+    next 4 s of driving (ego frame: counter-clockwise positive), as the logs' commands are made."""
+    lane = vehicle.lane
+    s, _ = lane.local_coordinates(vehicle.position)
+    turn = -((lane.heading_at(s + 4 * max(vehicle.speed, 1.0)) - lane.heading_at(s) + np.pi) % (2 * np.pi) - np.pi)
+    return "left" if turn > 0.35 else "right" if turn < -0.35 else "straight"
+
+
+def _reframe(plan: np.ndarray, k: int) -> np.ndarray:
+    """The plan's poses after step k, in the frame of its pose k-1 (where the car should be now)."""
+    origin = plan[k - 1]
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    d = plan[k:, :2] - origin[:2]
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], plan[k:, 2] - origin[2]], axis=1)
+
+
+def closed_loop(engine, logs: str, per_scenario: int) -> dict:
+    from .collect import SCENARIOS
+
+    seeds = sorted({int(p.stem.rsplit("-", 1)[1]) for p in episodes(logs, "test")})[:per_scenario]
+    out = {}
+    for policy in ("model", "expert", "constant_velocity"):
+        runs = [drive(engine, sc, seed, policy) for sc in SCENARIOS for seed in seeds]
+        out[policy] = {
+            "episodes": len(runs),
+            "collision_rate": float(np.mean([r["collision"] for r in runs])),
+            "offroad_rate": float(np.mean([r["offroad"] for r in runs])),
+            "progress_m": float(np.mean([r["progress_m"] for r in runs])),
+            "mean_speed": float(np.mean([r["mean_speed"] for r in runs])),
+        }
+    return out
+
+
+# ----------------------------------------------------------------------------- world model, surprise
+def world_model(engine, data, out_dir: Path, n_strip: int = 3) -> dict:
+    acc, psnr = [], []
+    strips = []
+    for i, (ep, rec) in enumerate(data):
+        real = _resized(ep.frames[rec.future_frames], engine.cfg)
+        (r,) = engine.imagine([to_scene(ep, rec)], [Actions(trajectory=rec.future)], EditOptions(rounds=2))
+        real_tokens = engine.encode_frames(real)
+        acc.append(float((r.future_tokens == real_tokens).mean()))
+        mse = ((r.frames.astype(float) - real.astype(float)) ** 2).mean()
+        psnr.append(float(10 * np.log10(255.0**2 / max(mse, 1e-6))))
+        if i < n_strip:
+            strips.append(np.concatenate([np.concatenate(list(real), 1), np.concatenate(list(r.frames), 1)], 0))
+    if strips:
+        from PIL import Image
+
+        Image.fromarray(np.concatenate(strips, 0)).save(out_dir / "imagined_vs_real.png")
+    return {"token_accuracy": float(np.mean(acc)), "psnr_db": float(np.mean(psnr)), "scenes": len(data)}
+
+
+def _resized(frames: np.ndarray, cfg) -> np.ndarray:
+    from PIL import Image
+
+    if frames.shape[1:3] == (cfg.image_height, cfg.image_width):
+        return frames
+    return np.stack(
+        [np.asarray(Image.fromarray(f).resize((cfg.image_width, cfg.image_height), Image.BILINEAR)) for f in frames]
+    )
+
+
+def surprise_sweep(engine, data) -> dict:
+    s_all, p_all, per_scene = [], [], []
+    tok = engine.tokenizer
+    for ep, rec in data:
+        (r,) = engine.surprise(
+            [to_scene(ep, rec)],
+            [Actions(trajectory=rec.future)],
+            [[LateralShift(o) for o in OFFSETS]],
+            EditOptions(rounds=1),
+        )
+        scene = ScoringScene.from_record(rec)
+        shifted = np.stack([tok.shift_laterally(rec.future, o) for o in OFFSETS])
+        shifted[..., 2] = rec.future[None, :, 2]
+        pdms = score(shifted, scene)["pdms"]
+        s_all += list(r.overall)
+        p_all += list(pdms)
+        if np.ptp(pdms) > 0 and np.ptp(r.overall) > 0:
+            per_scene.append(spearmanr(r.overall, pdms).statistic)
+    pooled = spearmanr(s_all, p_all).statistic
+    return {
+        "spearman_pooled": float(pooled),
+        "spearman_per_scene_mean": float(np.mean(per_scene)) if per_scene else None,
+        "scenes": len(data),
+        "offsets_m": list(OFFSETS),
+        "surprise_when_pdms0": float(np.mean([s for s, p in zip(s_all, p_all, strict=True) if p == 0] or [np.nan])),
+        "surprise_when_pdms1": float(np.mean([s for s, p in zip(s_all, p_all, strict=True) if p == 1] or [np.nan])),
+    }
+
+
+def loss_plot(run: Path, out_dir: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = sorted(run.glob("*.jsonl"))
+    if not files:
+        return
+    fig, axes = plt.subplots(1, len(files), figsize=(5 * len(files), 3.5), squeeze=False)
+    for ax, f in zip(axes[0], files, strict=True):
+        rows = [json.loads(line) for line in f.read_text().splitlines()]
+        keys = [k for k in rows[-1] if k not in ("step", "time_s", "lr", "codes_in_batch")]
+        for k in keys:
+            ax.plot([r["step"] for r in rows if k in r], [r[k] for r in rows if k in r], label=k)
+        ax.set_title(f.stem)
+        ax.set_yscale("log")
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(out_dir / "loss_curves.png", dpi=90)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", default="checkpoints/default")
+    ap.add_argument("--logs", default="data/logs")
+    ap.add_argument("--run", default="runs/default")
+    ap.add_argument("--out", default="runs/default/eval")
+    ap.add_argument("--every", type=int, default=4, help="take every k-th frame of each test episode as a scene")
+    ap.add_argument("--limit", type=int, default=400)
+    ap.add_argument("--closed-loop-seeds", type=int, default=2, help="test episodes per scenario")
+    ap.add_argument("--skip", nargs="*", default=[], choices=["closed_loop", "schedulers", "world", "surprise"])
+    args = ap.parse_args(argv)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(0)
+    engine = load_checkpoint(args.checkpoint)
+    data = test_scenes(engine, args.logs, "test", args.every, args.limit)
+    report: dict = {"checkpoint": engine.checkpoint_id, "scenes": len(data)}
+    t = time.time()
+    report["open_loop"] = open_loop(engine, data)
+    _print_open_loop(report["open_loop"])
+    if "schedulers" not in args.skip:
+        report["schedulers"] = scheduler_table(engine, data[: min(len(data), 200)])
+        _print_rows("scheduler table", report["schedulers"], ["scheduler", "rounds", "mean_l2", "pdms", "rounds_used"])
+    small = data[:: max(1, len(data) // 40)][:40]
+    if "world" not in args.skip:
+        report["world_model"] = world_model(engine, small, out_dir)
+        print("world model:", report["world_model"])
+    if "surprise" not in args.skip:
+        report["surprise"] = surprise_sweep(engine, small)
+        print("surprise:", report["surprise"])
+    if "closed_loop" not in args.skip:
+        report["closed_loop"] = closed_loop(engine, args.logs, args.closed_loop_seeds)
+        _print_rows(
+            "closed loop",
+            [{"policy": k, **v} for k, v in report["closed_loop"].items()],
+            ["policy", "episodes", "collision_rate", "offroad_rate", "progress_m", "mean_speed"],
+        )
+    report["seconds"] = time.time() - t
+    loss_plot(Path(args.run), out_dir)
+    (out_dir / "report.json").write_text(json.dumps(report, indent=1))
+    print(f"wrote {out_dir / 'report.json'}")
+
+
+def _print_open_loop(r: dict) -> None:
+    _print_rows(
+        f"open loop ({r['scenes']} test scenes)",
+        [{"method": k, **v} for k, v in r.items() if isinstance(v, dict)],
+        ["method", "l2_1s", "l2_2s", "l2_3s", "l2_4s", "pdms", "nc", "dac", "ttc", "ep", "c"],
+    )
+
+
+def _print_rows(title: str, rows: list[dict], cols: list[str]) -> None:
+    print(f"\n{title}")
+    print("  ".join(f"{c:>18}" for c in cols))
+    for r in rows:
+        print("  ".join(f"{r[c]:>18.3f}" if isinstance(r.get(c), float) else f"{r.get(c)!s:>18}" for c in cols))
+
+
+if __name__ == "__main__":
+    main()
