@@ -51,7 +51,7 @@ RUN ?= runs/default
 data: setup-train
 	$(PY) -m training.collect --out data/logs --episodes 40
 train: setup-train
-	$(PY) -m training.vq --logs data/logs --run $(RUN) --steps 800 --batch 16
+	$(PY) -m training.vq --logs data/logs --run $(RUN) --steps 1500 --batch 16
 	$(PY) -m training.dataset --logs data/logs --run $(RUN)
 	$(PY) -m training.train --run $(RUN) --stage all --out $(RUN)/checkpoint
 evaluate: setup-train

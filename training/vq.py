@@ -2,7 +2,8 @@
 
     python -m training.vq --logs data/logs --run runs/default --steps 1500
 
-L1 + L2 reconstruction plus the VQ codebook/commitment losses, AdamW, bf16 autocast on CPU,
+L1 + L2 reconstruction (pixels of lane markings and vehicles weighted 21x against the empty
+background) plus the VQ codebook/commitment losses, AdamW, bf16 autocast on CPU,
 resumable from ``<run>/vq_state.pt``; the loss curve goes to ``<run>/vq.jsonl``. Dead codes are
 restarted from the current batch's encodings every 100 steps, so the codebook stays in use.
 """
@@ -26,6 +27,10 @@ from .common import RunLog, cosine_lr, load_state, save_state, seed_everything
 from .logs import Episode, episodes
 
 
+FOREGROUND_WEIGHT = 20.0
+BACKGROUND = 100 / 127.5 - 1  # highway-env's grey, in [-1, 1]
+
+
 def load_frames(logs: str, split: str) -> np.ndarray:
     return np.concatenate([Episode.load(p).frames for p in episodes(logs, split)])
 
@@ -36,10 +41,11 @@ def reconstruction_stats(vq: VQVAE, frames: np.ndarray, batch: int = 64) -> dict
     with torch.inference_mode():
         for i in range(0, len(frames), batch):
             x = torch.from_numpy(frames[i : i + batch])
+            target = (vq.prepare(x) + 1) * 127.5  # the frames at the model's size, (B, 3, H, W)
             ids = vq.encode(x)
-            rec = vq.decode(ids)
+            rec = vq.decode(ids).permute(0, 3, 1, 2).float()
             used.update(ids.flatten().tolist())
-            mse.append(((rec.float() - x.float()) ** 2).mean((1, 2, 3)))
+            mse.append(((rec - target) ** 2).mean((1, 2, 3)))
     mse_all = torch.cat(mse)
     psnr = (10 * torch.log10(255.0**2 / mse_all.clamp_min(1e-6))).mean()
     return {"psnr_db": float(psnr), "codes_used": len(used), "codebook": vq.cfg.codebook_size}
@@ -71,7 +77,11 @@ def train_vq(
         with torch.autocast("cpu", dtype=torch.bfloat16):
             rec, ids, vq_loss = vq(x)
         rec = rec.float()
-        loss = F.l1_loss(rec, x) + F.mse_loss(rec, x) + vq_loss
+        # the frames are mostly empty background: weight the pixels that carry the scene (lane
+        # markings, vehicles) so the codebook spends itself on them
+        w = 1.0 + FOREGROUND_WEIGHT * ((x - BACKGROUND).abs().amax(1, keepdim=True) > 0.08).float()
+        err = rec - x
+        loss = (w * (err.abs() + err.pow(2))).mean() / w.mean() + vq_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(vq.parameters(), 1.0)
