@@ -93,15 +93,8 @@ async def _load(state: ServiceState) -> None:
         engine = await loop.run_in_executor(state.batcher.executor, state.runner.load)
         if state.settings.warmup:
             await loop.run_in_executor(state.batcher.executor, state.runner.warmup)
-        state.metrics.model_info.info(
-            {
-                "name": engine.name,
-                "checkpoint": engine.checkpoint_id,
-                "preset": str(engine.cfg.name),
-                "dtype": str(engine.dtype),
-                "device": str(engine.device),
-            }
-        )
+        d = engine.describe()
+        state.metrics.model_info.info({k: str(d[k]) for k in ("name", "checkpoint", "device", "dtype")})
         state.ready = True
         log.info("ready: %s on %s (%s)", engine.name, engine.device, engine.dtype)
     except Exception as e:  # noqa: BLE001 - reported by /readyz, logged here

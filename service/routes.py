@@ -167,13 +167,8 @@ async def model_info(state: State) -> Any:
     """The loaded model: config, presets, schedulers with their parameter schemas, limits."""
     eng, s = state.engine, state.settings
     return {
-        "name": eng.name,
-        "checkpoint": eng.checkpoint_id,
-        "device": str(eng.device),
-        "dtype": str(eng.dtype).replace("torch.", ""),
-        "config": eng.cfg.to_dict(),
+        **eng.describe(),
         "presets": sorted(PRESETS),
-        "card": eng.card,
         "schedulers": {
             name: {"description": cls.description, "parameters": cls.parameters()} for name, cls in REGISTRY.items()
         },

@@ -15,6 +15,14 @@ from schedulers import DEFAULT_SCHEDULER, REGISTRY, make_scheduler
 
 STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
+
+def strict_with_example(example: dict) -> ConfigDict:
+    """The strict config, with a request example for the OpenAPI document."""
+    return ConfigDict(**STRICT, json_schema_extra={"examples": [example]})
+
+
+EXAMPLE_SCENE = {"frame_tokens": [[0] * 128] * 3, "ego": {"velocity": [12.0, 0.0]}, "command": "straight"}
+
 Pair = Annotated[list[float], Field(min_length=2, max_length=2)]
 
 
@@ -107,18 +115,11 @@ class PlanInclude(BaseModel):
 
 
 class PlanRequest(BaseModel):
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        strict=True,
-        json_schema_extra={
-            "examples": [
-                {
-                    "scene": {"frame_tokens": [[0] * 128] * 3, "ego": {"velocity": [12.0, 0.0]}, "command": "straight"},
-                    "options": {"scheduler": "replace_confidence", "rounds": 3, "seed": 7},
-                }
-            ]
-        },
+    model_config = strict_with_example(
+        {
+            "scene": EXAMPLE_SCENE,
+            "options": {"scheduler": "replace_confidence", "rounds": 3, "seed": 7},
+        }
     )
     scene: SceneIn | None = None
     scenes: list[SceneIn] | None = Field(None, min_length=1, max_length=1024)
@@ -137,18 +138,11 @@ class PlanRequest(BaseModel):
 
 
 class ImagineRequest(BaseModel):
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        strict=True,
-        json_schema_extra={
-            "examples": [
-                {
-                    "scene": {"frame_tokens": [[0] * 128] * 3, "ego": {"velocity": [12.0, 0.0]}},
-                    "actions": {"accelerations": [[0.0, 0.0]] * 40},
-                }
-            ]
-        },
+    model_config = strict_with_example(
+        {
+            "scene": EXAMPLE_SCENE,
+            "actions": {"accelerations": [[0.0, 0.0]] * 40},
+        }
     )
     scene: SceneIn
     actions: ActionsIn | None = Field(None, description="omit to imagine the model's own plan")
@@ -159,18 +153,11 @@ class ImagineRequest(BaseModel):
 
 
 class SurpriseRequest(BaseModel):
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        strict=True,
-        json_schema_extra={
-            "examples": [
-                {
-                    "scene": {"frame_tokens": [[0] * 128] * 3, "ego": {"velocity": [12.0, 0.0]}},
-                    "lateral_offsets": [-3.0, -1.5, 1.5, 3.0],
-                }
-            ]
-        },
+    model_config = strict_with_example(
+        {
+            "scene": EXAMPLE_SCENE,
+            "lateral_offsets": [-3.0, -1.5, 1.5, 3.0],
+        }
     )
     scene: SceneIn
     factual: ActionsIn | None = Field(None, description="omit to use the model's own plan")

@@ -141,11 +141,9 @@ class Trainer:
             return out
         out["dec"] = F.cross_entropy(m.logits(m.decision_head, h[:, L.starts["decision_query"]]), d.decision[idx])
         out["s"] = F.cross_entropy(m.logits(m.special_head, h[:, L.starts["ego"]]), p["nav"][:, 0])
-        probs = logits.softmax(-1)
-        support = self.tok.mode_support(probs.detach(), iters=6)
-        local = probs * support
-        local = local / local.sum(-1, keepdim=True).clamp_min(1e-12)
-        acc = local @ self.tok.prototypes.float()  # (B, 40, 2), differentiable
+        # mode-aware decoding: the support is chosen without gradient, the renormalised
+        # expectation inside it is differentiable
+        acc = self.tok.mode_aware(logits.softmax(-1), iters=6).float()  # (B, 40, 2)
         out["acc"] = F.l1_loss(acc, d.accel[idx])
         poses = self.tok.integrate(acc, d.ego[idx, :2])
         out["traj"] = F.l1_loss(poses[..., :2], d.future[idx, :, :2])
@@ -314,7 +312,7 @@ def main(argv=None) -> None:
     ap.add_argument("--run", default="runs/default")
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--stage", default="all", choices=["1", "2", "3", "all"])
-    ap.add_argument("--steps", type=int, nargs=3, default=[300, 1400, 700], help="steps of stages 1, 2, 3")
+    ap.add_argument("--steps", type=int, nargs=3, default=[250, 1200, 550], help="steps of stages 1, 2, 3")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="after stage 3, write the checkpoint here")
     args = ap.parse_args(argv)

@@ -1,0 +1,109 @@
+"""Write the default checkpoint with its model card (data, commands, seeds, training time and every
+evaluation figure) into config.json, and the same card as Markdown beside it.
+
+    python -m training.card --run runs/default --out checkpoints/default
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from .train import export
+
+COMMANDS = [
+    "python -m training.collect --out data/logs --episodes 40 --workers 2",
+    "python -m training.vq --logs data/logs --run runs/default --steps 1500 --batch 16",
+    "python -m training.dataset --logs data/logs --run runs/default",
+    "python -m training.train --run runs/default --stage all --out runs/default/checkpoint",
+    "python -m training.evaluate --checkpoint runs/default/checkpoint --logs data/logs --run runs/default "
+    "--out runs/default/eval",
+    "python -m training.card --run runs/default --out checkpoints/default",
+]
+
+
+def build_card(run: Path) -> dict:
+    read = lambda name: json.loads((run / name).read_text()) if (run / name).exists() else None  # noqa: E731
+    train = read("train_report.json") or {}
+    return {
+        "name": "discrete-wam-tiny",
+        "trained": True,
+        "data": "highway-env 1.12.1 logs driven by the IDM + MOBIL expert: highway (sparse, dense, 3-lane), "
+        "merge, roundabout, racetrack; 40 episodes each (seeds 0-39), split by seed (0 mod 10 test, "
+        "1 mod 10 val); camera: bird's-eye render rotated to the ego, 128x256, 4 px/m, 2 Hz",
+        "commands": COMMANDS,
+        "seeds": {"collection": "episode seed", "training": 0},
+        "training_seconds": {
+            k: round(v["seconds"]) for k, v in train.items() if isinstance(v, dict) and "seconds" in v
+        },
+        "training_steps": {k: v["steps"] for k, v in train.items() if isinstance(v, dict) and "steps" in v},
+        "vq_eval": read("vq_eval.json"),
+        "evaluation": read("eval/report.json"),
+    }
+
+
+def markdown(card: dict) -> str:
+    lines = [f"# {card['name']}", "", card["data"], "", "## Commands", ""]
+    lines += [f"    {c}" for c in card["commands"]]
+    lines += ["", "## Training", "", f"steps {card['training_steps']}, seconds {card['training_seconds']}", ""]
+    ev = card.get("evaluation") or {}
+    if ev.get("open_loop"):
+        lines += [
+            "## Open loop (test split)",
+            "",
+            "| method | L2 1 s | L2 2 s | L2 3 s | L2 4 s | PDMS |",
+            "|---|---|---|---|---|---|",
+        ]
+        for name in ("model", "log", "constant_velocity"):
+            r = ev["open_loop"][name]
+            lines.append(
+                f"| {name} | {r['l2_1s']:.2f} | {r['l2_2s']:.2f} | {r['l2_3s']:.2f} | {r['l2_4s']:.2f} | "
+                f"{r['pdms']:.3f} |"
+            )
+    if ev.get("schedulers"):
+        lines += ["", "## Schedulers", "", "| scheduler | rounds | mean L2 | PDMS |", "|---|---|---|---|"]
+        lines += [
+            f"| {r['scheduler']} | {r['rounds']} | {r['mean_l2']:.3f} | {r['pdms']:.3f} |" for r in ev["schedulers"]
+        ]
+    if ev.get("closed_loop"):
+        lines += [
+            "",
+            "## Closed loop",
+            "",
+            "| policy | collisions | off-road | progress m | mean speed |",
+            "|---|---|---|---|---|",
+        ]
+        for k, r in ev["closed_loop"].items():
+            lines.append(
+                f"| {k} | {r['collision_rate']:.2f} | {r['offroad_rate']:.2f} | {r['progress_m']:.0f} | "
+                f"{r['mean_speed']:.1f} |"
+            )
+    for key in ("world_model", "surprise"):
+        if ev.get(key):
+            lines += ["", f"## {key.replace('_', ' ')}", "", "```", json.dumps(ev[key], indent=1), "```"]
+    if card.get("shortfalls"):
+        lines += ["", "## Where it falls short", ""] + [f"- {s}" for s in card["shortfalls"]]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--run", default="runs/default")
+    ap.add_argument("--out", default="checkpoints/default")
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--shortfalls", default=None, help="JSON list of sentences for the card")
+    args = ap.parse_args(argv)
+    from model_core import ModelConfig
+
+    run = Path(args.run)
+    card = build_card(run)
+    if args.shortfalls:
+        card["shortfalls"] = json.loads(Path(args.shortfalls).read_text())
+    export(ModelConfig.from_name(args.preset), run, Path(args.out), card)
+    (Path(args.out).parent / "MODEL_CARD.md").write_text(markdown(card))
+    print(f"wrote {args.out} and {Path(args.out).parent / 'MODEL_CARD.md'}")
+
+
+if __name__ == "__main__":
+    main()
