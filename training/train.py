@@ -275,8 +275,8 @@ def run_stage(stage: int, cfg: ModelConfig, run: Path, steps: int, seed: int) ->
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
         for k, v in parts.items():
-            key = f"{task}.{k}"
-            running[key] = 0.9 * running.get(key, float(v)) + 0.1 * float(v)
+            key, value = f"{task}.{k}", v.item()
+            running[key] = 0.9 * running.get(key, value) + 0.1 * value
         if (step + 1) % 20 == 0 or step + 1 == steps:
             log.write(step + 1, lr=opt.param_groups[0]["lr"], **running)
         if (step + 1) % 200 == 0 or step + 1 == steps:

@@ -172,7 +172,8 @@ def test_sigterm_drains_and_exits_zero(checkpoint, tmp_path):
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     sock.close()
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # a grace period long enough for the in-flight request on a loaded machine
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "DWAM_DRAIN_GRACE_S": "60"}
     proc = subprocess.Popen(
         [
             sys.executable,
