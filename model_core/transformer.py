@@ -118,7 +118,10 @@ class KVCache:
         return self.k[layer][:, :, :end], self.v[layer][:, :, :end]
 
     def select(self, rows: Tensor) -> KVCache:
-        """A new cache whose row i is row ``rows[i]`` of this one (expand over samples)."""
+        """A cache whose row i is row ``rows[i]`` of this one (expand over samples); the cache
+        itself when ``rows`` is the identity, so one sample per request copies nothing."""
+        if len(rows) == self.batch and torch.equal(rows.cpu(), torch.arange(self.batch)):
+            return self
         return KVCache(
             [k.index_select(0, rows) for k in self.k], [v.index_select(0, rows) for v in self.v], self.length
         )
