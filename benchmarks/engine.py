@@ -165,8 +165,14 @@ def bench_our_prefill(eng: WorldActionModel, tokens: int, repeats: int) -> dict:
 
 
 MEMORY_SCRIPT = r"""
-import json, resource, sys, time, torch
+import json, sys, time, torch
 sys.path.insert(0, {root!r})
+def hwm_mib():
+    # VmHWM, not ru_maxrss: Linux keeps ru_maxrss across exec, so a child of a big parent would
+    # report the parent's peak
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
 from model_core import ModelConfig, build_model, save_checkpoint, load_checkpoint, PlanOptions
 from benchmarks.engine import scenes
 mode, path = sys.argv[1], sys.argv[2]
@@ -176,11 +182,11 @@ if mode == "save":
     t = time.perf_counter(); save_checkpoint(m, path, dtype=torch.bfloat16); out["save_s"] = time.perf_counter() - t
 else:
     t = time.perf_counter(); eng = load_checkpoint(path, dtype="bf16"); out["load_s"] = time.perf_counter() - t
-    out["rss_after_load_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["rss_after_load_mib"] = hwm_mib()
     # planning touches every weight of the backbone and heads, so the peak counts them all
     for batch in (1, 8)[: int(sys.argv[3])]:
         eng.plan(scenes(eng.cfg, batch), PlanOptions(rounds=3))
-out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+out["peak_rss_mib"] = hwm_mib()
 print(json.dumps(out))
 """
 
@@ -311,7 +317,7 @@ def main() -> None:
                     f"{p['memory']['save']['save_s']:.1f} / {p['memory']['save']['peak_rss_mib']:.0f}",
                 ],
                 [
-                    "load (s) / peak RSS (MiB)",
+                    "load (s) / peak RSS with a plan (MiB)",
                     f"{p['memory']['load']['load_s']:.2f} / {p['memory']['load']['peak_rss_mib']:.0f}",
                 ],
             ],

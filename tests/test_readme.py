@@ -29,8 +29,11 @@ def test_cli_example_from_the_readme(tmp_path):
     scene, answer, png = tmp_path / "scene.json", tmp_path / "answer.json", tmp_path / "plan.png"
     run = [sys.executable, "-m", "service.cli"]
     subprocess.run([*run, "example-scene", "--out", str(scene), "--checkpoint", str(ck)], cwd=ROOT, check=True)
-    subprocess.run([*run, "plan", str(scene), "--checkpoint", str(ck), "--out", str(answer), "--png", str(png)],
-                   cwd=ROOT, check=True)
+    subprocess.run(
+        [*run, "plan", str(scene), "--checkpoint", str(ck), "--out", str(answer), "--png", str(png)],
+        cwd=ROOT,
+        check=True,
+    )
     body = json.loads(answer.read_text())
     assert len(body["results"][0]["samples"][0]["poses"]) == 40 and png.stat().st_size > 0
     bad = tmp_path / "bad.json"
