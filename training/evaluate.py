@@ -342,7 +342,8 @@ def main(argv=None) -> None:
     report["open_loop"] = open_loop(engine, data)
     _print_open_loop(report["open_loop"])
     if "schedulers" not in args.skip:
-        report["schedulers"] = scheduler_table(engine, data[:: max(1, len(data) // 200)][:200])  # all scenarios
+        spread = np.unique(np.linspace(0, len(data) - 1, min(len(data), 200)).round().astype(int))
+        report["schedulers"] = scheduler_table(engine, [data[i] for i in spread])  # every scenario
         _print_rows("scheduler table", report["schedulers"], ["scheduler", "rounds", "mean_l2", "pdms", "rounds_used"])
     small = data[:: max(1, len(data) // 40)][:40]
     if "world" not in args.skip:
