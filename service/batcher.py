@@ -1,9 +1,11 @@
 """Dynamic batching per call kind on an asyncio loop, model work on one worker thread.
 
-Each kind has a bounded queue. A collector takes the first waiting item, then keeps taking
-until ``max_batch_size`` items or ``max_wait_ms`` have passed, drops items whose caller has
-gone or whose deadline has passed (answering them), and runs the batch on the single model
-thread. A full queue refuses at once (``QueueFull``), so overload is answered quickly.
+Each kind has a bounded queue. A collector takes the first waiting item and everything queued
+behind it; while the model thread is busy it also waits up to ``max_wait_ms`` for more (up to
+``max_batch_size``), while it is idle it starts at once, so a lone request pays no batching
+delay. It drops items whose caller has gone or whose deadline has passed (answering them) and
+runs the batch on the single model thread. A full queue refuses at once (``QueueFull``), so
+overload is answered quickly.
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ class Batcher:
         self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dwam-model")
         self.tasks: list[asyncio.Task] = []
         self.in_flight = 0  # items submitted and not yet answered
+        self.running = 0  # batches on the model thread or waiting for it
         self.batch_seconds = 0.05  # running estimate of one batch's compute time, for Retry-After
 
     def start(self) -> None:
@@ -97,7 +100,7 @@ class Batcher:
                 except asyncio.QueueEmpty:
                     pass
                 left = end - time.monotonic()
-                if left <= 0:
+                if left <= 0 or self.running == 0:  # an idle model: waiting would only add latency
                     break
                 # wait on an event, not on q.get(): a cancelled get could drop an item
                 self.arrived[kind].clear()
@@ -117,10 +120,13 @@ class Batcher:
             if not live:
                 continue
             started = time.monotonic()
+            self.running += 1
             try:
                 results = await loop.run_in_executor(self.executor, self.runner.run, kind, [e.item for e in live])
             except Exception as exc:  # noqa: BLE001 - every caller of the batch gets the error
                 results = [exc] * len(live)
+            finally:
+                self.running -= 1
             compute = time.monotonic() - started
             self.batch_seconds = 0.8 * self.batch_seconds + 0.2 * compute
             for e, r in zip(live, results, strict=True):
