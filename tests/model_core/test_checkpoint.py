@@ -4,7 +4,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from model_core import CheckpointError, ModelConfig, build_model, load_checkpoint, save_checkpoint
+from model_core import CheckpointError, build_model, load_checkpoint, save_checkpoint
 from model_core.checkpoint import MANIFEST_FILE, load_model, sha256_file
 
 
@@ -155,4 +155,3 @@ def test_unexpected_tensor_is_named(tmp_path, model):
     _rewrite_manifest(d)
     with pytest.raises(CheckpointError, match="unexpected tensor 'extra.weight'"):
         load_model(d)
-    assert isinstance(ModelConfig, type)

@@ -1,7 +1,6 @@
 import pytest
 import torch
 
-from model_core import ModelConfig
 from model_core.layouts import LAYOUTS, Layout, policy_layout, world_layout, world_policy_layout
 from model_core.transformer import Transformer
 
@@ -157,4 +156,4 @@ def test_modes_are_built_in_one_place(test_cfg):
     for name, fn in LAYOUTS.items():
         L = fn(test_cfg)
         assert L.mask().shape == (L.length, L.length) and L.positions().shape == (3, L.length)
-        assert isinstance(ModelConfig, type) and L.mode == name
+        assert L.mode == name and L.length == sum(seg.length for seg in L.segments)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from model_core import VQVAE, ModelConfig
+from model_core import ModelConfig
 from model_core.model import build_model
 
 
@@ -71,4 +71,3 @@ def test_codebook_is_l2_normalised_in_lookup(vq):
     with torch.no_grad():
         vq.codebook.weight.div_(3.0)
     assert torch.equal(ids, ids2)
-    assert isinstance(vq, VQVAE)
