@@ -76,7 +76,7 @@ def test_seeds_are_per_request(engine, test_cfg):
     b = engine.plan([scene], PlanOptions(seed=1, rounds=1))[0].samples[0]
     c = engine.plan([scene], PlanOptions(seed=2, rounds=1))[0].samples[0]
     assert np.array_equal(a.action_tokens, b.action_tokens) and np.array_equal(a.poses, b.poses)
-    assert not np.array_equal(a.probabilities if a.probabilities is not None else a.confidence, c.confidence)
+    assert not np.array_equal(a.confidence, c.confidence)  # another seed, other initial noise
 
 
 def test_given_decision_and_sampling(engine, test_cfg):
