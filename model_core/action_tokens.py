@@ -104,12 +104,6 @@ class ActionTokenizer:
         out = torch.zeros(*ids.shape[:-1], self.vocab, dtype=torch.float64)
         return out.scatter_add_(-1, ids, w)
 
-    def hard_tokens(self, accel: Tensor) -> Tensor:
-        """(..., 2) -> (...,) the nearest prototype's id."""
-        a = accel.to(torch.float64).clamp(-self.accel_max, self.accel_max)
-        idx = ((a + self.accel_max) / self.step).round().long()
-        return idx[..., 0] * self.grid + idx[..., 1]
-
     def encode(self, poses, velocity) -> tuple[Tensor, Tensor]:
         """Trajectory -> (ids (n_steps, 4), weights (n_steps, 4))."""
         return self.soft_labels(torch.from_numpy(self.trajectory_to_accelerations(poses, velocity)))
@@ -118,10 +112,6 @@ class ActionTokenizer:
     def expectation(self, probs: Tensor) -> Tensor:
         """(..., V) -> (..., 2) expected acceleration under the full distribution."""
         return probs.to(torch.float64) @ self.prototypes.to(probs.device)
-
-    def token_accelerations(self, tokens: Tensor) -> Tensor:
-        """(...,) ids -> (..., 2) prototype accelerations."""
-        return self.prototypes.to(tokens.device)[tokens]
 
     def mode_aware(
         self,

@@ -515,13 +515,11 @@ class WorldActionModel:
         o_mode = [o.decoding for o in opts]
         vel = ctx.velocity.index_select(0, rows.cpu())
         accel = torch.empty(tokens.shape[0], tokens.shape[1], 2, dtype=torch.float64)
+        poses = torch.empty(tokens.shape[0], tokens.shape[1], 3, dtype=torch.float64)
         for mode in set(o_mode):
             sel = torch.tensor([j for j, i in enumerate(row_req) if o_mode[i] == mode])
-            probs = committed[sel.to(self.device)].cpu()
-            accel[sel] = (
-                self.tokenizer.expectation(probs) if mode == "expectation" else self.tokenizer.mode_aware(probs)
-            )
-        poses = self.tokenizer.integrate(accel, vel)
+            decoded = self.tokenizer.decode(committed[sel.to(self.device)].cpu(), vel[sel], mode=mode)
+            accel[sel], poses[sel] = decoded["accelerations"], decoded["poses"]
         navsim = self.tokenizer.navsim_poses(poses)
         conf = committed.gather(-1, tokens[..., None]).squeeze(-1).cpu()
         ent = normalized_entropy(committed).cpu()
