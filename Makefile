@@ -49,11 +49,12 @@ bench-service: setup checkpoint
 # the trained default, from nothing: logs, VQ-VAE, scenes, three stages, evaluation
 RUN ?= runs/default
 data: setup-train
-	$(PY) -m training.collect --out data/logs --episodes 40
+	$(PY) -m training.collect --out data/logs --episodes 80
+	$(PY) -m training.collect --out data/logs --episodes 20 --first-seed 80 --perturb
 train: setup-train
 	$(PY) -m training.vq --logs data/logs --run $(RUN) --steps 1500 --batch 16
 	$(PY) -m training.dataset --logs data/logs --run $(RUN)
-	$(PY) -m training.train --run $(RUN) --stage all --out $(RUN)/checkpoint
+	$(PY) -m training.train --run $(RUN) --stage all --steps 300 2200 1000 --out $(RUN)/checkpoint
 evaluate: setup-train
 	$(PY) -m training.evaluate --checkpoint $(RUN)/checkpoint --logs data/logs --run $(RUN) --out $(RUN)/eval
 

@@ -135,7 +135,7 @@ def decision_out(engine: WorldActionModel, index: int, probability: float) -> di
         "probability": round(float(probability), 6),
         "lateral": m.lateral,
         "longitudinal": m.longitudinal,
-        "lateral_offset_m": round(m.lateral_offset_m, 3),
+        "curvature_per_m": round(m.curvature_per_m, 5),
         "longitudinal_accel_mps2": round(m.longitudinal_accel_mps2, 3),
     }
 

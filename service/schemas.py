@@ -182,7 +182,7 @@ class DecisionOut(BaseModel):
     probability: float
     lateral: str
     longitudinal: str
-    lateral_offset_m: float
+    curvature_per_m: float
     longitudinal_accel_mps2: float
 
 

@@ -1,7 +1,7 @@
 """Write the default checkpoint with its model card (data, commands, seeds, training time and every
 evaluation figure) into config.json, and the same card as Markdown beside it.
 
-    python -m training.card --run runs/default --out checkpoints/default
+    python -m training.card --run runs/default --logs data/logs --out checkpoints/default
 """
 
 from __future__ import annotations
@@ -10,29 +10,59 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
+
 from .train import export
 
-COMMANDS = [
-    "python -m training.collect --out data/logs --episodes 40 --workers 2",
+COMMANDS = [  # the recipe from nothing (``make data train evaluate``)
+    "python -m training.collect --out data/logs --episodes 80 --workers 2",
+    "python -m training.collect --out data/logs --episodes 20 --first-seed 80 --perturb --workers 2",
     "python -m training.vq --logs data/logs --run runs/default --steps 1500 --batch 16",
     "python -m training.dataset --logs data/logs --run runs/default",
-    "python -m training.train --run runs/default --stage all --out runs/default/checkpoint",
+    "python -m training.train --run runs/default --stage all --steps 300 2200 1000 --out runs/default/checkpoint",
     "python -m training.evaluate --checkpoint runs/default/checkpoint --logs data/logs --run runs/default "
     "--out runs/default/eval",
-    "python -m training.card --run runs/default --out checkpoints/default",
+    "python -m training.card --run runs/default --logs data/logs --out checkpoints/default",
 ]
 
 
-def build_card(run: Path) -> dict:
+def describe_logs(logs: Path) -> str:
+    """What the logs hold: episodes per scenario and split, seeds, the pushed (recovery) ones."""
+    metas = []
+    for path in sorted(logs.glob("*/*.npz")):
+        with np.load(path, allow_pickle=False) as z:
+            metas.append(json.loads(str(z["meta"])))
+    if not metas:
+        return "no logs found"
+    first = metas[0]
+    scenarios = sorted({m["scenario"] for m in metas})
+    clean = [m["seed"] for m in metas if not m.get("perturbed")]
+    pushed = [m["seed"] for m in metas if m.get("perturbed")]
+    splits = {s: sum(m["split"] == s for m in metas) for s in ("train", "val", "test")}
+    text = (
+        f"highway-env logs driven by the IDM + MOBIL expert in {len(scenarios)} scenarios ({', '.join(scenarios)}): "
+        f"{len(metas)} episodes, clean driving on seeds {min(clean)}-{max(clean)}"
+    )
+    if pushed:
+        text += (
+            ", recovery driving (the expert pushed off and recovering, no push in any training future) "
+            f"on seeds {min(pushed)}-{max(pushed)}"
+        )
+    return text + (
+        f"; split by seed (0 mod 10 test, 1 mod 10 val): {splits}; evaluation on clean test episodes only; "
+        f"camera: bird's-eye render rotated to the ego, {first['image'][0]}x{first['image'][1]}, "
+        f"{first['camera_px_per_m']:g} px/m, 2 Hz"
+    )
+
+
+def build_card(run: Path, logs: Path, commands: list[str]) -> dict:
     read = lambda name: json.loads((run / name).read_text()) if (run / name).exists() else None  # noqa: E731
     train = read("train_report.json") or {}
     return {
         "name": "discrete-wam-tiny",
         "trained": True,
-        "data": "highway-env 1.12.1 logs driven by the IDM + MOBIL expert: highway (sparse, dense, 3-lane), "
-        "merge, roundabout, racetrack; 40 episodes each (seeds 0-39), split by seed (0 mod 10 test, "
-        "1 mod 10 val); camera: bird's-eye render rotated to the ego, 128x256, 4 px/m, 2 Hz",
-        "commands": COMMANDS,
+        "data": describe_logs(logs),
+        "commands": commands,
         "seeds": {"collection": "episode seed", "training": 0},
         "training_seconds": {
             k: round(v["seconds"]) for k, v in train.items() if isinstance(v, dict) and "seconds" in v
@@ -91,13 +121,16 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--run", default="runs/default")
     ap.add_argument("--out", default="checkpoints/default")
+    ap.add_argument("--logs", default="data/logs")
     ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--commands", default=None, help="JSON list of the commands as run (default: the recipe)")
     ap.add_argument("--shortfalls", default=None, help="JSON list of sentences for the card")
     args = ap.parse_args(argv)
     from model_core import ModelConfig
 
     run = Path(args.run)
-    card = build_card(run)
+    commands = json.loads(Path(args.commands).read_text()) if args.commands else COMMANDS
+    card = build_card(run, Path(args.logs), commands)
     if args.shortfalls:
         card["shortfalls"] = json.loads(Path(args.shortfalls).read_text())
     export(ModelConfig.from_name(args.preset), run, Path(args.out), card)

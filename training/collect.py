@@ -6,6 +6,11 @@ Scenarios: highway at three traffic densities, merge, roundabout, racetrack. The
 highway-env's ``IDMVehicle`` (IDM longitudinal control, MOBIL lane changes, the scenario's own
 route) put in the place of the ego, so it ignores the action passed to ``step``. Each episode is
 deterministic per seed, written atomically, and skipped when it already exists (resumable).
+With ``--perturb``, the expert's controls are pushed off now and then (the wheel taken for a
+0.1-0.3 rad/s turn, or an acceleration offset, for 0.5-2 s, deterministic per seed) and it
+recovers by itself: the logs then show the car off the lane centre or off its speed and the way
+back, states a learned policy reaches on its own in closed loop and that clean expert driving
+never shows; the pushed steps are logged, and no training scene has one in its future.
 Rendering is headless (``SDL_VIDEODRIVER=offscreen``, ``offscreen_rendering``; the ``dummy``
 driver renders black frames).
 """
@@ -80,8 +85,8 @@ def make_env(name: str):
     return env, config
 
 
-def install_expert(env) -> None:
-    """Put an IDM + MOBIL vehicle in the ego's place, keeping its lane and route."""
+def install_expert(env):
+    """Put an IDM + MOBIL vehicle in the ego's place, keeping its lane and route; returns it."""
     from highway_env.vehicle.behavior import IDMVehicle
 
     u = env.unwrapped
@@ -97,6 +102,44 @@ def install_expert(env) -> None:
     expert.color = EGO_COLOUR
     u.road.vehicles[u.road.vehicles.index(ego)] = expert
     u.controlled_vehicles[0] = expert
+    return expert
+
+
+def perturbations(seed: int, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per step (yaw rate rad/s, acceleration offset m/s^2), zero outside the pushes: one
+    push every 5-9 s, 60% of them a yaw rate of 0.1-0.3 rad/s for 0.5-1 s, the others an
+    acceleration of 1.5-3 m/s^2 for 1-2 s, either sign."""
+    rng = np.random.default_rng([seed, 7])
+    yaw, acc = np.zeros(n_steps), np.zeros(n_steps)
+    step = int(rng.uniform(3, 6) / DT)
+    while step < n_steps:
+        sign = rng.choice([-1.0, 1.0])
+        if rng.random() < 0.6:
+            n = int(rng.uniform(0.5, 1.0) / DT)
+            yaw[step : step + n] = sign * rng.uniform(0.1, 0.3)
+        else:
+            n = int(rng.uniform(1.0, 2.0) / DT)
+            acc[step : step + n] = sign * rng.uniform(1.5, 3.0)
+        step += n + int(rng.uniform(5, 9) / DT)
+    return yaw, acc
+
+
+def push(vehicle, yaw_rate: float, acceleration: float) -> None:
+    """Override what the vehicle's own controller decides, every time it decides: a yaw-rate push
+    takes the wheel (the lane controller, strong as it is, would cancel an added offset at once),
+    an acceleration push adds to the IDM's."""
+    decide = type(vehicle).act
+
+    def act(action=None):
+        decide(vehicle, action)
+        if yaw_rate:
+            # highway-env's bicycle: yaw rate = speed * sin(beta) / (L / 2), tan(steer) = 2 tan(beta);
+            # its steering turns clockwise on the y-down screen, i.e. to the car's right
+            beta = np.arcsin(np.clip(yaw_rate * vehicle.LENGTH / 2 / max(vehicle.speed, 1.0), -0.5, 0.5))
+            vehicle.action["steering"] = -float(np.arctan(2 * np.tan(beta)))
+        vehicle.action["acceleration"] += acceleration
+
+    vehicle.act = act
 
 
 def _lane_local(lane, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -156,14 +199,16 @@ def ego_frame_image(img: np.ndarray, heading: float) -> np.ndarray:
     return np.asarray(pil.crop((left, top, left + IMAGE_W, top + IMAGE_H)), dtype=np.uint8)
 
 
-def run_episode(scenario: str, seed: int) -> dict:
+def run_episode(scenario: str, seed: int, perturb: bool = False) -> dict:
     env, config = make_env(scenario)
     env.reset(seed=seed)
-    install_expert(env)
+    expert = install_expert(env)
     u = env.unwrapped
     n_steps = int(round(config["duration"] / DT))
+    yaw_push, acc_push = perturbations(seed, n_steps + 1) if perturb else (np.zeros(n_steps + 1),) * 2
     ego_rows, agent_rows, crashed, frames, frame_steps, rasters = [], [], [], [], [], []
     for step in range(n_steps + 1):
+        push(expert, yaw_push[step], acc_push[step])
         v = u.vehicle
         ego_rows.append([*v.position, v.heading, *v.velocity, v.speed])
         agents = np.full((MAX_AGENTS, 6), np.nan, dtype=np.float32)
@@ -193,6 +238,7 @@ def run_episode(scenario: str, seed: int) -> dict:
         "camera_ego_px": list(EGO_PX),
         "image": [IMAGE_H, IMAGE_W],
         **RASTER,
+        "perturbed": perturb,
         "env": SCENARIOS[scenario]["env"],
         "config": SCENARIOS[scenario]["config"],
     }
@@ -201,6 +247,7 @@ def run_episode(scenario: str, seed: int) -> dict:
         "ego": np.array(ego_rows),
         "agents": np.stack(agent_rows),
         "crashed": np.array(crashed),
+        "perturbed": (yaw_push != 0)[: len(crashed)] | (acc_push != 0)[: len(crashed)],
         "frame_steps": np.array(frame_steps),
         "frames": np.stack(frames),
         "drivable": np.stack(rasters),
@@ -211,13 +258,13 @@ def episode_path(root: Path, scenario: str, seed: int) -> Path:
     return root / split_of(seed) / f"{scenario}-{seed:05d}.npz"
 
 
-def _job(args: tuple[str, int, str]) -> tuple[str, int, int]:
-    scenario, seed, root = args
+def _job(args: tuple[str, int, str, bool]) -> tuple[str, int, int]:
+    scenario, seed, root, perturb = args
     path = episode_path(Path(root), scenario, seed)
     if path.exists():
         return scenario, seed, -1
     np.random.seed(seed)
-    data = run_episode(scenario, seed)
+    data = run_episode(scenario, seed, perturb)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **data)
@@ -231,11 +278,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--episodes", type=int, default=40, help="episodes per scenario")
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
+    ap.add_argument("--perturb", action="store_true", help="push the expert off now and then (recovery data)")
     ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
-    jobs = [(sc, args.first_seed + k, args.out) for k in range(args.episodes) for sc in args.scenarios]
+    jobs = [(sc, args.first_seed + k, args.out, args.perturb) for k in range(args.episodes) for sc in args.scenarios]
     steps = 0
     with mp.get_context("spawn").Pool(args.workers) as pool, tqdm(total=len(jobs), desc="episodes") as bar:
         for scenario, seed, n in pool.imap_unordered(_job, jobs):

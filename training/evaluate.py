@@ -46,6 +46,7 @@ SCHEDULER_TABLE = [
 ]
 HORIZONS = (1, 2, 3, 4)
 OFFSETS = (-6.0, -4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0, 6.0)
+FRAME_S = 0.5  # camera frames at 2 Hz
 
 
 def test_scenes(engine, logs: str, split: str, every: int, limit: int | None):
@@ -53,6 +54,8 @@ def test_scenes(engine, logs: str, split: str, every: int, limit: int | None):
     out = []
     for p in episodes(logs, split):
         ep = Episode.load(p)
+        if ep.meta.get("perturbed"):  # recovery data for training; the test is clean driving
+            continue
         for f in range(0, len(ep.frame_steps), every):
             rec = scene_at(
                 ep,
@@ -148,46 +151,58 @@ def scheduler_table(engine, data) -> list[dict]:
 
 # ----------------------------------------------------------------------------- closed loop
 def pure_pursuit(poses: np.ndarray, speed: float, length: float) -> tuple[float, float]:
-    """Plan (40, 3) in the ego frame -> (acceleration m/s^2, steering rad) for highway-env's bicycle."""
+    """Plan (40, 3) in the ego frame -> (acceleration m/s^2, steering angle rad, left positive) for
+    highway-env's kinematic bicycle of this length (slip angle beta = atan(tan(steering) / 2), yaw
+    rate = speed * sin(beta) / (length / 2)), aiming at the plan's pose one look-ahead away."""
     dist = np.hypot(poses[:, 0], poses[:, 1])
     look = max(4.0, 0.6 * speed)
     k = int(np.searchsorted(dist, look)) if dist[-1] > look else len(poses) - 1
     x, y = poses[k, 0], poses[k, 1]
     ld = max(np.hypot(x, y), 1e-3)
-    steer = float(np.arctan(2 * length * (y / ld) / ld))
+    curvature = 2.0 * y / ld**2  # of the circle through the car and the aim point
+    beta = np.arcsin(np.clip(curvature * length / 2, -1.0, 1.0))
+    steer = float(np.arctan(2.0 * np.tan(beta)))
     v_target = float(np.hypot(*(poses[5, :2] - poses[4, :2])) / 0.1)  # the plan's speed at 0.5 s
     return float(np.clip((v_target - speed) / 0.5, -5.0, 5.0)), float(np.clip(steer, -np.pi / 4, np.pi / 4))
 
 
 def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0) -> dict:
-    from .collect import EGO_COLOUR, ego_frame_image, install_expert, make_env
+    """One closed-loop episode. Every policy starts the same way: the expert drives the first
+    second, while the model's context frames fill (the logs' scenes have that history too); then
+    the policy takes the wheel: the model replanning every 0.5 s, constant velocity holding speed
+    and heading, or the expert going on."""
+    from .collect import ego_frame_image, install_expert, make_env
 
     env, config = make_env(scenario)
     env.reset(seed=seed)
     u = env.unwrapped
-    if policy == "expert":
-        install_expert(env)
-    u.vehicle.color = EGO_COLOUR
+    steered = u.vehicle  # follows the actions passed to step
+    install_expert(env)
+    route = list(u.vehicle.route or [])  # the expert's route: where the navigation commands lead
     cfg = engine.cfg
+    warmup = round((cfg.n_context_frames - 1) * FRAME_S / 0.1)
     tokens: deque = deque(maxlen=cfg.n_context_frames)
     plan, plan_step = None, 0
     crashed = offroad = False
     dist, speeds, steps = 0.0, [], int(min(seconds, config["duration"]) / 0.1)
+    prev = (u.vehicle.velocity.copy(), u.vehicle.heading)
     for step in range(steps):
+        if step == warmup and policy != "expert":
+            _take_over(env, steered)
         v = u.vehicle
         if step % 5 == 0:
             tokens.append(engine.encode_frames(ego_frame_image(env.render(), v.heading)[None])[0])
         action = np.zeros(2, dtype=np.float32)
-        if policy == "model":
-            if step % 5 == 0 and len(tokens) == cfg.n_context_frames:
-                vel = to_ego(np.asarray(v.velocity), np.zeros(2), v.heading)
-                scene = Scene(velocity=tuple(vel), command=_command(v), frame_tokens=np.stack(tokens))
+        if policy == "model" and step >= warmup:
+            if (step - warmup) % 5 == 0:
+                scene = Scene(**_ego_state(v, *prev), command=_command(u.road, v, route), frame_tokens=np.stack(tokens))
                 plan, plan_step = engine.plan([scene], PlanOptions(rounds=3))[0].samples[0].poses, step
-            if plan is not None:
-                # the rest of the plan, seen from where the car should be now
-                rest = plan if step == plan_step else _reframe(plan, step - plan_step)
-                acc, steer = pure_pursuit(rest, v.speed, v.LENGTH / 2)
-                action = np.array([acc / 5.0, steer / (np.pi / 4)], dtype=np.float32)
+            # the rest of the plan, seen from where the car should be now
+            rest = plan if step == plan_step else _reframe(plan, step - plan_step)
+            acc, steer = pure_pursuit(rest, v.speed, v.LENGTH)
+            # highway-env steers clockwise on its y-down screen: positive is to the ego's right
+            action = np.array([acc / 5.0, -steer / (np.pi / 4)], dtype=np.float32)
+        prev = (v.velocity.copy(), v.heading)
         _, _, terminated, truncated, _ = env.step(action)
         v = u.vehicle
         dist += v.speed * 0.1
@@ -206,12 +221,53 @@ def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0) 
     }
 
 
-def _command(vehicle) -> str:
-    """A navigation command from the road ahead: the heading change of the current lane over the
-    next 4 s of driving (ego frame: counter-clockwise positive), as the logs' commands are made."""
-    lane = vehicle.lane
+def _take_over(env, vehicle) -> None:
+    """Put the action-steered ego back in the expert's place, in the expert's current state."""
+    from .collect import EGO_COLOUR
+
+    u = env.unwrapped
+    expert = u.vehicle
+    vehicle.position, vehicle.heading, vehicle.speed = expert.position.copy(), expert.heading, expert.speed
+    vehicle.lane_index, vehicle.lane = expert.lane_index, expert.lane
+    vehicle.color = EGO_COLOUR
+    u.road.vehicles[u.road.vehicles.index(expert)] = vehicle
+    u.controlled_vehicles[0] = vehicle
+
+
+def _ego_state(vehicle, prev_velocity: np.ndarray, prev_heading: float) -> dict:
+    """Velocity, acceleration and yaw rate in the ego frame, as ``logs.scene_at`` derives them
+    from the step before (both velocities seen in the current frame)."""
+    h = vehicle.heading
+    vel = to_ego(np.asarray(vehicle.velocity), np.zeros(2), h)
+    acc = (vel - to_ego(np.asarray(prev_velocity), np.zeros(2), h)) / 0.1
+    yaw_rate = -((h - prev_heading + np.pi) % (2 * np.pi) - np.pi) / 0.1
+    return {"velocity": tuple(vel), "acceleration": tuple(acc), "yaw_rate": float(yaw_rate)}
+
+
+def _command(road, vehicle, route: list) -> str:
+    """A navigation command from the road ahead: the heading change from the car's heading to the
+    lane's heading 4 s of driving ahead, along the lanes the route takes (ego frame, counter-clockwise
+    positive), thresholded as the logs' commands are made from the expert's own future heading."""
+    index = vehicle.lane_index
+    lane = road.network.get_lane(index)
     s, _ = lane.local_coordinates(vehicle.position)
-    turn = -((lane.heading_at(s + 4 * max(vehicle.speed, 1.0)) - lane.heading_at(s) + np.pi) % (2 * np.pi) - np.pi)
+    ahead = 4 * max(vehicle.speed, 1.0)
+    done = [k for k, r in enumerate(route) if tuple(r[:2]) == tuple(index[:2])]
+    route = list(route[done[0] :] if done else route)
+    for _ in range(20):  # walk onto the following lanes while the look-ahead runs past this one
+        if s + ahead <= lane.length:
+            break
+        try:
+            nxt = road.network.next_lane(
+                index, route=route, position=lane.position(lane.length, 0.0), np_random=np.random.RandomState(0)
+            )
+        except (KeyError, ValueError):  # the road ends here
+            break
+        if nxt is None or tuple(nxt) == tuple(index):
+            break
+        ahead -= max(lane.length - s, 0.0)
+        index, lane, s = nxt, road.network.get_lane(nxt), 0.0
+    turn = -((lane.heading_at(s + ahead) - vehicle.heading + np.pi) % (2 * np.pi) - np.pi)
     return "left" if turn > 0.35 else "right" if turn < -0.35 else "straight"
 
 

@@ -9,6 +9,8 @@ One compressed ``.npz`` per episode, ``<root>/<split>/<scenario>-<seed:05d>.npz`
 - ``agents``     (T, K, 6) float32: other vehicles within 150 m: world x, y, heading, speed,
                  length, width; NaN rows are padding.
 - ``crashed``    (T,) bool: the ego is in a collision at that step.
+- ``perturbed``  (T,) bool: the expert's controls were pushed off at that step (``collect
+                 --perturb``; absent in logs without pushes, read as all False).
 - ``frame_steps``(F,) int: the steps at which camera frames were rendered (every 5th).
 - ``frames``     (F, H, W, 3) uint8: bird's-eye camera, rotated so the ego drives to the right,
                  the ego at ``camera_ego_px``, ``camera_px_per_m`` pixels per metre.
@@ -65,6 +67,7 @@ class Episode:
     ego: np.ndarray
     agents: np.ndarray
     crashed: np.ndarray
+    perturbed: np.ndarray
     frame_steps: np.ndarray
     frames: np.ndarray
     drivable: np.ndarray
@@ -78,6 +81,7 @@ class Episode:
                 z["ego"],
                 z["agents"],
                 z["crashed"],
+                z["perturbed"] if "perturbed" in z else np.zeros(len(z["crashed"]), dtype=bool),
                 z["frame_steps"],
                 z["frames"],
                 z["drivable"],
@@ -118,6 +122,8 @@ def scene_at(
     ctx = [f - k for k in range(n_context - 1, -1, -1)]
     fut = [f + future_every * (k + 1) for k in range(n_future)]
     if ctx[0] < 0 or fut[-1] >= len(ep.frame_steps) or step + horizon_steps >= len(ep.ego) or step < 1:
+        return None
+    if ep.perturbed[step : step + horizon_steps].any():  # the future would hold a push, not the expert
         return None
     e = ep.ego
     pos, th = e[step, :2], e[step, 2]

@@ -10,7 +10,8 @@ def vocab():
 
 
 def test_vocabulary_has_400_meaningful_decisions(vocab):
-    """20 lateral x 20 longitudinal, each with a meaning and a coarse trajectory."""
+    """20 lateral x 20 longitudinal, each with a meaning and a coarse trajectory: its speed profile
+    driven along its arc."""
     assert vocab.size == 400
     m = vocab.meaning(0)
     assert m.lateral.startswith("right") and m.longitudinal.startswith("brake")
@@ -18,8 +19,27 @@ def test_vocabulary_has_400_meaningful_decisions(vocab):
     assert m.lateral.startswith("left") and m.longitudinal.startswith("accelerate")
     traj = vocab.trajectories(10.0)
     assert traj.shape == (400, 40, 3)
-    i, j = vocab.split(137)
-    assert np.isclose(traj[137, -1, 1], vocab.lateral_offsets[i] * min(1.0, traj[137, -1, 0] / 20.0))
+    i, j = vocab.split(103)
+    k, acc = vocab.curvatures[i], vocab.longitudinal_accels[j]
+    assert k < 0 and acc < 0
+    t = 0.1 * np.arange(1, 41)
+    arc = np.cumsum(np.maximum(0.0, 10.0 + acc * t) * 0.1)
+    assert np.allclose(traj[103, :, 2], k * arc)  # heading turns with the distance travelled
+    centre = np.array([0.0, 1.0 / k])  # every pose lies on the circle of radius 1/|k|
+    assert np.allclose(np.linalg.norm(traj[103, :, :2] - centre, axis=1), 1.0 / abs(k))
+    steps = np.linalg.norm(np.diff(traj[103, :, :2], axis=0), axis=1)
+    assert np.allclose(steps, np.diff(arc), rtol=1e-3)  # chords of the arc at the profile's speed
+    straight = vocab.trajectories(10.0)[10 * 20 + 19]  # the gentlest left arc, accelerating
+    assert 0 < straight[-1, 1] < 0.5 and np.isclose(straight[-1, 0], np.sum(10.0 + 2.0 * t) * 0.1, atol=0.1)
+
+
+def test_path_primitives_span_lane_changes_to_tight_turns(vocab):
+    """Curvatures are symmetric, include a near-straight pair and reach a 15 m radius."""
+    k = vocab.curvatures
+    assert np.allclose(k, -k[::-1]) and np.all(np.diff(k) > 0)
+    assert abs(k).min() < 1e-3 and np.isclose(abs(k).max(), 1 / 15)
+    assert vocab.meaning(10 * 20 + 5).lateral == "keep"
+    assert vocab.meaning(19 * 20).lateral == "left, radius 15 m"
 
 
 def test_winner_take_all_label(vocab):

@@ -1,0 +1,135 @@
+"""Recovery data (pushes on the expert) and the closed loop's controller, command and ego state,
+against highway-env's own vehicles."""
+
+import json
+
+import numpy as np
+import pytest
+
+from training.logs import RASTER, Episode, scene_at, to_ego
+
+highway_env = pytest.importorskip("highway_env")
+
+from training import collect, evaluate  # noqa: E402
+
+
+def test_perturbations_are_deterministic_sparse_and_bounded():
+    yaw, acc = collect.perturbations(3, 400)
+    again = collect.perturbations(3, 400)
+    assert np.array_equal(yaw, again[0]) and np.array_equal(acc, again[1])
+    assert not np.array_equal(yaw, collect.perturbations(4, 400)[0])
+    pushed = (yaw != 0) | (acc != 0)
+    assert 0.05 < pushed.mean() < 0.35 and not pushed[:30].any()  # the first 3 s are clean
+    assert np.all((np.abs(yaw[yaw != 0]) >= 0.1) & (np.abs(yaw[yaw != 0]) <= 0.3))
+    assert np.all((np.abs(acc[acc != 0]) >= 1.5) & (np.abs(acc[acc != 0]) <= 3.0))
+    assert not ((yaw != 0) & (acc != 0)).any()
+
+
+def _drive(yaw_rate: float, acceleration: float, steps: int = 10):
+    env, _ = collect.make_env("highway-sparse")
+    env.reset(seed=5)
+    expert = collect.install_expert(env)
+    start, heading, speed = expert.position.copy(), expert.heading, expert.speed
+    for _ in range(steps):
+        collect.push(expert, yaw_rate, acceleration)
+        env.step(np.zeros(2, dtype=np.float32))
+    moved = to_ego(expert.position, start, heading)
+    turned = -((expert.heading - heading + np.pi) % (2 * np.pi) - np.pi)  # ego frame, left positive
+    env.close()
+    return moved, turned, expert.speed - speed
+
+
+def test_a_push_turns_the_expert_left_and_speeds_it_up():
+    """A positive yaw-rate push turns the car left (ego frame) at about that rate; an acceleration
+    push adds speed; without a push the expert keeps its lane."""
+    _, turned_clean, dv_clean = _drive(0.0, 0.0)
+    moved, turned, _ = _drive(0.2, 0.0)
+    assert abs(turned_clean) < 0.02
+    assert np.isclose(turned - turned_clean, 0.2, atol=0.03) and moved[1] > 1.0  # 1 s at 0.2 rad/s
+    _, _, dv = _drive(0.0, 2.0)
+    assert dv - dv_clean > 1.0  # the IDM brakes against part of it
+
+
+def _episode(n: int = 101, pushed=()) -> Episode:
+    """A straight drive at 10 m/s with no one around, frames every 5 steps."""
+    t = np.arange(n) * 0.1
+    ego = np.stack([10 * t, np.zeros(n), np.zeros(n), np.full(n, 10.0), np.zeros(n), np.full(n, 10.0)], 1)
+    perturbed = np.zeros(n, dtype=bool)
+    perturbed[list(pushed)] = True
+    steps = np.arange(0, n, 5)
+    raster = np.packbits(np.ones(RASTER["raster_nx"] * RASTER["raster_ny"], dtype=bool))
+    meta = {**RASTER, "perturbed": bool(pushed)}
+    return Episode(
+        path=__import__("pathlib").Path("straight-00002.npz"),
+        meta=json.loads(json.dumps(meta)),
+        ego=ego,
+        agents=np.full((n, 1, 6), np.nan, dtype=np.float32),
+        crashed=np.zeros(n, dtype=bool),
+        perturbed=perturbed,
+        frame_steps=steps,
+        frames=np.zeros((len(steps), 8, 8, 3), dtype=np.uint8),
+        drivable=np.stack([raster] * len(steps)),
+    )
+
+
+def test_no_scene_has_a_push_in_its_future():
+    """Scenes whose 4 s future holds a pushed step are skipped; the ones after the push (the
+    recovery) and before its window stay."""
+    clean, pushed = _episode(), _episode(pushed=range(50, 55))
+    kept = [f for f in range(len(clean.frame_steps)) if scene_at(clean, f) is not None]
+    assert kept == list(range(2, 13))
+    left = [f for f in range(len(pushed.frame_steps)) if scene_at(pushed, f) is not None]
+    assert left == [2, 11, 12]  # step 10 (its future 10..49 ends before the push) and steps 55, 60
+    rec = scene_at(pushed, 11)
+    assert np.allclose(rec.future[-1, :2], [40.0, 0.0])
+
+
+def test_pure_pursuit_follows_a_circle_in_the_simulator():
+    """The controller's steering (left positive, negated for highway-env's clockwise steering)
+    keeps highway-env's bicycle on a 40 m circle to the left."""
+    env, _ = collect.make_env("highway-sparse")
+    env.reset(seed=3)
+    u = env.unwrapped
+    car = u.vehicle
+    car.speed = 10.0
+    start, heading, radius = car.position.copy(), car.heading, 40.0
+    for _ in range(30):
+        pos = to_ego(car.position, start, heading)
+        yaw = -((car.heading - heading + np.pi) % (2 * np.pi) - np.pi)
+        angles = np.arctan2(pos[0], radius - pos[1]) + np.linspace(0.025, 1.0, 40)
+        ahead = np.stack([radius * np.sin(angles), radius - radius * np.cos(angles)], 1) - pos
+        c, s = np.cos(yaw), np.sin(yaw)
+        plan = np.stack([c * ahead[:, 0] + s * ahead[:, 1], -s * ahead[:, 0] + c * ahead[:, 1], np.zeros(40)], 1)
+        _, steer = evaluate.pure_pursuit(plan, car.speed, car.LENGTH)
+        assert steer > 0
+        env.step(np.array([0.0, -steer / (np.pi / 4)], dtype=np.float32))
+    pos = to_ego(car.position, start, heading)
+    env.close()
+    assert pos[1] > 8.0 and abs(np.hypot(pos[0], pos[1] - radius) - radius) < 1.0
+
+
+def test_closed_loop_command_and_ego_state():
+    """On a straight highway the command is straight; in the roundabout the route's lanes ahead
+    turn; the ego state is derived as the logs derive it."""
+    env, _ = collect.make_env("highway-sparse")
+    env.reset(seed=1)
+    u = env.unwrapped
+    assert evaluate._command(u.road, u.vehicle, []) == "straight"
+    v = u.vehicle
+    prev_velocity, prev_heading = v.velocity.copy(), v.heading
+    env.step(np.array([0.5, 0.0], dtype=np.float32))  # 2.5 m/s^2 forward
+    state = evaluate._ego_state(v, prev_velocity, prev_heading)
+    assert np.isclose(state["acceleration"][0], 2.5, atol=0.1) and abs(state["yaw_rate"]) < 1e-6
+    assert np.isclose(state["velocity"][0], v.speed) and abs(state["velocity"][1]) < 1e-6
+    env.close()
+    env, _ = collect.make_env("roundabout")
+    env.reset(seed=0)
+    u = env.unwrapped
+    expert = collect.install_expert(env)
+    route = list(expert.route or [])
+    commands = set()
+    for _ in range(120):
+        commands.add(evaluate._command(u.road, u.vehicle, route))
+        env.step(np.zeros(2, dtype=np.float32))
+    env.close()
+    assert commands & {"left", "right"}
