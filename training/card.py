@@ -91,6 +91,19 @@ def markdown(card: dict) -> str:
                 f"| {name} | {r['l2_1s']:.2f} | {r['l2_2s']:.2f} | {r['l2_3s']:.2f} | {r['l2_4s']:.2f} | "
                 f"{r['pdms']:.3f} |"
             )
+    if ev.get("open_loop", {}).get("by_scenario"):
+        lines += [
+            "",
+            "By scenario (PDMS; L2 at 4 s of the model's plans):",
+            "",
+            "| scenario | scenes | model | log | constant velocity | model L2 4 s |",
+            "|---|---|---|---|---|---|",
+        ]
+        for sc, r in ev["open_loop"]["by_scenario"].items():
+            lines.append(
+                f"| {sc} | {r['scenes']} | {r['model_pdms']:.3f} | {r['log_pdms']:.3f} | "
+                f"{r['constant_velocity_pdms']:.3f} | {r['model_l2_4s']:.2f} |"
+            )
     if ev.get("schedulers"):
         lines += ["", "## Schedulers", "", "| scheduler | rounds | mean L2 | PDMS |", "|---|---|---|---|"]
         lines += [

@@ -113,11 +113,19 @@ def open_loop(engine, data) -> dict:
     log_acc = np.stack([np.clip(tok.trajectory_to_accelerations(rec.future, rec.velocity), -4, 4) for _, rec in data])
     model_acc = np.stack([r.samples[0].accelerations for r in plans])
     result = {}
+    scenario = np.array([ep.meta["scenario"] for ep, _ in data])
+    by_scenario: dict[str, dict] = {}
     for name, poses in (("model", model), ("log", refs), ("constant_velocity", cv)):
         subs = [score(p, ScoringScene.from_record(rec)) for p, (_, rec) in zip(poses, data, strict=True)]
+        pdms = np.array([s["pdms"][0] for s in subs])
         row = {k: float(np.mean([s[k][0] for s in subs])) for k in ("pdms", "nc", "dac", "ttc", "ep", "c")}
         row.update(l2_at(poses, refs))
         result[name] = row
+        for sc in sorted(set(scenario)):
+            sel = scenario == sc
+            by_scenario.setdefault(sc, {"scenes": int(sel.sum())})[f"{name}_pdms"] = float(pdms[sel].mean())
+            by_scenario[sc][f"{name}_l2_4s"] = l2_at(poses[sel], refs[sel])["l2_4s"]
+    result["by_scenario"] = by_scenario
     result["model"]["ax_error"] = float(np.abs(model_acc[..., 0] - log_acc[..., 0]).mean())
     result["model"]["ay_error"] = float(np.abs(model_acc[..., 1] - log_acc[..., 1]).mean())
     result["scenes"] = len(data)
@@ -424,8 +432,13 @@ def main(argv=None) -> None:
 def _print_open_loop(r: dict) -> None:
     _print_rows(
         f"open loop ({r['scenes']} test scenes)",
-        [{"method": k, **v} for k, v in r.items() if isinstance(v, dict)],
+        [{"method": k, **v} for k, v in r.items() if k != "by_scenario" and isinstance(v, dict)],
         ["method", "l2_1s", "l2_2s", "l2_3s", "l2_4s", "pdms", "nc", "dac", "ttc", "ep", "c"],
+    )
+    _print_rows(
+        "open loop by scenario",
+        [{"scenario": k, **v} for k, v in r["by_scenario"].items()],
+        ["scenario", "scenes", "model_pdms", "log_pdms", "constant_velocity_pdms", "model_l2_4s"],
     )
 
 
