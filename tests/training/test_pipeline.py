@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("highway_env")
 
 from model_core import PlanOptions, Scene, load_checkpoint  # noqa: E402
-from training import collect, dataset, train, vq  # noqa: E402
+from training import card, collect, dataset, train, vq  # noqa: E402
 from training.logs import Episode, scene_at, split_of  # noqa: E402
 
 
@@ -26,6 +26,8 @@ def test_pipeline_end_to_end(tmp_path):
     assert meta["split"] == split_of(2) == "train" and ep.frames.shape[1:] == (128, 256, 3)
     assert ep.frames.std() > 5  # real rendering, not black frames
     assert len(ep.frame_steps) == len(ep.frames) == len(ep.drivable)
+    text = card.describe_logs(logs)
+    assert "3 episodes, clean driving on seeds 0-2" in text and "recovery" not in text
     rec = scene_at(ep, 4)
     assert rec is not None and rec.future.shape == (40, 3) and rec.raster.any()
 
