@@ -52,7 +52,9 @@ SCENARIOS: dict[str, dict] = {
     },
     "merge": {"env": "merge-v0", "config": {"duration": 30}},
     "roundabout": {"env": "roundabout-v0", "config": {"duration": 30}},
-    "racetrack": {"env": "racetrack-v0", "config": {"duration": 40, "other_vehicles": 4}},
+    # the expert at 7 m/s, not the track's 10: its 15 m curves then need 3.3 m/s^2 sideways, inside
+    # the action grid's 4 (at 10 m/s, 6.8)
+    "racetrack": {"env": "racetrack-v0", "config": {"duration": 40, "other_vehicles": 4}, "expert_speed": 7.0},
 }
 
 
@@ -85,8 +87,9 @@ def make_env(name: str):
     return env, config
 
 
-def install_expert(env):
-    """Put an IDM + MOBIL vehicle in the ego's place, keeping its lane and route; returns it."""
+def install_expert(env, speed: float | None = None):
+    """Put an IDM + MOBIL vehicle in the ego's place, keeping its lane and route (and driving at
+    ``speed`` where given, else at the ego's); returns it."""
     from highway_env.vehicle.behavior import IDMVehicle
 
     u = env.unwrapped
@@ -95,7 +98,7 @@ def install_expert(env):
         u.road,
         ego.position.copy(),
         heading=ego.heading,
-        speed=ego.speed,
+        speed=ego.speed if speed is None else speed,
         target_lane_index=getattr(ego, "target_lane_index", None) or ego.lane_index,
         route=list(getattr(ego, "route", None) or []) or None,
     )
@@ -202,7 +205,7 @@ def ego_frame_image(img: np.ndarray, heading: float) -> np.ndarray:
 def run_episode(scenario: str, seed: int, perturb: bool = False) -> dict:
     env, config = make_env(scenario)
     env.reset(seed=seed)
-    expert = install_expert(env)
+    expert = install_expert(env, SCENARIOS[scenario].get("expert_speed"))
     u = env.unwrapped
     n_steps = int(round(config["duration"] / DT))
     yaw_push, acc_push = perturbations(seed, n_steps + 1) if perturb else (np.zeros(n_steps + 1),) * 2
@@ -239,6 +242,7 @@ def run_episode(scenario: str, seed: int, perturb: bool = False) -> dict:
         "image": [IMAGE_H, IMAGE_W],
         **RASTER,
         "perturbed": perturb,
+        "expert_speed": SCENARIOS[scenario].get("expert_speed"),
         "env": SCENARIOS[scenario]["env"],
         "config": SCENARIOS[scenario]["config"],
     }

@@ -30,7 +30,7 @@ from scipy.stats import spearmanr
 
 from model_core import Actions, EditOptions, LateralShift, PlanOptions, Scene, load_checkpoint
 
-from .logs import Episode, episodes, scene_at, to_ego
+from .logs import Episode, ego_motion, episodes, scene_at
 from .scoring import ScoringScene, score
 
 SCHEDULER_TABLE = [
@@ -179,13 +179,13 @@ def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0) 
     second, while the model's context frames fill (the logs' scenes have that history too); then
     the policy takes the wheel: the model replanning every 0.5 s, constant velocity holding speed
     and heading, or the expert going on."""
-    from .collect import ego_frame_image, install_expert, make_env
+    from .collect import SCENARIOS, ego_frame_image, install_expert, make_env
 
     env, config = make_env(scenario)
     env.reset(seed=seed)
     u = env.unwrapped
     steered = u.vehicle  # follows the actions passed to step
-    install_expert(env)
+    install_expert(env, SCENARIOS[scenario].get("expert_speed"))
     route = list(u.vehicle.route or [])  # the expert's route: where the navigation commands lead
     cfg = engine.cfg
     warmup = round((cfg.n_context_frames - 1) * FRAME_S / 0.1)
@@ -193,24 +193,33 @@ def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0) 
     plan, plan_step = None, 0
     crashed = offroad = False
     dist, speeds, steps = 0.0, [], int(min(seconds, config["duration"]) / 0.1)
-    prev = (u.vehicle.velocity.copy(), u.vehicle.heading)
+    past: deque = deque(maxlen=3)  # (position, heading) of the last steps, the current last
     for step in range(steps):
         if step == warmup and policy != "expert":
             _take_over(env, steered)
         v = u.vehicle
+        past.append((v.position.copy(), v.heading))
         if step % 5 == 0:
             tokens.append(engine.encode_frames(ego_frame_image(env.render(), v.heading)[None])[0])
         action = np.zeros(2, dtype=np.float32)
         if policy == "model" and step >= warmup:
             if (step - warmup) % 5 == 0:
-                scene = Scene(**_ego_state(v, *prev), command=_command(u.road, v, route), frame_tokens=np.stack(tokens))
+                velocity, acceleration, yaw_rate = ego_motion(
+                    np.stack([p for p, _ in past]), np.array([h for _, h in past][1:])
+                )
+                scene = Scene(
+                    velocity=tuple(velocity),
+                    acceleration=tuple(acceleration),
+                    yaw_rate=yaw_rate,
+                    command=_command(u.road, v, route),
+                    frame_tokens=np.stack(tokens),
+                )
                 plan, plan_step = engine.plan([scene], PlanOptions(rounds=3))[0].samples[0].poses, step
             # the rest of the plan, seen from where the car should be now
             rest = plan if step == plan_step else _reframe(plan, step - plan_step)
             acc, steer = pure_pursuit(rest, v.speed, v.LENGTH)
             # highway-env steers clockwise on its y-down screen: positive is to the ego's right
             action = np.array([acc / 5.0, -steer / (np.pi / 4)], dtype=np.float32)
-        prev = (v.velocity.copy(), v.heading)
         _, _, terminated, truncated, _ = env.step(action)
         v = u.vehicle
         dist += v.speed * 0.1
@@ -240,16 +249,6 @@ def _take_over(env, vehicle) -> None:
     vehicle.color = EGO_COLOUR
     u.road.vehicles[u.road.vehicles.index(expert)] = vehicle
     u.controlled_vehicles[0] = vehicle
-
-
-def _ego_state(vehicle, prev_velocity: np.ndarray, prev_heading: float) -> dict:
-    """Velocity, acceleration and yaw rate in the ego frame, as ``logs.scene_at`` derives them
-    from the step before (both velocities seen in the current frame)."""
-    h = vehicle.heading
-    vel = to_ego(np.asarray(vehicle.velocity), np.zeros(2), h)
-    acc = (vel - to_ego(np.asarray(prev_velocity), np.zeros(2), h)) / 0.1
-    yaw_rate = -((h - prev_heading + np.pi) % (2 * np.pi) - np.pi) / 0.1
-    return {"velocity": tuple(vel), "acceleration": tuple(acc), "yaw_rate": float(yaw_rate)}
 
 
 def _command(road, vehicle, route: list) -> str:

@@ -51,6 +51,19 @@ def to_ego(xy: np.ndarray, ego_xy: np.ndarray, ego_heading: float) -> np.ndarray
     return np.stack([forward, -right], axis=-1)
 
 
+def ego_motion(xy: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Velocity, acceleration (ego frame now, m/s and m/s^2) and yaw rate (rad/s, left positive)
+    from the last three world positions (3, 2) and the last two headings (2,), oldest first,
+    0.1 s apart. The velocity is the motion over the last step, not speed times heading:
+    highway-env's bicycle moves along its heading plus a slip angle, so in a curve the two differ
+    by up to 0.2 rad, and a trajectory starting from the wrong velocity would need a jump in
+    lateral acceleration (beyond the action grid) at its first step."""
+    prev, before = to_ego(xy[1], xy[2], heading[1]), to_ego(xy[0], xy[2], heading[1])
+    velocity = -prev / DT
+    acceleration = (velocity - (prev - before) / DT) / DT
+    return velocity, acceleration, float(-_wrap(heading[1] - heading[0]) / DT)
+
+
 def ego_heading(world_heading, ego_world_heading: float):
     """World headings -> ego-frame headings (counter-clockwise positive, y left)."""
     return -_wrap(np.asarray(world_heading) - ego_world_heading)
@@ -121,7 +134,7 @@ def scene_at(
     step = int(ep.frame_steps[f])
     ctx = [f - k for k in range(n_context - 1, -1, -1)]
     fut = [f + future_every * (k + 1) for k in range(n_future)]
-    if ctx[0] < 0 or fut[-1] >= len(ep.frame_steps) or step + horizon_steps >= len(ep.ego) or step < 1:
+    if ctx[0] < 0 or fut[-1] >= len(ep.frame_steps) or step + horizon_steps >= len(ep.ego) or step < 2:
         return None
     if ep.perturbed[step : step + horizon_steps].any():  # the future would hold a push, not the expert
         return None
@@ -129,16 +142,7 @@ def scene_at(
     pos, th = e[step, :2], e[step, 2]
     fut_pos = to_ego(e[step + 1 : step + 1 + horizon_steps, :2], pos, th)
     fut_head = ego_heading(e[step + 1 : step + 1 + horizon_steps, 2], th)
-    vel_w = e[step, 3:5]
-    vel_prev = e[step - 1, 3:5]
-    c, s = np.cos(th), np.sin(th)
-
-    def to_ego_vec(v):
-        return np.array([c * v[0] + s * v[1], -(-s * v[0] + c * v[1])])
-
-    velocity = to_ego_vec(vel_w)
-    acceleration = (velocity - to_ego_vec(vel_prev)) / DT
-    yaw_rate = float(-_wrap(e[step, 2] - e[step - 1, 2]) / DT)
+    velocity, acceleration, yaw_rate = ego_motion(e[step - 2 : step + 1, :2], e[step - 1 : step + 1, 2])
     turn = float(fut_head[-1])
     command = "left" if turn > 0.35 else "right" if turn < -0.35 else "straight"
     ag = ep.agents[step : step + horizon_steps + 1]

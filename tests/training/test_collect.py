@@ -108,19 +108,31 @@ def test_pure_pursuit_follows_a_circle_in_the_simulator():
     assert pos[1] > 8.0 and abs(np.hypot(pos[0], pos[1] - radius) - radius) < 1.0
 
 
-def test_closed_loop_command_and_ego_state():
+def test_ego_motion_from_positions():
+    """Velocity, acceleration and yaw rate from the last positions: on a 20 m circle at 8 m/s the
+    acceleration points to the centre at v^2 / R; braking on a straight line shows as -a_x."""
+    from training.logs import ego_motion
+
+    r, v, dt = 20.0, 8.0, 0.1
+    ang = v * dt / r * np.arange(3)  # highway-env world: y down, headings clockwise
+    xy = np.stack([r * np.sin(ang), r - r * np.cos(ang)], 1)
+    heading = ang[:2] + v * dt / r / 2  # the directions of the two chords
+    vel, acc, yaw = ego_motion(xy, heading)
+    assert np.isclose(np.linalg.norm(vel), 2 * r * np.sin(v * dt / r / 2) / dt, rtol=1e-6)
+    assert np.isclose(acc[1], -(v**2) / r, rtol=0.02) and abs(acc[0]) < 0.1  # clockwise: to the right
+    assert np.isclose(yaw, -v / r)
+    x = np.array([0.0, 1.0, 1.9])  # 10 m/s, then 9 m/s
+    vel, acc, yaw = ego_motion(np.stack([x, np.zeros(3)], 1), np.zeros(2))
+    assert np.allclose(vel, [9.0, 0.0]) and np.allclose(acc, [-10.0, 0.0]) and yaw == 0.0
+
+
+def test_closed_loop_command():
     """On a straight highway the command is straight; in the roundabout the route's lanes ahead
-    turn; the ego state is derived as the logs derive it."""
+    turn."""
     env, _ = collect.make_env("highway-sparse")
     env.reset(seed=1)
     u = env.unwrapped
     assert evaluate._command(u.road, u.vehicle, []) == "straight"
-    v = u.vehicle
-    prev_velocity, prev_heading = v.velocity.copy(), v.heading
-    env.step(np.array([0.5, 0.0], dtype=np.float32))  # 2.5 m/s^2 forward
-    state = evaluate._ego_state(v, prev_velocity, prev_heading)
-    assert np.isclose(state["acceleration"][0], 2.5, atol=0.1) and abs(state["yaw_rate"]) < 1e-6
-    assert np.isclose(state["velocity"][0], v.speed) and abs(state["velocity"][1]) < 1e-6
     env.close()
     env, _ = collect.make_env("roundabout")
     env.reset(seed=0)
