@@ -54,7 +54,7 @@ data: setup-train
 train: setup-train
 	$(PY) -m training.vq --logs data/logs --run $(RUN) --steps 1500 --batch 16
 	$(PY) -m training.dataset --logs data/logs --run $(RUN)
-	$(PY) -m training.train --run $(RUN) --stage all --steps 300 4000 1500 --out $(RUN)/checkpoint
+	$(PY) -m training.train --run $(RUN) --stage all --steps 300 3000 1200 --out $(RUN)/checkpoint
 evaluate: setup-train
 	$(PY) -m training.evaluate --checkpoint $(RUN)/checkpoint --logs data/logs --run $(RUN) --out $(RUN)/eval
 

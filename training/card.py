@@ -19,7 +19,7 @@ COMMANDS = [  # the recipe from nothing (``make data train evaluate``)
     "python -m training.collect --out data/logs --episodes 20 --first-seed 80 --perturb --workers 2",
     "python -m training.vq --logs data/logs --run runs/default --steps 1500 --batch 16",
     "python -m training.dataset --logs data/logs --run runs/default",
-    "python -m training.train --run runs/default --stage all --steps 300 4000 1500 --out runs/default/checkpoint",
+    "python -m training.train --run runs/default --stage all --steps 300 3000 1200 --out runs/default/checkpoint",
     "python -m training.evaluate --checkpoint runs/default/checkpoint --logs data/logs --run runs/default "
     "--out runs/default/eval",
     "python -m training.card --run runs/default --logs data/logs --out checkpoints/default",
