@@ -108,10 +108,10 @@ def install_expert(env, speed: float | None = None):
     return expert
 
 
-def perturbations(seed: int, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+def perturbations(seed: int, n_steps: int, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Per step (yaw rate rad/s, acceleration offset m/s^2), zero outside the pushes: one
     push every 5-9 s, 60% of them a yaw rate of 0.1-0.3 rad/s for 0.5-1 s, the others an
-    acceleration of 1.5-3 m/s^2 for 1-2 s, either sign."""
+    acceleration of 1.5-3 m/s^2 for 1-2 s, either sign; magnitudes times ``scale``."""
     rng = np.random.default_rng([seed, 7])
     yaw, acc = np.zeros(n_steps), np.zeros(n_steps)
     step = int(rng.uniform(3, 6) / DT)
@@ -119,10 +119,10 @@ def perturbations(seed: int, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
         sign = rng.choice([-1.0, 1.0])
         if rng.random() < 0.6:
             n = int(rng.uniform(0.5, 1.0) / DT)
-            yaw[step : step + n] = sign * rng.uniform(0.1, 0.3)
+            yaw[step : step + n] = sign * scale * rng.uniform(0.1, 0.3)
         else:
             n = int(rng.uniform(1.0, 2.0) / DT)
-            acc[step : step + n] = sign * rng.uniform(1.5, 3.0)
+            acc[step : step + n] = sign * scale * rng.uniform(1.5, 3.0)
         step += n + int(rng.uniform(5, 9) / DT)
     return yaw, acc
 
@@ -202,13 +202,13 @@ def ego_frame_image(img: np.ndarray, heading: float) -> np.ndarray:
     return np.asarray(pil.crop((left, top, left + IMAGE_W, top + IMAGE_H)), dtype=np.uint8)
 
 
-def run_episode(scenario: str, seed: int, perturb: bool = False) -> dict:
+def run_episode(scenario: str, seed: int, perturb: bool = False, push_scale: float = 1.0) -> dict:
     env, config = make_env(scenario)
     env.reset(seed=seed)
     expert = install_expert(env, SCENARIOS[scenario].get("expert_speed"))
     u = env.unwrapped
     n_steps = int(round(config["duration"] / DT))
-    yaw_push, acc_push = perturbations(seed, n_steps + 1) if perturb else (np.zeros(n_steps + 1),) * 2
+    yaw_push, acc_push = perturbations(seed, n_steps + 1, push_scale) if perturb else (np.zeros(n_steps + 1),) * 2
     ego_rows, agent_rows, crashed, frames, frame_steps, rasters = [], [], [], [], [], []
     for step in range(n_steps + 1):
         push(expert, yaw_push[step], acc_push[step])
@@ -242,6 +242,7 @@ def run_episode(scenario: str, seed: int, perturb: bool = False) -> dict:
         "image": [IMAGE_H, IMAGE_W],
         **RASTER,
         "perturbed": perturb,
+        "push_scale": push_scale if perturb else None,
         "expert_speed": SCENARIOS[scenario].get("expert_speed"),
         "env": SCENARIOS[scenario]["env"],
         "config": SCENARIOS[scenario]["config"],
@@ -262,13 +263,13 @@ def episode_path(root: Path, scenario: str, seed: int) -> Path:
     return root / split_of(seed) / f"{scenario}-{seed:05d}.npz"
 
 
-def _job(args: tuple[str, int, str, bool]) -> tuple[str, int, int]:
-    scenario, seed, root, perturb = args
+def _job(args: tuple) -> tuple[str, int, int]:
+    scenario, seed, root, perturb, *scale = args
     path = episode_path(Path(root), scenario, seed)
     if path.exists():
         return scenario, seed, -1
     np.random.seed(seed)
-    data = run_episode(scenario, seed, perturb)
+    data = run_episode(scenario, seed, perturb, *scale)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **data)
@@ -283,11 +284,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
     ap.add_argument("--perturb", action="store_true", help="push the expert off now and then (recovery data)")
+    ap.add_argument("--push-scale", type=float, default=1.0, help="with --perturb: push magnitudes times this")
     ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
-    jobs = [(sc, args.first_seed + k, args.out, args.perturb) for k in range(args.episodes) for sc in args.scenarios]
+    jobs = [
+        (sc, args.first_seed + k, args.out, args.perturb, args.push_scale)
+        for k in range(args.episodes)
+        for sc in args.scenarios
+    ]
     steps = 0
     with mp.get_context("spawn").Pool(args.workers) as pool, tqdm(total=len(jobs), desc="episodes") as bar:
         for scenario, seed, n in pool.imap_unordered(_job, jobs):

@@ -23,6 +23,8 @@ def test_perturbations_are_deterministic_sparse_and_bounded():
     assert np.all((np.abs(yaw[yaw != 0]) >= 0.1) & (np.abs(yaw[yaw != 0]) <= 0.3))
     assert np.all((np.abs(acc[acc != 0]) >= 1.5) & (np.abs(acc[acc != 0]) <= 3.0))
     assert not ((yaw != 0) & (acc != 0)).any()
+    gentle, _ = collect.perturbations(3, 400, scale=0.3)
+    assert np.allclose(gentle, 0.3 * yaw)
 
 
 def _drive(yaw_rate: float, acceleration: float, steps: int = 10):
