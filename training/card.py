@@ -38,6 +38,10 @@ def describe_logs(logs: Path) -> str:
     scenarios = sorted({m["scenario"] for m in metas})
     clean = [m["seed"] for m in metas if not m.get("perturbed")]
     pushed = [m["seed"] for m in metas if m.get("perturbed")]
+    scales: dict[float, list[int]] = {}
+    for m in metas:
+        if m.get("perturbed"):
+            scales.setdefault(m.get("push_scale") or 1.0, []).append(m["seed"])
     splits = {s: sum(m["split"] == s for m in metas) for s in ("train", "val", "test")}
     text = (
         f"highway-env logs driven by the IDM + MOBIL expert in {len(scenarios)} scenarios ({', '.join(scenarios)}): "
@@ -46,7 +50,8 @@ def describe_logs(logs: Path) -> str:
     if pushed:
         text += (
             ", recovery driving (the expert pushed off and recovering, no push in any training future) "
-            f"on seeds {min(pushed)}-{max(pushed)}"
+            "on seeds "
+            + ", ".join(f"{min(v)}-{max(v)} (pushes x{k:g})" for k, v in sorted(scales.items(), key=lambda kv: -kv[0]))
         )
     return text + (
         f"; split by seed (0 mod 10 test, 1 mod 10 val): {splits}; evaluation on clean test episodes only; "
