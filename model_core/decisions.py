@@ -71,8 +71,7 @@ class DecisionVocabulary:
         half = k * arc / 2  # half the heading change; sinc keeps the straight limit exact
         chord = arc * np.sinc(half / np.pi)
         x, y = chord * np.cos(half), chord * np.sin(half)
-        heading = np.broadcast_to(k * arc, x.shape)
-        return np.stack([x, y, heading], axis=-1).reshape(self.size, self.n_steps, 3)
+        return np.stack([x, y, k * arc], axis=-1).reshape(self.size, self.n_steps, 3)
 
     def label(self, scorer: Callable[[np.ndarray], np.ndarray], speed: float) -> tuple[int, np.ndarray]:
         """Winner-take-all: score every decision's coarse trajectory, return (argmax, scores)."""

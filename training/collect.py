@@ -127,6 +127,15 @@ def perturbations(seed: int, n_steps: int, scale: float = 1.0) -> tuple[np.ndarr
     return yaw, acc
 
 
+def bicycle_steering(curvature: float, length: float) -> float:
+    """The steering angle (rad, left positive) that holds highway-env's kinematic bicycle of this
+    length on a path of this curvature (1/m, left positive): slip angle beta = atan(tan(steer) / 2),
+    yaw rate = speed * sin(beta) / (length / 2). highway-env itself steers clockwise on its y-down
+    screen, so its action is the negative of this."""
+    beta = np.arcsin(np.clip(curvature * length / 2, -1.0, 1.0))
+    return float(np.arctan(2.0 * np.tan(beta)))
+
+
 def push(vehicle, yaw_rate: float, acceleration: float) -> None:
     """Override what the vehicle's own controller decides, every time it decides: a yaw-rate push
     takes the wheel (the lane controller, strong as it is, would cancel an added offset at once),
@@ -136,10 +145,8 @@ def push(vehicle, yaw_rate: float, acceleration: float) -> None:
     def act(action=None):
         decide(vehicle, action)
         if yaw_rate:
-            # highway-env's bicycle: yaw rate = speed * sin(beta) / (L / 2), tan(steer) = 2 tan(beta);
-            # its steering turns clockwise on the y-down screen, i.e. to the car's right
-            beta = np.arcsin(np.clip(yaw_rate * vehicle.LENGTH / 2 / max(vehicle.speed, 1.0), -0.5, 0.5))
-            vehicle.action["steering"] = -float(np.arctan(2 * np.tan(beta)))
+            steer = bicycle_steering(yaw_rate / max(vehicle.speed, 1.0), vehicle.LENGTH)
+            vehicle.action["steering"] = -float(np.clip(steer, -np.pi / 4, np.pi / 4))
         vehicle.action["acceleration"] += acceleration
 
     vehicle.act = act
@@ -263,13 +270,13 @@ def episode_path(root: Path, scenario: str, seed: int) -> Path:
     return root / split_of(seed) / f"{scenario}-{seed:05d}.npz"
 
 
-def _job(args: tuple) -> tuple[str, int, int]:
-    scenario, seed, root, perturb, *scale = args
+def _job(args: tuple[str, int, str, bool, float]) -> tuple[str, int, int]:
+    scenario, seed, root, perturb, push_scale = args
     path = episode_path(Path(root), scenario, seed)
     if path.exists():
         return scenario, seed, -1
     np.random.seed(seed)
-    data = run_episode(scenario, seed, perturb, *scale)
+    data = run_episode(scenario, seed, perturb, push_scale)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **data)

@@ -160,16 +160,15 @@ def scheduler_table(engine, data) -> list[dict]:
 # ----------------------------------------------------------------------------- closed loop
 def pure_pursuit(poses: np.ndarray, speed: float, length: float) -> tuple[float, float]:
     """Plan (40, 3) in the ego frame -> (acceleration m/s^2, steering angle rad, left positive) for
-    highway-env's kinematic bicycle of this length (slip angle beta = atan(tan(steering) / 2), yaw
-    rate = speed * sin(beta) / (length / 2)), aiming at the plan's pose one look-ahead away."""
+    highway-env's kinematic bicycle of this length, aiming at the plan's pose one look-ahead away."""
+    from .collect import bicycle_steering
+
     dist = np.hypot(poses[:, 0], poses[:, 1])
     look = max(4.0, 0.6 * speed)
     k = int(np.searchsorted(dist, look)) if dist[-1] > look else len(poses) - 1
     x, y = poses[k, 0], poses[k, 1]
     ld = max(np.hypot(x, y), 1e-3)
-    curvature = 2.0 * y / ld**2  # of the circle through the car and the aim point
-    beta = np.arcsin(np.clip(curvature * length / 2, -1.0, 1.0))
-    steer = float(np.arctan(2.0 * np.tan(beta)))
+    steer = bicycle_steering(2.0 * y / ld**2, length)  # the circle through the car and the aim point
     v_target = float(np.hypot(*(poses[5, :2] - poses[4, :2])) / 0.1)  # the plan's speed at 0.5 s
     return float(np.clip((v_target - speed) / 0.5, -5.0, 5.0)), float(np.clip(steer, -np.pi / 4, np.pi / 4))
 

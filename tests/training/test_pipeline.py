@@ -19,7 +19,7 @@ def test_pipeline_end_to_end(tmp_path):
     """collect -> vq -> dataset -> stages 1-3 -> checkpoint -> plan."""
     logs, run = tmp_path / "logs", tmp_path / "run"
     for seed in (2, 0, 1):  # one episode each for train, test, val
-        collect._job(("merge", seed, str(logs), False))
+        collect._job(("merge", seed, str(logs), False, 1.0))
     path = collect.episode_path(logs, "merge", 2)
     ep = Episode.load(path)
     meta = json.loads(str(np.load(path)["meta"]))
