@@ -127,6 +127,19 @@ def markdown(card: dict) -> str:
                 f"| {k} | {r['collision_rate']:.2f} | {r['offroad_rate']:.2f} | {r['progress_m']:.0f} | "
                 f"{r['mean_speed']:.1f} |"
             )
+        by = {k: r["by_scenario"] for k, r in ev["closed_loop"].items() if "by_scenario" in r}
+        if by:
+            policies = list(by)
+            lines += [
+                "",
+                "By scenario (collisions / off-road, share of episodes):",
+                "",
+                "| scenario | " + " | ".join(policies) + " |",
+                "|---|" + "---|" * len(policies),
+            ]
+            for sc in by[policies[0]]:
+                cells = [f"{by[k][sc]['collision_rate']:.2f} / {by[k][sc]['offroad_rate']:.2f}" for k in policies]
+                lines.append(f"| {sc} | " + " | ".join(cells) + " |")
     for key in ("world_model", "surprise"):
         if ev.get(key):
             lines += ["", f"## {key.replace('_', ' ')}", "", "```", json.dumps(ev[key], indent=1), "```"]

@@ -87,9 +87,10 @@ def make_env(name: str):
     return env, config
 
 
-def install_expert(env, speed: float | None = None):
-    """Put an IDM + MOBIL vehicle in the ego's place, keeping its lane and route (and driving at
-    ``speed`` where given, else at the ego's); returns it."""
+def install_expert(env, speed: float | None = None, target_speed: float | None = None, route: list | None = None):
+    """Put an IDM + MOBIL vehicle in the ego's place, keeping its position, lane and route (driving
+    at ``speed`` where given, else at the ego's; aiming for ``target_speed``, else that speed;
+    following ``route`` where given, else the ego's); returns it."""
     from highway_env.vehicle.behavior import IDMVehicle
 
     u = env.unwrapped
@@ -100,7 +101,8 @@ def install_expert(env, speed: float | None = None):
         heading=ego.heading,
         speed=ego.speed if speed is None else speed,
         target_lane_index=getattr(ego, "target_lane_index", None) or ego.lane_index,
-        route=list(getattr(ego, "route", None) or []) or None,
+        target_speed=target_speed,
+        route=list(route or getattr(ego, "route", None) or []) or None,
     )
     expert.color = EGO_COLOUR
     u.road.vehicles[u.road.vehicles.index(ego)] = expert
@@ -209,6 +211,25 @@ def ego_frame_image(img: np.ndarray, heading: float) -> np.ndarray:
     return np.asarray(pil.crop((left, top, left + IMAGE_W, top + IMAGE_H)), dtype=np.uint8)
 
 
+def record_step(u) -> tuple[list[float], np.ndarray]:
+    """The log's rows of one step (see logs.py): the ego's pose and velocity, and the other
+    vehicles within AGENT_RADIUS_M, nearest first."""
+    v = u.vehicle
+    agents = np.full((MAX_AGENTS, 6), np.nan, dtype=np.float32)
+    others = [o for o in u.road.vehicles if o is not v and np.linalg.norm(o.position - v.position) < AGENT_RADIUS_M]
+    others.sort(key=lambda o: np.linalg.norm(o.position - v.position))
+    for k, o in enumerate(others[:MAX_AGENTS]):
+        agents[k] = [*o.position, o.heading, o.speed, o.LENGTH, o.WIDTH]
+    return [*v.position, v.heading, *v.velocity, v.speed], agents
+
+
+def record_frame(env) -> tuple[np.ndarray, np.ndarray]:
+    """The camera frame and the drivable raster around the ego now."""
+    u = env.unwrapped
+    v = u.vehicle
+    return ego_frame_image(env.render(), v.heading), drivable_raster(u.road, v.position, v.heading)
+
+
 def run_episode(scenario: str, seed: int, perturb: bool = False, push_scale: float = 1.0) -> dict:
     env, config = make_env(scenario)
     env.reset(seed=seed)
@@ -219,19 +240,15 @@ def run_episode(scenario: str, seed: int, perturb: bool = False, push_scale: flo
     ego_rows, agent_rows, crashed, frames, frame_steps, rasters = [], [], [], [], [], []
     for step in range(n_steps + 1):
         push(expert, yaw_push[step], acc_push[step])
-        v = u.vehicle
-        ego_rows.append([*v.position, v.heading, *v.velocity, v.speed])
-        agents = np.full((MAX_AGENTS, 6), np.nan, dtype=np.float32)
-        others = [o for o in u.road.vehicles if o is not v and np.linalg.norm(o.position - v.position) < AGENT_RADIUS_M]
-        others.sort(key=lambda o: np.linalg.norm(o.position - v.position))
-        for k, o in enumerate(others[:MAX_AGENTS]):
-            agents[k] = [*o.position, o.heading, o.speed, o.LENGTH, o.WIDTH]
+        ego_row, agents = record_step(u)
+        ego_rows.append(ego_row)
         agent_rows.append(agents)
-        crashed.append(bool(v.crashed))
+        crashed.append(bool(u.vehicle.crashed))
         if step % FRAME_EVERY == 0:
-            frames.append(ego_frame_image(env.render(), v.heading))
+            frame, raster = record_frame(env)
+            frames.append(frame)
             frame_steps.append(step)
-            rasters.append(drivable_raster(u.road, v.position, v.heading))
+            rasters.append(raster)
         if step == n_steps:
             break
         _, _, terminated, truncated, _ = env.step(np.zeros(2, dtype=np.float32))

@@ -2,11 +2,13 @@
 per split in the run directory (``scenes_<split>.npz``).
 
     python -m training.dataset --logs data/logs --run runs/default
+    python -m training.dataset --logs data/logs data/dagger/v2 --run runs/v4   # several roots, one set
 
 Per scene (ego frame at the scene's time): the context frames' and the future frames' VQ tokens,
 the ego state (vx, vy, ax, ay, yaw rate), the navigation command, the log's 40 future poses, its
 accelerations and their soft action labels, the winner-take-all decision label (scored on the 64
-decisions nearest the log, see ``scoring.label_decision``) and the log's own PDMS.
+decisions nearest the log, see ``scoring.label_decision``) and the log's own PDMS; and which of
+the ``--logs`` roots it came from (``source``, an index into ``sources``), for ``train --mix``.
 """
 
 from __future__ import annotations
@@ -80,25 +82,28 @@ def encode_episode_frames(vq: VQVAE, ep: Episode, batch: int = 64) -> np.ndarray
     return np.concatenate(out).astype(np.int16)
 
 
-def build_split(logs: str, run: Path, split: str, cfg: ModelConfig, vq: VQVAE, workers: int) -> Path:
-    paths = episodes(logs, split)
+def build_split(logs: list[str], run: Path, split: str, cfg: ModelConfig, vq: VQVAE, workers: int) -> Path:
+    paths = [(k, p) for k, root in enumerate(logs) for p in episodes(root, split)]
     with mp.get_context("spawn").Pool(workers) as pool:
-        labelled = pool.map(_label_episode, [(str(p), cfg.name) for p in paths])
+        labelled = pool.map(_label_episode, [(str(p), cfg.name) for _, p in paths])
     parts: dict[str, list] = {}
-    for p, lab in zip(paths, labelled, strict=True):
+    for (source, p), lab in zip(paths, labelled, strict=True):
         if len(lab["frame"]) == 0:
             continue
         tokens = encode_episode_frames(vq, Episode.load(p))
         n = len(lab["frame"])
         parts.setdefault("episode", []).append(np.array([lab["episode"]] * n))
+        parts.setdefault("source", []).append(np.full(n, source, dtype=np.int16))
         parts.setdefault("ctx_tokens", []).append(tokens[lab["ctx"]])
         parts.setdefault("fut_tokens", []).append(tokens[lab["fut"]])
         for k in ("frame", "ego", "command", "future", "accel", "ids", "weights", "decision", "log_pdms"):
             parts.setdefault(k, []).append(lab[k])
     data = {k: np.concatenate(v) for k, v in parts.items()}
+    data["sources"] = np.array([str(root) for root in logs])
     out = run / f"scenes_{split}.npz"
     np.savez(out, **data)
-    print(f"{split}: {len(data['frame'])} scenes from {len(paths)} episodes -> {out}")
+    counts = ", ".join(f"{root}: {int((data['source'] == k).sum())}" for k, root in enumerate(logs))
+    print(f"{split}: {len(data['frame'])} scenes ({counts}) from {len(paths)} episodes -> {out}")
     return out
 
 
@@ -110,7 +115,7 @@ def load_vq(cfg: ModelConfig, run: Path) -> VQVAE:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--logs", default="data/logs")
+    ap.add_argument("--logs", nargs="+", default=["data/logs"], help="log roots (logs.py's format), pooled")
     ap.add_argument("--run", default="runs/default")
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--splits", nargs="*", default=list(SPLITS))

@@ -173,11 +173,57 @@ def pure_pursuit(poses: np.ndarray, speed: float, length: float) -> tuple[float,
     return float(np.clip((v_target - speed) / 0.5, -5.0, 5.0)), float(np.clip(steer, -np.pi / 4, np.pi / 4))
 
 
-def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0) -> dict:
+class ModelDriver:
+    """The model at the wheel of highway-env's action-steered ego: it sees a camera frame every
+    0.5 s (tokenised by the checkpoint's tokenizer), replans every 0.5 s from its frames, its ego
+    motion and the route's command, and a pure-pursuit and speed controller follows the plan
+    in between."""
+
+    def __init__(self, engine, route: list, options: PlanOptions | None = None) -> None:
+        self.engine, self.route = engine, route
+        self.options = options or PlanOptions(rounds=3)
+        self.tokens: deque = deque(maxlen=engine.cfg.n_context_frames)
+        self.past: deque = deque(maxlen=3)  # (position, heading) of the last steps, the current last
+        self.plan, self.plan_step = None, 0
+
+    def observe(self, vehicle, frame: np.ndarray | None = None) -> None:
+        """Every step, before acting: the car's pose, and the camera frame where one was taken."""
+        self.past.append((vehicle.position.copy(), vehicle.heading))
+        if frame is not None:
+            self.tokens.append(self.engine.encode_frames(_resized(frame[None], self.engine.cfg))[0])
+
+    def act(self, road, vehicle, step: int, replan: bool) -> np.ndarray:
+        """highway-env's normalised (acceleration, steering) action for this step."""
+        if replan or self.plan is None:
+            velocity, acceleration, yaw_rate = ego_motion(
+                np.stack([p for p, _ in self.past]), np.array([h for _, h in self.past][1:])
+            )
+            scene = Scene(
+                velocity=tuple(velocity),
+                acceleration=tuple(acceleration),
+                yaw_rate=yaw_rate,
+                command=_command(road, vehicle, self.route),
+                frame_tokens=np.stack(self.tokens),
+            )
+            self.plan, self.plan_step = self.engine.plan([scene], self.options)[0].samples[0].poses, step
+        # the rest of the plan, seen from where the car should be now
+        rest = self.plan if step == self.plan_step else _reframe(self.plan, step - self.plan_step)
+        acc, steer = pure_pursuit(rest, vehicle.speed, vehicle.LENGTH)
+        # highway-env steers clockwise on its y-down screen: positive is to the ego's right
+        return np.array([acc / 5.0, -steer / (np.pi / 4)], dtype=np.float32)
+
+
+def warmup_steps(cfg) -> int:
+    """The steps the expert drives before a policy takes over: until the context frames fill."""
+    return round((cfg.n_context_frames - 1) * FRAME_S / 0.1)
+
+
+def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0, observer=None) -> dict:
     """One closed-loop episode. Every policy starts the same way: the expert drives the first
     second, while the model's context frames fill (the logs' scenes have that history too); then
     the policy takes the wheel: the model replanning every 0.5 s, constant velocity holding speed
-    and heading, or the expert going on."""
+    and heading, or the expert going on. ``observer(env, step, frame)``, where given, sees every
+    step before the policy acts (``frame``: the camera frame, every 0.5 s, else None)."""
     from .collect import SCENARIOS, ego_frame_image, install_expert, make_env
 
     env, config = make_env(scenario)
@@ -185,40 +231,21 @@ def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0) 
     u = env.unwrapped
     steered = u.vehicle  # follows the actions passed to step
     install_expert(env, SCENARIOS[scenario].get("expert_speed"))
-    route = list(u.vehicle.route or [])  # the expert's route: where the navigation commands lead
-    cfg = engine.cfg
-    warmup = round((cfg.n_context_frames - 1) * FRAME_S / 0.1)
-    tokens: deque = deque(maxlen=cfg.n_context_frames)
-    plan, plan_step = None, 0
+    driver = ModelDriver(engine, list(u.vehicle.route or []))  # commands lead along the expert's route
+    warmup = warmup_steps(engine.cfg)
     crashed = offroad = False
     dist, speeds, steps = 0.0, [], int(min(seconds, config["duration"]) / 0.1)
-    past: deque = deque(maxlen=3)  # (position, heading) of the last steps, the current last
     for step in range(steps):
         if step == warmup and policy != "expert":
             _take_over(env, steered)
         v = u.vehicle
-        past.append((v.position.copy(), v.heading))
-        if step % 5 == 0:
-            tokens.append(engine.encode_frames(ego_frame_image(env.render(), v.heading)[None])[0])
+        frame = ego_frame_image(env.render(), v.heading) if step % 5 == 0 else None
+        driver.observe(v, frame)
+        if observer is not None:
+            observer(env, step, frame)
         action = np.zeros(2, dtype=np.float32)
         if policy == "model" and step >= warmup:
-            if (step - warmup) % 5 == 0:
-                velocity, acceleration, yaw_rate = ego_motion(
-                    np.stack([p for p, _ in past]), np.array([h for _, h in past][1:])
-                )
-                scene = Scene(
-                    velocity=tuple(velocity),
-                    acceleration=tuple(acceleration),
-                    yaw_rate=yaw_rate,
-                    command=_command(u.road, v, route),
-                    frame_tokens=np.stack(tokens),
-                )
-                plan, plan_step = engine.plan([scene], PlanOptions(rounds=3))[0].samples[0].poses, step
-            # the rest of the plan, seen from where the car should be now
-            rest = plan if step == plan_step else _reframe(plan, step - plan_step)
-            acc, steer = pure_pursuit(rest, v.speed, v.LENGTH)
-            # highway-env steers clockwise on its y-down screen: positive is to the ego's right
-            action = np.array([acc / 5.0, -steer / (np.pi / 4)], dtype=np.float32)
+            action = driver.act(u.road, v, step, replan=(step - warmup) % 5 == 0)
         _, _, terminated, truncated, _ = env.step(action)
         v = u.vehicle
         dist += v.speed * 0.1
@@ -258,8 +285,7 @@ def _command(road, vehicle, route: list) -> str:
     lane = road.network.get_lane(index)
     s, _ = lane.local_coordinates(vehicle.position)
     ahead = 4 * max(vehicle.speed, 1.0)
-    done = [k for k, r in enumerate(route) if tuple(r[:2]) == tuple(index[:2])]
-    route = list(route[done[0] :] if done else route)
+    route = route_ahead(route, index)
     for _ in range(20):  # walk onto the following lanes while the look-ahead runs past this one
         if s + ahead <= lane.length:
             break
@@ -277,6 +303,12 @@ def _command(road, vehicle, route: list) -> str:
     return "left" if turn > 0.35 else "right" if turn < -0.35 else "straight"
 
 
+def route_ahead(route: list, lane_index) -> list:
+    """The route from the road the car is on (all of it where that road is not on the route)."""
+    done = [k for k, r in enumerate(route) if tuple(r[:2]) == tuple(lane_index[:2])]
+    return list(route[done[0] :] if done else route)
+
+
 def _reframe(plan: np.ndarray, k: int) -> np.ndarray:
     """The plan's poses after step k, in the frame of its pose k-1 (where the car should be now)."""
     origin = plan[k - 1]
@@ -291,15 +323,23 @@ def closed_loop(engine, logs: str, per_scenario: int) -> dict:
     seeds = sorted({int(p.stem.rsplit("-", 1)[1]) for p in episodes(logs, "test")})[:per_scenario]
     out = {}
     for policy in ("model", "expert", "constant_velocity"):
-        runs = [drive(engine, sc, seed, policy) for sc in SCENARIOS for seed in seeds]
+        runs = {(sc, seed): drive(engine, sc, seed, policy) for sc in SCENARIOS for seed in seeds}
         out[policy] = {
-            "episodes": len(runs),
-            "collision_rate": float(np.mean([r["collision"] for r in runs])),
-            "offroad_rate": float(np.mean([r["offroad"] for r in runs])),
-            "progress_m": float(np.mean([r["progress_m"] for r in runs])),
-            "mean_speed": float(np.mean([r["mean_speed"] for r in runs])),
+            **_closed_summary(list(runs.values())),
+            "by_scenario": {sc: _closed_summary([runs[sc, seed] for seed in seeds]) for sc in SCENARIOS},
+            "seeds": seeds,
         }
     return out
+
+
+def _closed_summary(runs: list[dict]) -> dict:
+    return {
+        "episodes": len(runs),
+        "collision_rate": float(np.mean([r["collision"] for r in runs])),
+        "offroad_rate": float(np.mean([r["offroad"] for r in runs])),
+        "progress_m": float(np.mean([r["progress_m"] for r in runs])),
+        "mean_speed": float(np.mean([r["mean_speed"] for r in runs])),
+    }
 
 
 # ----------------------------------------------------------------------------- world model, surprise
@@ -416,10 +456,16 @@ def main(argv=None) -> None:
         print("surprise:", report["surprise"])
     if "closed_loop" not in args.skip:
         report["closed_loop"] = closed_loop(engine, args.logs, args.closed_loop_seeds)
+        cols = ["episodes", "collision_rate", "offroad_rate", "progress_m", "mean_speed"]
+        _print_rows("closed loop", [{"policy": k, **v} for k, v in report["closed_loop"].items()], ["policy", *cols])
         _print_rows(
-            "closed loop",
-            [{"policy": k, **v} for k, v in report["closed_loop"].items()],
-            ["policy", "episodes", "collision_rate", "offroad_rate", "progress_m", "mean_speed"],
+            "closed loop by scenario",
+            [
+                {"policy": k, "scenario": sc, **r}
+                for k, v in report["closed_loop"].items()
+                for sc, r in v["by_scenario"].items()
+            ],
+            ["policy", "scenario", *cols],
         )
     report["seconds"] = time.time() - t
     loss_plot(Path(args.run), out_dir)

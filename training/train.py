@@ -16,7 +16,9 @@ action position; special-token CE (the navigation command, predicted at the ego 
 cannot see it); decision CE at the decision query. Corruption: uniform replacement inside each
 vocabulary (no mask token), a random share of visual positions, a causal suffix of actions.
 bf16 autocast on CPU, AdamW, cosine schedule, seeds fixed, resumable, loss curves in
-``<run>/stage<k>.jsonl``.
+``<run>/stage<k>.jsonl``. ``--init`` starts the first stage from given weights (to go on training
+a model on more data, e.g. DAgger logs), ``--mix`` draws set shares of the scenes from each
+data source.
 """
 
 from __future__ import annotations
@@ -65,6 +67,20 @@ class Scenes:
         self.ids = torch.from_numpy(z["ids"].astype(np.int64))
         self.weights = torch.from_numpy(z["weights"]).float()
         self.decision = torch.from_numpy(z["decision"].astype(np.int64))
+        source = z["source"] if "source" in z else np.zeros(self.n)
+        self.source = torch.from_numpy(source.astype(np.int64))
+        self.sources = [str(x) for x in z["sources"]] if "sources" in z else ["logs"]
+
+    def sampling_weights(self, mix: list[float] | None) -> Tensor | None:
+        """Per-scene weights that draw a share ``mix[k]`` of the scenes from source k (``--logs``
+        order in ``dataset.py``), uniformly within it; None (uniform over all) without a mix."""
+        if mix is None:
+            return None
+        if len(mix) != len(self.sources):
+            raise ValueError(f"--mix has {len(mix)} shares for {len(self.sources)} sources {self.sources}")
+        counts = torch.bincount(self.source, minlength=len(mix)).double()
+        share = torch.tensor(mix, dtype=torch.float64) / sum(mix)
+        return (share / counts.clamp(min=1))[self.source]
 
 
 # ----------------------------------------------------------------------------- corruption
@@ -233,13 +249,18 @@ def remove_lora(model: DiscreteWAM, wrapped: dict[str, LoRALinear]) -> dict[str,
 
 
 # ----------------------------------------------------------------------------- running a stage
-def run_stage(stage: int, cfg: ModelConfig, run: Path, steps: int, seed: int) -> dict:
+def run_stage(
+    stage: int, cfg: ModelConfig, run: Path, steps: int, seed: int, init: Path | None = None, mix=None
+) -> dict:
+    """Train one stage from the previous stage's weights (stage 1: from the VQ-VAE), or from the
+    full weights ``init`` (to go on training a model on new data); ``mix``: shares of the
+    scenes drawn from each data source."""
     spec = STAGES[stage]
     seed_everything(seed + stage)
     model = build_model(cfg, seed=seed)
-    source = run / ("vq.safetensors" if stage == 1 else f"stage{stage - 1}.safetensors")
+    source = init or run / ("vq.safetensors" if stage == 1 else f"stage{stage - 1}.safetensors")
     state = load_file(str(source))
-    if stage == 1:
+    if stage == 1 and init is None:
         model.vq.load_state_dict(state)
     else:
         model.load_state_dict(state)
@@ -249,6 +270,7 @@ def run_stage(stage: int, cfg: ModelConfig, run: Path, steps: int, seed: int) ->
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=spec["lr"], betas=(0.9, 0.95), weight_decay=0.01)
     trainer = Trainer(cfg, model, Scenes(run / "scenes_train.npz"), seed + stage)
+    weights = trainer.data.sampling_weights(mix)
     state_path = run / f"stage{stage}_state.pt"
     start = 0
     if (st := load_state(state_path)) is not None:
@@ -266,7 +288,10 @@ def run_stage(stage: int, cfg: ModelConfig, run: Path, steps: int, seed: int) ->
         for g in opt.param_groups:
             g["lr"] = cosine_lr(step, steps, spec["lr"], 30)
         task = tasks[int(torch.multinomial(probs, 1, generator=rng))]
-        idx = torch.randint(0, trainer.data.n, (BATCH[task],), generator=rng)
+        if weights is None:
+            idx = torch.randint(0, trainer.data.n, (BATCH[task],), generator=rng)
+        else:
+            idx = torch.multinomial(weights, BATCH[task], replacement=True, generator=rng)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             parts = getattr(trainer, task)(idx, spec["losses"])
         loss = sum(WEIGHTS[k] * v for k, v in parts.items())
@@ -288,7 +313,12 @@ def run_stage(stage: int, cfg: ModelConfig, run: Path, steps: int, seed: int) ->
     save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(run / f"stage{stage}.safetensors"))
     if adapter is not None:
         save_file({k: v.contiguous() for k, v in adapter.items()}, str(run / f"stage{stage}_adapter.safetensors"))
-    return {"stage": stage, "steps": steps, "seconds": time.time() - t0, "final": running}
+    out = {"stage": stage, "steps": steps, "seconds": time.time() - t0, "final": running}
+    if init is not None:
+        out["init"] = str(init)
+    if mix is not None:
+        out["mix"] = dict(zip(trainer.data.sources, mix, strict=True))
+    return out
 
 
 def export(cfg: ModelConfig, run: Path, out: Path, card: dict) -> Path:
@@ -315,6 +345,8 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, nargs=3, default=[300, 1800, 800], help="steps of stages 1, 2, 3")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="after stage 3, write the checkpoint here")
+    ap.add_argument("--init", default=None, help="start the first stage run from these full weights (.safetensors)")
+    ap.add_argument("--mix", type=float, nargs="+", default=None, help="shares of scenes from each data source")
     args = ap.parse_args(argv)
     run = Path(args.run)
     cfg = ModelConfig.from_name(args.preset)
@@ -322,8 +354,9 @@ def main(argv=None) -> None:
     stages = [1, 2, 3] if args.stage == "all" else [int(args.stage)]
     report_path = run / "train_report.json"
     report = json.loads(report_path.read_text()) if report_path.exists() else {}
-    for s in stages:
-        report[f"stage{s}"] = run_stage(s, cfg, run, args.steps[s - 1], args.seed)
+    for k, s in enumerate(stages):
+        init = Path(args.init) if args.init and k == 0 else None
+        report[f"stage{s}"] = run_stage(s, cfg, run, args.steps[s - 1], args.seed, init, args.mix)
         report_path.write_text(json.dumps(report, indent=1))
     if args.out and 3 in stages:
         export(cfg, run, Path(args.out), {"name": f"discrete-wam-{cfg.name}", "trained": True, "training": report})

@@ -10,14 +10,15 @@ import pytest
 pytest.importorskip("highway_env")
 
 from model_core import PlanOptions, Scene, load_checkpoint  # noqa: E402
-from training import card, collect, dataset, train, vq  # noqa: E402
+from training import card, collect, dagger, dataset, train, vq  # noqa: E402
 from training.logs import Episode, scene_at, split_of  # noqa: E402
 
 
 @pytest.mark.slow
-def test_pipeline_end_to_end(tmp_path):
-    """collect -> vq -> dataset -> stages 1-3 -> checkpoint -> plan."""
-    logs, run = tmp_path / "logs", tmp_path / "run"
+def test_pipeline_end_to_end(tmp_path, engine):
+    """collect (+ DAgger forks of a model's driving) -> vq -> dataset over both -> stages 1-3 with a
+    mix of the two -> checkpoint -> plan; a further stage 3 from given weights."""
+    logs, run, forks = tmp_path / "logs", tmp_path / "run", tmp_path / "dagger"
     for seed in (2, 0, 1):  # one episode each for train, test, val
         collect._job(("merge", seed, str(logs), False, 1.0))
     path = collect.episode_path(logs, "merge", 2)
@@ -31,13 +32,25 @@ def test_pipeline_end_to_end(tmp_path):
     rec = scene_at(ep, 4)
     assert rec is not None and rec.future.shape == (40, 3) and rec.raster.any()
 
+    dagger._engine = engine  # a random model of the test preset drives
+    dagger._job(("merge", 2, str(forks), 3.0, 1.0))
+
     vq.main(["--logs", str(logs), "--run", str(run), "--preset", "test", "--steps", "4", "--batch", "4"])
-    dataset.main(["--logs", str(logs), "--run", str(run), "--preset", "test", "--workers", "1"])
+    dataset.main(["--logs", str(logs), str(forks), "--run", str(run), "--preset", "test", "--workers", "1"])
     scenes = np.load(run / "scenes_train.npz")
     assert scenes["ctx_tokens"].shape[1:] == (3, 8) and np.allclose(scenes["weights"].sum(-1), 1.0, atol=1e-5)
+    assert list(scenes["sources"]) == [str(logs), str(forks)] and (scenes["source"] == 1).sum() == 1  # one fork
+    assert all(e.startswith("merge-00002") for e in scenes["episode"])
     out = tmp_path / "checkpoint"
-    train.main(["--run", str(run), "--preset", "test", "--steps", "3", "3", "3", "--out", str(out)])
+    mix = ["--mix", "0.7", "0.3"]
+    train.main(["--run", str(run), "--preset", "test", "--steps", "3", "3", "3", "--out", str(out), *mix])
     assert (out / "adapter_model.safetensors").is_file()
+    report = json.loads((run / "train_report.json").read_text())
+    assert report["stage2"]["mix"] == {str(logs): 0.7, str(forks): 0.3}
+    again = ["--run", str(run), "--preset", "test", "--stage", "3", "--steps", "3", "3", "6"]
+    train.main([*again, "--init", str(run / "stage2.safetensors")])
+    report = json.loads((run / "train_report.json").read_text())
+    assert report["stage3"]["init"] == str(run / "stage2.safetensors") and report["stage3"]["steps"] == 6
     for stage in (1, 2, 3):
         assert (run / f"stage{stage}.jsonl").read_text().strip()
     engine = load_checkpoint(out)

@@ -1,0 +1,125 @@
+"""DAgger logs: the expert forked from the states a model drives into, in highway-env."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from training.logs import Episode, scene_at, to_ego
+
+pytest.importorskip("highway_env")
+
+from training import collect, dagger, evaluate, train  # noqa: E402
+
+
+def _lane_offset(vehicle) -> tuple[float, float]:
+    """(lateral offset m, heading off the lane rad) of a vehicle in its lane."""
+    lane = vehicle.road.network.get_lane(vehicle.lane_index)
+    s, lat = lane.local_coordinates(vehicle.position)
+    return lat, float((vehicle.heading - lane.heading_at(s) + np.pi) % (2 * np.pi) - np.pi)
+
+
+def test_the_expert_fork_recovers_and_leaves_the_simulator_alone():
+    """From a car 1.5 m off its lane centre and turned 0.1 rad away, the forked expert drives back
+    to the lane's centre and direction within 4 s, at the target speed it is given; the simulator
+    it was forked from has not moved."""
+    env, _ = collect.make_env("highway-sparse")
+    env.reset(seed=4)
+    u = env.unwrapped
+    car = u.vehicle  # the action-steered ego
+    lane = u.road.network.get_lane(car.lane_index)
+    s, _ = lane.local_coordinates(car.position)
+    car.position = lane.position(s, 1.5)
+    car.heading = lane.heading_at(s) + 0.1
+    before = [(o.position.copy(), o.speed) for o in u.road.vehicles]
+    t = u.time
+    rows = dagger.expert_future(env, [], target_speed=20.0)
+    assert u.time == t and all(
+        np.array_equal(o.position, p) and o.speed == v for o, (p, v) in zip(u.road.vehicles, before, strict=True)
+    )
+    ego = np.array(rows["ego"])
+    assert len(ego) == 40 and len(rows["frames"]) == len(rows["drivable"]) == 8
+    assert rows["frames"][0].std() > 5  # a real render of the fork
+    lat, dh = _lane_offset(_at(u, ego[-1]))
+    assert abs(lat) < 0.5 and abs(dh) < 0.03
+    assert abs(ego[-1, 5] - 20.0) < 2.0
+    env.close()
+
+
+def _at(u, row):
+    """A probe vehicle at a logged pose (for its lane coordinates)."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    return Vehicle(u.road, row[:2], heading=row[2], speed=row[5])
+
+
+@pytest.fixture(scope="module")
+def forks(tmp_path_factory, engine):
+    """One DAgger episode of a (random, test-preset) model on merge: 4 s, the model driving from
+    1 s on, a fork at 2 s and at 3 s."""
+    root = tmp_path_factory.mktemp("dagger")
+    dagger._engine = engine
+    torch.manual_seed(0)
+    scenario, seed, outcome = dagger._job(("merge", 2, str(root), 4.0, 1.0))
+    assert dagger._job(("merge", 2, str(root), 4.0, 1.0))[2] is None  # done: skipped on resume
+    return root, outcome
+
+
+def test_each_fork_is_a_log_with_one_scene_at_the_takeover(forks):
+    """A fork's log holds the model's last second (its steps marked) and then the expert's 4 s:
+    exactly one scene is cut from it, at the moment the expert took over, with the expert's
+    future as its label; consecutive forks agree on the model's own run (a fork does not
+    disturb it) and part where the expert takes over."""
+    root, outcome = forks
+    files = sorted((root / "train").glob("merge-00002-*.npz"))
+    assert outcome["forks"] == len(files) == 2 and [f.stem[-4:] for f in files] == ["0020", "0030"]
+    rollout = json.loads(dagger.rollout_path(root, "merge", 2).read_text())
+    assert rollout["forks"] == 2 and rollout["checkpoint"] == dagger._engine.checkpoint_id
+    eps = [Episode.load(f) for f in files]
+    for ep in eps:
+        assert ep.meta["split"] == "train" and ep.meta["dagger"]["fork_step"] == int(ep.path.stem[-4:])
+        assert len(ep.ego) == 51 and list(ep.frame_steps) == list(range(0, 51, 5)) and ep.frames.std() > 5
+        assert ep.perturbed[:10].all() and not ep.perturbed[10:].any()
+        assert [f for f in range(len(ep.frame_steps)) if scene_at(ep, f) is not None] == [2]
+        rec = scene_at(ep, 2)
+        expert = to_ego(ep.ego[11:51, :2], ep.ego[10, :2], ep.ego[10, 2])
+        assert rec.step == 10 and np.allclose(rec.future[:, :2], expert)
+    a, b = eps[0], eps[1]  # forks at steps 20 and 30: b's first rows are the model's steps 20-30
+    assert np.allclose(b.ego[0], a.ego[10]) and np.array_equal(b.frames[0], a.frames[2])
+    assert not np.allclose(b.ego[1:11], a.ego[11:21])  # the model's steps are not the expert's
+
+
+def test_sampling_shares_per_source(tmp_path):
+    """``train --mix``: scenes drawn from each data source at the shares asked, uniformly within."""
+    n = 100
+    source = np.r_[np.zeros(90), np.ones(10)].astype(np.int16)
+    z = {
+        "frame": np.zeros(n),
+        "ctx_tokens": np.zeros((n, 3, 4), np.int16),
+        "fut_tokens": np.zeros((n, 4, 4), np.int16),
+        "ego": np.zeros((n, 5)),
+        "command": np.zeros(n, np.int64),
+        "future": np.zeros((n, 40, 3)),
+        "accel": np.zeros((n, 40, 2)),
+        "ids": np.zeros((n, 40, 4), np.int64),
+        "weights": np.full((n, 40, 4), 0.25),
+        "decision": np.zeros(n, np.int64),
+        "source": source,
+        "sources": np.array(["data/logs", "data/dagger/v2"]),
+    }
+    np.savez(tmp_path / "s.npz", **z)
+    scenes = train.Scenes(tmp_path / "s.npz")
+    assert scenes.sampling_weights(None) is None
+    w = scenes.sampling_weights([0.5, 0.5])
+    assert np.isclose(float(w[source == 1].sum()), 0.5) and np.allclose(w[source == 1], w[90])
+    draws = torch.multinomial(w, 20000, replacement=True, generator=torch.Generator().manual_seed(0))
+    assert abs(float((draws >= 90).float().mean()) - 0.5) < 0.02
+    with pytest.raises(ValueError, match="2 sources"):
+        scenes.sampling_weights([1.0])
+
+
+def test_route_ahead():
+    route = [("a", "b", 0), ("b", "c", 0), ("c", "d", 0)]
+    assert evaluate.route_ahead(route, ("b", "c", 1)) == route[1:]
+    assert evaluate.route_ahead(route, ("x", "y", 0)) == route

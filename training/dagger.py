@@ -1,0 +1,234 @@
+"""DAgger logs: the expert's answers on the states a checkpoint reaches when it drives itself.
+
+    python -m training.dagger --checkpoint runs/v2/checkpoint --out data/dagger/v2 --episodes 30
+
+Open-loop imitation only ever sees the expert's own states; in closed loop the model's small
+errors take it where the expert never was (a heading off the lane by 0.05 rad, a lane line
+half crossed, 25 m/s where the expert slows to 20), and it has no example of the way back. Here
+the model drives highway-env on training seeds as ``evaluate.drive`` does (the expert the first
+second, then the model replanning every 0.5 s). Every ``--fork-every`` seconds of its driving
+the simulator is copied and, in the copy, the IDM + MOBIL expert takes the wheel from exactly
+that state (keeping its lane nearest the car, its route and the scenario's target speed) and
+drives 4 s. Each fork is one log (format: ``logs.py``) of the model's last second, its history,
+followed by the expert's 4 s: ``perturbed`` marks the model's steps, so ``scene_at`` cuts one
+scene from each fork, at the moment the expert took over, with the expert's future as its label.
+
+Files: ``<out>/train/<scenario>-<seed:05d>-<step:04d>.npz``, one per fork, and
+``<out>/rollouts/<scenario>-<seed:05d>.json`` per episode (the model's own run: collision,
+off-road, seconds; written last, so an episode with one is complete and skipped on resume).
+Deterministic per seed and checkpoint; multiprocess (each worker loads the checkpoint once).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import multiprocessing as mp
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .logs import DT, FRAME_EVERY, RASTER, split_of
+
+HISTORY_S = 1.0  # of the model's driving before each fork: the scene's context frames
+HORIZON_STEPS = 40
+
+_engine = None
+
+
+def _init_worker(checkpoint: str, threads: int) -> None:
+    import torch
+
+    from model_core import load_checkpoint
+
+    global _engine
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    _engine = load_checkpoint(checkpoint)
+
+
+def expert_future(env, route: list, target_speed: float, steps: int = HORIZON_STEPS) -> dict:
+    """Copy the simulator, put the expert at the wheel of the copy in the ego's present state,
+    and record its next ``steps`` steps (rows as the logs hold them, frames every 0.5 s). The
+    original simulator is left as it was."""
+    from .collect import install_expert, record_frame, record_step
+    from .evaluate import route_ahead
+
+    fork = copy.deepcopy(env.unwrapped)  # highway-env copies everything but the viewer
+    install_expert(fork, target_speed=target_speed, route=route_ahead(route, fork.vehicle.lane_index))
+    rows: dict[str, list] = {k: [] for k in ("ego", "agents", "crashed", "frames", "drivable")}
+    try:
+        for step in range(1, steps + 1):
+            _, _, terminated, truncated, _ = fork.step(np.zeros(2, dtype=np.float32))
+            ego, agents = record_step(fork)
+            rows["ego"].append(ego)
+            rows["agents"].append(agents)
+            rows["crashed"].append(bool(fork.vehicle.crashed))
+            if step % FRAME_EVERY == 0:
+                frame, raster = record_frame(fork)
+                rows["frames"].append(frame)
+                rows["drivable"].append(raster)
+            if terminated or truncated:
+                break
+    finally:
+        fork.close()
+    return rows
+
+
+class ForkRecorder:
+    """An observer of ``evaluate.drive``: it logs the model's run as the logs do, and every
+    ``fork_every`` steps of the model's driving it forks the expert's future (``expert_future``)
+    and keeps the fork's log."""
+
+    def __init__(self, warmup: int, fork_every: int) -> None:
+        self.warmup, self.fork_every, self.history = warmup, fork_every, round(HISTORY_S / DT)
+        assert self.history % FRAME_EVERY == 0 and fork_every % FRAME_EVERY == 0
+        self.past: dict[str, list] = {k: [] for k in ("ego", "agents", "crashed", "frames", "drivable")}
+        self.forks: list[dict] = []
+        self.route: list = []
+        self.target_speed = 0.0
+
+    def __call__(self, env, step: int, frame: np.ndarray | None) -> None:
+        from .collect import drivable_raster, record_step
+
+        u = env.unwrapped
+        v = u.vehicle
+        if step == 0:  # the expert is at the wheel: its route and speed are the forks' too
+            self.route, self.target_speed = list(v.route or []), float(v.target_speed)
+        ego, agents = record_step(u)
+        self.past["ego"].append(ego)
+        self.past["agents"].append(agents)
+        self.past["crashed"].append(bool(v.crashed))
+        if frame is not None:
+            self.past["frames"].append(frame)
+            self.past["drivable"].append(drivable_raster(u.road, v.position, v.heading))
+        driven = step - self.warmup  # steps the model has driven
+        if driven >= max(self.fork_every, self.history) and driven % self.fork_every == 0 and not v.crashed:
+            self.forks.append(self._fork(env, step))
+
+    def _fork(self, env, step: int) -> dict:
+        """The fork's log: the model's last ``history`` steps and this one, then the expert's future."""
+        fut = expert_future(env, self.route, self.target_speed)
+        first, f0 = step - self.history, (step - self.history) // FRAME_EVERY
+        rows = {k: self.past[k][first:] + fut[k] for k in ("ego", "agents", "crashed")}
+        frames = self.past["frames"][f0:] + fut["frames"]
+        perturbed = np.zeros(len(rows["ego"]), dtype=bool)
+        perturbed[: self.history] = True  # the model's actions, not the expert's
+        return {
+            "step": step,
+            "ego": np.array(rows["ego"]),
+            "agents": np.stack(rows["agents"]),
+            "crashed": np.array(rows["crashed"]),
+            "perturbed": perturbed,
+            "frame_steps": np.arange(len(frames)) * FRAME_EVERY,
+            "frames": np.stack(frames),
+            "drivable": np.stack(self.past["drivable"][f0:] + fut["drivable"]),
+        }
+
+
+def run_episode(engine, scenario: str, seed: int, seconds: float, fork_every_s: float) -> tuple[list[dict], dict]:
+    """The model drives one episode (``evaluate.drive``); returns the forks' logs and its own outcome."""
+    from .evaluate import drive, warmup_steps
+
+    recorder = ForkRecorder(warmup_steps(engine.cfg), round(fork_every_s / DT))
+    outcome = drive(engine, scenario, seed, "model", seconds, observer=recorder)
+    return recorder.forks, {**outcome, "forks": len(recorder.forks)}
+
+
+def _meta(scenario: str, seed: int, step: int, checkpoint_id: str) -> dict:
+    from .collect import EGO_PX, IMAGE_H, IMAGE_W, PX_PER_M, SCENARIOS
+
+    return {
+        "scenario": scenario,
+        "seed": seed,
+        "split": split_of(seed),
+        "dt": DT,
+        "frame_every": FRAME_EVERY,
+        "camera_px_per_m": PX_PER_M,
+        "camera_ego_px": list(EGO_PX),
+        "image": [IMAGE_H, IMAGE_W],
+        **RASTER,
+        "perturbed": False,
+        "dagger": {"checkpoint": checkpoint_id, "fork_step": step, "model_steps": HISTORY_S / DT},
+        "expert_speed": SCENARIOS[scenario].get("expert_speed"),
+        "env": SCENARIOS[scenario]["env"],
+        "config": SCENARIOS[scenario]["config"],
+    }
+
+
+def rollout_path(root: Path, scenario: str, seed: int) -> Path:
+    return root / "rollouts" / f"{scenario}-{seed:05d}.json"
+
+
+def _job(args: tuple[str, int, str, float, float]) -> tuple[str, int, dict | None]:
+    scenario, seed, root, seconds, fork_every = args
+    done = rollout_path(Path(root), scenario, seed)
+    if done.exists():
+        return scenario, seed, None
+    np.random.seed(seed)
+    forks, outcome = run_episode(_engine, scenario, seed, seconds, fork_every)
+    for fork in forks:
+        step = fork.pop("step")
+        path = Path(root) / split_of(seed) / f"{scenario}-{seed:05d}-{step:04d}.npz"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez_compressed(tmp, meta=json.dumps(_meta(scenario, seed, step, _engine.checkpoint_id)), **fork)
+        tmp.replace(path)
+    done.parent.mkdir(parents=True, exist_ok=True)
+    done.write_text(json.dumps({"checkpoint": _engine.checkpoint_id, **outcome}))
+    return scenario, seed, outcome
+
+
+def train_seeds(first: int, n: int) -> list[int]:
+    """The first n training seeds from ``first`` on (never a val or test seed)."""
+    out, seed = [], first
+    while len(out) < n:
+        if split_of(seed) == "train":
+            out.append(seed)
+        seed += 1
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    from .collect import SCENARIOS
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", required=True, help="the model that drives")
+    ap.add_argument("--out", default="data/dagger")
+    ap.add_argument("--episodes", type=int, default=30, help="training seeds per scenario")
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
+    ap.add_argument("--seconds", type=float, default=20.0, help="of driving per episode (at most the scenario's)")
+    ap.add_argument("--fork-every", type=float, default=1.0, help="seconds between the expert's forks")
+    ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
+    args = ap.parse_args(argv)
+    from tqdm import tqdm
+
+    jobs = [
+        (sc, seed, args.out, args.seconds, args.fork_every)
+        for seed in train_seeds(args.first_seed, args.episodes)
+        for sc in args.scenarios
+    ]
+    threads = max(1, (os.cpu_count() or 2) // args.workers)
+    outcomes = []
+    with (
+        mp.get_context("spawn").Pool(args.workers, _init_worker, (args.checkpoint, threads)) as pool,
+        tqdm(total=len(jobs), desc="episodes") as bar,
+    ):
+        for scenario, seed, outcome in pool.imap_unordered(_job, jobs):
+            if outcome is not None:
+                outcomes.append(outcome)
+            bar.set_postfix_str(f"{scenario}-{seed} " + (f"{outcome['forks']} forks" if outcome else "exists"))
+            bar.update()
+    if outcomes:
+        print(
+            f"done: {len(jobs)} episodes, {sum(o['forks'] for o in outcomes)} new forks in {args.out}; the model's "
+            f"own runs: collisions {np.mean([o['collision'] for o in outcomes]):.0%}, "
+            f"off-road {np.mean([o['offroad'] for o in outcomes]):.0%}"
+        )
+
+
+if __name__ == "__main__":
+    main()
