@@ -3,6 +3,7 @@ per split in the run directory (``scenes_<split>.npz``).
 
     python -m training.dataset --logs data/logs --run runs/default
     python -m training.dataset --logs data/logs data/dagger/v2 --run runs/v4   # several roots, one set
+    python -m training.dataset --logs data/dagger/v4 --run runs/v5 --append    # one more, to scenes there
 
 Per scene (ego frame at the scene's time): the context frames' and the future frames' VQ tokens,
 the ego state (vx, vy, ax, ay, yaw rate), the navigation command, the log's 40 future poses, its
@@ -82,7 +83,11 @@ def encode_episode_frames(vq: VQVAE, ep: Episode, batch: int = 64) -> np.ndarray
     return np.concatenate(out).astype(np.int16)
 
 
-def build_split(logs: list[str], run: Path, split: str, cfg: ModelConfig, vq: VQVAE, workers: int) -> Path:
+def build_split(
+    logs: list[str], run: Path, split: str, cfg: ModelConfig, vq: VQVAE, workers: int, append: bool = False
+) -> Path:
+    """The split's scenes from every root in ``logs``; with ``append``, added to the run's existing
+    scenes of that split as further sources (the VQ-VAE must be the one that built them)."""
     paths = [(k, p) for k, root in enumerate(logs) for p in episodes(root, split)]
     with mp.get_context("spawn").Pool(workers) as pool:
         labelled = pool.map(_label_episode, [(str(p), cfg.name) for _, p in paths])
@@ -101,9 +106,14 @@ def build_split(logs: list[str], run: Path, split: str, cfg: ModelConfig, vq: VQ
     data = {k: np.concatenate(v) for k, v in parts.items()}
     data["sources"] = np.array([str(root) for root in logs])
     out = run / f"scenes_{split}.npz"
+    if append and out.exists():
+        with np.load(out) as z:
+            old = dict(z)
+        data["source"] = data["source"] + len(old["sources"])
+        data = {k: np.concatenate([old[k], data[k]]) for k in data}
     np.savez(out, **data)
-    counts = ", ".join(f"{root}: {int((data['source'] == k).sum())}" for k, root in enumerate(logs))
-    print(f"{split}: {len(data['frame'])} scenes ({counts}) from {len(paths)} episodes -> {out}")
+    counts = ", ".join(f"{root}: {int((data['source'] == k).sum())}" for k, root in enumerate(data["sources"]))
+    print(f"{split}: {len(data['frame'])} scenes ({counts}) -> {out}")
     return out
 
 
@@ -120,12 +130,13 @@ def main(argv=None) -> None:
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--splits", nargs="*", default=list(SPLITS))
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--append", action="store_true", help="add these roots to the run's existing scenes")
     args = ap.parse_args(argv)
     run = Path(args.run)
     cfg = ModelConfig.from_name(args.preset)
     vq = load_vq(cfg, run)
     for split in args.splits:
-        build_split(args.logs, run, split, cfg, vq, args.workers)
+        build_split(args.logs, run, split, cfg, vq, args.workers, args.append)
 
 
 if __name__ == "__main__":

@@ -37,10 +37,18 @@ def test_pipeline_end_to_end(tmp_path, engine):
 
     vq.main(["--logs", str(logs), "--run", str(run), "--preset", "test", "--steps", "4", "--batch", "4"])
     dataset.main(["--logs", str(logs), str(forks), "--run", str(run), "--preset", "test", "--workers", "1"])
-    scenes = np.load(run / "scenes_train.npz")
+    with np.load(run / "scenes_train.npz") as z:
+        scenes = dict(z)
     assert scenes["ctx_tokens"].shape[1:] == (3, 8) and np.allclose(scenes["weights"].sum(-1), 1.0, atol=1e-5)
     assert list(scenes["sources"]) == [str(logs), str(forks)] and (scenes["source"] == 1).sum() == 1  # one fork
     assert all(e.startswith("merge-00002") for e in scenes["episode"])
+    dataset.main(["--logs", str(forks), "--run", str(run), "--preset", "test", "--splits", "train", "--append"])
+    more = np.load(run / "scenes_train.npz")
+    assert list(more["sources"]) == [str(logs), str(forks), str(forks)] and list(more["source"]) == [0] * (
+        len(scenes["frame"]) - 1
+    ) + [1, 2]
+    assert np.array_equal(more["ctx_tokens"][-1], more["ctx_tokens"][-2])  # the same fork, appended again
+    np.savez(run / "scenes_train.npz", **scenes)  # back to the two sources
     out = tmp_path / "checkpoint"
     mix = ["--mix", "0.7", "0.3"]
     train.main(["--run", str(run), "--preset", "test", "--steps", "3", "3", "3", "--out", str(out), *mix])
