@@ -230,6 +230,26 @@ def record_frame(env) -> tuple[np.ndarray, np.ndarray]:
     return ego_frame_image(env.render(), v.heading), drivable_raster(u.road, v.position, v.heading)
 
 
+def log_meta(scenario: str, seed: int, **extra) -> dict:
+    """A log's ``meta`` (logs.py): the episode, the steps and frames, camera and raster geometry,
+    the scenario's setup, and ``extra``."""
+    return {
+        "scenario": scenario,
+        "seed": seed,
+        "split": split_of(seed),
+        "dt": DT,
+        "frame_every": FRAME_EVERY,
+        "camera_px_per_m": PX_PER_M,
+        "camera_ego_px": list(EGO_PX),
+        "image": [IMAGE_H, IMAGE_W],
+        **RASTER,
+        **extra,
+        "expert_speed": SCENARIOS[scenario].get("expert_speed"),
+        "env": SCENARIOS[scenario]["env"],
+        "config": SCENARIOS[scenario]["config"],
+    }
+
+
 def run_episode(scenario: str, seed: int, perturb: bool = False, push_scale: float = 1.0) -> dict:
     env, config = make_env(scenario)
     env.reset(seed=seed)
@@ -255,22 +275,7 @@ def run_episode(scenario: str, seed: int, perturb: bool = False, push_scale: flo
         if terminated or truncated:
             break
     env.close()
-    meta = {
-        "scenario": scenario,
-        "seed": seed,
-        "split": split_of(seed),
-        "dt": DT,
-        "frame_every": FRAME_EVERY,
-        "camera_px_per_m": PX_PER_M,
-        "camera_ego_px": list(EGO_PX),
-        "image": [IMAGE_H, IMAGE_W],
-        **RASTER,
-        "perturbed": perturb,
-        "push_scale": push_scale if perturb else None,
-        "expert_speed": SCENARIOS[scenario].get("expert_speed"),
-        "env": SCENARIOS[scenario]["env"],
-        "config": SCENARIOS[scenario]["config"],
-    }
+    meta = log_meta(scenario, seed, perturbed=perturb, push_scale=push_scale if perturb else None)
     return {
         "meta": json.dumps(meta),
         "ego": np.array(ego_rows),

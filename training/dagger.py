@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .logs import DT, FRAME_EVERY, RASTER, split_of
+from .logs import DT, FRAME_EVERY, split_of
 
 HISTORY_S = 1.0  # of the model's driving before each fork: the scene's context frames
 HORIZON_STEPS = 40
@@ -137,32 +137,13 @@ def run_episode(engine, scenario: str, seed: int, seconds: float, fork_every_s: 
     return recorder.forks, {**outcome, "forks": len(recorder.forks)}
 
 
-def _meta(scenario: str, seed: int, step: int, checkpoint_id: str) -> dict:
-    from .collect import EGO_PX, IMAGE_H, IMAGE_W, PX_PER_M, SCENARIOS
-
-    return {
-        "scenario": scenario,
-        "seed": seed,
-        "split": split_of(seed),
-        "dt": DT,
-        "frame_every": FRAME_EVERY,
-        "camera_px_per_m": PX_PER_M,
-        "camera_ego_px": list(EGO_PX),
-        "image": [IMAGE_H, IMAGE_W],
-        **RASTER,
-        "perturbed": False,
-        "dagger": {"checkpoint": checkpoint_id, "fork_step": step, "model_steps": HISTORY_S / DT},
-        "expert_speed": SCENARIOS[scenario].get("expert_speed"),
-        "env": SCENARIOS[scenario]["env"],
-        "config": SCENARIOS[scenario]["config"],
-    }
-
-
 def rollout_path(root: Path, scenario: str, seed: int) -> Path:
     return root / "rollouts" / f"{scenario}-{seed:05d}.json"
 
 
 def _job(args: tuple[str, int, str, float, float]) -> tuple[str, int, dict | None]:
+    from .collect import log_meta
+
     scenario, seed, root, seconds, fork_every = args
     done = rollout_path(Path(root), scenario, seed)
     if done.exists():
@@ -174,7 +155,9 @@ def _job(args: tuple[str, int, str, float, float]) -> tuple[str, int, dict | Non
         path = Path(root) / split_of(seed) / f"{scenario}-{seed:05d}-{step:04d}.npz"
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, meta=json.dumps(_meta(scenario, seed, step, _engine.checkpoint_id)), **fork)
+        dag = {"checkpoint": _engine.checkpoint_id, "fork_step": step, "model_steps": round(HISTORY_S / DT)}
+        meta = log_meta(scenario, seed, perturbed=False, dagger=dag)
+        np.savez_compressed(tmp, meta=json.dumps(meta), **fork)
         tmp.replace(path)
     done.parent.mkdir(parents=True, exist_ok=True)
     done.write_text(json.dumps({"checkpoint": _engine.checkpoint_id, **outcome}))
