@@ -26,12 +26,15 @@ COMMANDS = [  # the recipe from nothing (``make data train evaluate``)
 ]
 
 
-def describe_logs(logs: Path) -> str:
-    """What the logs hold: episodes per scenario and split, seeds, the pushed (recovery) ones."""
+def describe_logs(*roots: Path) -> str:
+    """What the logs hold: episodes per scenario and split, seeds, the pushed (recovery) ones, the
+    DAgger forks."""
     metas = []
-    for path in sorted(logs.glob("*/*.npz")):
+    for path in sorted(p for logs in roots for p in logs.glob("*/*.npz")):
         with np.load(path, allow_pickle=False) as z:
             metas.append(json.loads(str(z["meta"])))
+    forks = [m for m in metas if "dagger" in m]
+    metas = [m for m in metas if "dagger" not in m]
     if not metas:
         return "no logs found"
     first = metas[0]
@@ -53,6 +56,14 @@ def describe_logs(logs: Path) -> str:
             "on seeds "
             + ", ".join(f"{min(v)}-{max(v)} (pushes x{k:g})" for k, v in sorted(scales.items(), key=lambda kv: -kv[0]))
         )
+    if forks:
+        seeds = sorted({m["seed"] for m in forks})
+        models = sorted({m["dagger"]["checkpoint"] for m in forks})
+        text += (
+            f"; DAgger: {len(forks)} forks (the expert taking over from a state the model drove into, its 4 s "
+            f"the label) from the driving of model {', '.join(models)} on training seeds {seeds[0]}-{seeds[-1]} "
+            f"({len(seeds)} seeds x {len({m['scenario'] for m in forks})} scenarios)"
+        )
     return text + (
         f"; split by seed (0 mod 10 test, 1 mod 10 val): {splits}; evaluation on clean test episodes only; "
         f"camera: bird's-eye render rotated to the ego, {first['image'][0]}x{first['image'][1]}, "
@@ -60,13 +71,13 @@ def describe_logs(logs: Path) -> str:
     )
 
 
-def build_card(run: Path, logs: Path, commands: list[str]) -> dict:
+def build_card(run: Path, logs: list[Path], commands: list[str]) -> dict:
     read = lambda name: json.loads((run / name).read_text()) if (run / name).exists() else None  # noqa: E731
     train = read("train_report.json") or {}
     return {
         "name": "discrete-wam-tiny",
         "trained": True,
-        "data": describe_logs(logs),
+        "data": describe_logs(*logs),
         "commands": commands,
         "seeds": {"collection": "episode seed", "training": 0},
         "training_seconds": {
@@ -152,7 +163,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--run", default="runs/default")
     ap.add_argument("--out", default="checkpoints/default")
-    ap.add_argument("--logs", default="data/logs")
+    ap.add_argument("--logs", nargs="+", default=["data/logs"], help="the log roots the model was trained on")
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--commands", default=None, help="JSON list of the commands as run (default: the recipe)")
     ap.add_argument("--shortfalls", default=None, help="JSON list of sentences for the card")
@@ -161,7 +172,7 @@ def main(argv=None) -> None:
 
     run = Path(args.run)
     commands = json.loads(Path(args.commands).read_text()) if args.commands else COMMANDS
-    card = build_card(run, Path(args.logs), commands)
+    card = build_card(run, [Path(x) for x in args.logs], commands)
     if args.shortfalls:
         card["shortfalls"] = json.loads(Path(args.shortfalls).read_text())
     export(ModelConfig.from_name(args.preset), run, Path(args.out), card)

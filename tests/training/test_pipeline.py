@@ -34,6 +34,9 @@ def test_pipeline_end_to_end(tmp_path, engine):
 
     dagger._engine = engine  # a random model of the test preset drives
     dagger._job(("merge", 2, str(forks), 3.0, 1.0))
+    text = card.describe_logs(logs, forks)
+    assert "3 episodes, clean driving on seeds 0-2" in text
+    assert "DAgger: 1 forks (" in text and f"model {engine.checkpoint_id} on training seeds 2-2" in text
 
     vq.main(["--logs", str(logs), "--run", str(run), "--preset", "test", "--steps", "4", "--batch", "4"])
     dataset.main(["--logs", str(logs), str(forks), "--run", str(run), "--preset", "test", "--workers", "1"])
