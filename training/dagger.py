@@ -12,6 +12,9 @@ that state (keeping its lane nearest the car, its route and the scenario's targe
 drives 4 s. Each fork is one log (format: ``logs.py``) of the model's last second, its history,
 followed by the expert's 4 s: ``perturbed`` marks the model's steps, so ``scene_at`` cuts one
 scene from each fork, at the moment the expert took over, with the expert's future as its label.
+Forks are taken only while the car is on the road (``--fork-off-road`` for all): a car that has
+left the road stays off it for seconds, and the expert's way back from there (heading changes of
+0.2-0.4 rad, hard braking) outweighed the corrections on the road in a first round.
 
 Files: ``<out>/train/<scenario>-<seed:05d>-<step:04d>.npz``, one per fork, and
 ``<out>/rollouts/<scenario>-<seed:05d>.json`` per episode (the model's own run: collision,
@@ -82,8 +85,9 @@ class ForkRecorder:
     ``fork_every`` steps of the model's driving it forks the expert's future (``expert_future``)
     and keeps the fork's log."""
 
-    def __init__(self, warmup: int, fork_every: int) -> None:
+    def __init__(self, warmup: int, fork_every: int, off_road: bool = False) -> None:
         self.warmup, self.fork_every, self.history = warmup, fork_every, round(HISTORY_S / DT)
+        self.off_road = off_road
         assert self.history % FRAME_EVERY == 0 and fork_every % FRAME_EVERY == 0
         self.past: dict[str, list] = {k: [] for k in ("ego", "agents", "crashed", "frames", "drivable")}
         self.forks: list[dict] = []
@@ -105,7 +109,8 @@ class ForkRecorder:
             self.past["frames"].append(frame)
             self.past["drivable"].append(drivable_raster(u.road, v.position, v.heading))
         driven = step - self.warmup  # steps the model has driven
-        if driven >= max(self.fork_every, self.history) and driven % self.fork_every == 0 and not v.crashed:
+        due = driven >= max(self.fork_every, self.history) and driven % self.fork_every == 0
+        if due and not v.crashed and (self.off_road or v.on_road):
             self.forks.append(self._fork(env, step))
 
     def _fork(self, env, step: int) -> dict:
@@ -128,11 +133,13 @@ class ForkRecorder:
         }
 
 
-def run_episode(engine, scenario: str, seed: int, seconds: float, fork_every_s: float) -> tuple[list[dict], dict]:
+def run_episode(
+    engine, scenario: str, seed: int, seconds: float, fork_every_s: float, off_road: bool = False
+) -> tuple[list[dict], dict]:
     """The model drives one episode (``evaluate.drive``); returns the forks' logs and its own outcome."""
     from .evaluate import drive, warmup_steps
 
-    recorder = ForkRecorder(warmup_steps(engine.cfg), round(fork_every_s / DT))
+    recorder = ForkRecorder(warmup_steps(engine.cfg), round(fork_every_s / DT), off_road)
     outcome = drive(engine, scenario, seed, "model", seconds, observer=recorder)
     return recorder.forks, {**outcome, "forks": len(recorder.forks)}
 
@@ -141,15 +148,15 @@ def rollout_path(root: Path, scenario: str, seed: int) -> Path:
     return root / "rollouts" / f"{scenario}-{seed:05d}.json"
 
 
-def _job(args: tuple[str, int, str, float, float]) -> tuple[str, int, dict | None]:
+def _job(args: tuple[str, int, str, float, float, bool]) -> tuple[str, int, dict | None]:
     from .collect import log_meta
 
-    scenario, seed, root, seconds, fork_every = args
+    scenario, seed, root, seconds, fork_every, off_road = args
     done = rollout_path(Path(root), scenario, seed)
     if done.exists():
         return scenario, seed, None
     np.random.seed(seed)
-    forks, outcome = run_episode(_engine, scenario, seed, seconds, fork_every)
+    forks, outcome = run_episode(_engine, scenario, seed, seconds, fork_every, off_road)
     for fork in forks:
         step = fork.pop("step")
         path = Path(root) / split_of(seed) / f"{scenario}-{seed:05d}-{step:04d}.npz"
@@ -185,12 +192,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
     ap.add_argument("--seconds", type=float, default=20.0, help="of driving per episode (at most the scenario's)")
     ap.add_argument("--fork-every", type=float, default=1.0, help="seconds between the expert's forks")
+    ap.add_argument(
+        "--fork-off-road", action="store_true", help="fork also where the car is off the road (default: on it only)"
+    )
     ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
     jobs = [
-        (sc, seed, args.out, args.seconds, args.fork_every)
+        (sc, seed, args.out, args.seconds, args.fork_every, args.fork_off_road)
         for seed in train_seeds(args.first_seed, args.episodes)
         for sc in args.scenarios
     ]

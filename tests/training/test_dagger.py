@@ -61,8 +61,8 @@ def forks(tmp_path_factory, engine):
     root = tmp_path_factory.mktemp("dagger")
     dagger._engine = engine
     torch.manual_seed(0)
-    scenario, seed, outcome = dagger._job(("merge", 2, str(root), 4.0, 1.0))
-    assert dagger._job(("merge", 2, str(root), 4.0, 1.0))[2] is None  # done: skipped on resume
+    scenario, seed, outcome = dagger._job(("merge", 2, str(root), 4.0, 1.0, False))
+    assert dagger._job(("merge", 2, str(root), 4.0, 1.0, False))[2] is None  # done: skipped on resume
     return root, outcome
 
 
@@ -123,3 +123,29 @@ def test_route_ahead():
     route = [("a", "b", 0), ("b", "c", 0), ("c", "d", 0)]
     assert evaluate.route_ahead(route, ("b", "c", 1)) == route[1:]
     assert evaluate.route_ahead(route, ("x", "y", 0)) == route
+
+
+def test_forks_only_on_the_road_unless_asked():
+    """At a due step, a car off the road is not forked (the default), and is with ``off_road``."""
+    env, _ = collect.make_env("highway-sparse")
+    env.reset(seed=4)
+    u = env.unwrapped
+    car = u.vehicle
+    lane = u.road.network.get_lane(car.lane_index)
+    s, _ = lane.local_coordinates(car.position)
+    out = {}
+    for off_road in (False, True):
+        collect.install_expert(env)  # the expert's route and speed are the recorder's
+        rec = dagger.ForkRecorder(warmup=10, fork_every=10, off_road=off_road)
+        for step in range(21):
+            if step == 10:
+                evaluate._take_over(env, car)
+            if step == 20:
+                car.position = lane.position(s, -12.0)  # beyond the leftmost lane's edge
+                car.lane_index = u.road.network.get_closest_lane_index(car.position, car.heading)
+                car.lane = u.road.network.get_lane(car.lane_index)
+                assert not car.on_road
+            rec(env, step, np.zeros((128, 256, 3), np.uint8) if step % 5 == 0 else None)
+        out[off_road] = len(rec.forks)
+    env.close()
+    assert out == {False: 0, True: 1}

@@ -33,7 +33,7 @@ def test_pipeline_end_to_end(tmp_path, engine):
     assert rec is not None and rec.future.shape == (40, 3) and rec.raster.any()
 
     dagger._engine = engine  # a random model of the test preset drives
-    dagger._job(("merge", 2, str(forks), 3.0, 1.0))
+    dagger._job(("merge", 2, str(forks), 3.0, 1.0, True))
     text = card.describe_logs(logs, forks)
     assert "3 episodes, clean driving on seeds 0-2" in text
     assert "DAgger: 1 forks (" in text and f"model {engine.checkpoint_id} on training seeds 2-2" in text
