@@ -46,10 +46,8 @@ bench-paper: setup
 bench-service: setup checkpoint
 	$(PY) benchmarks/service.py --checkpoint $(CHECKPOINT)
 
-# the trained default, from nothing: logs, VQ-VAE, scenes, three stages; a DAgger round on the
-# model's own driving (stages 2 and 3 go on in $(RUN)-dagger); evaluation of that
+# the trained default, from nothing: logs, VQ-VAE, scenes, three stages, evaluation
 RUN ?= runs/default
-DRUN ?= $(RUN)-dagger
 data: setup-train
 	$(PY) -m training.collect --out data/logs --episodes 80
 	$(PY) -m training.collect --out data/logs --episodes 20 --first-seed 80 --perturb
@@ -57,14 +55,17 @@ train: setup-train
 	$(PY) -m training.vq --logs data/logs --run $(RUN) --steps 1500 --batch 16
 	$(PY) -m training.dataset --logs data/logs --run $(RUN)
 	$(PY) -m training.train --run $(RUN) --stage all --steps 300 3000 1200 --out $(RUN)/checkpoint
+# a DAgger round on the trained model (not part of the default: it did not drive better, see
+# README): its own driving forked to the expert, then stage 3 again over both sets of scenes
+DRUN ?= $(RUN)-dagger
 dagger: setup-train
 	$(PY) -m training.dagger --checkpoint $(RUN)/checkpoint --out data/dagger/1 --episodes 30
-	mkdir -p $(DRUN) && cp $(RUN)/vq.safetensors $(RUN)/vq_eval.json $(DRUN)/
+	mkdir -p $(DRUN) && cp $(RUN)/vq.safetensors $(RUN)/vq_eval.json $(RUN)/stage2.safetensors $(DRUN)/
 	$(PY) -m training.dataset --logs data/logs data/dagger/1 --run $(DRUN) --splits train
-	$(PY) -m training.train --run $(DRUN) --stage 2 --steps 300 1500 1200 --init $(RUN)/stage2.safetensors --mix 0.65 0.35
-	$(PY) -m training.train --run $(DRUN) --stage 3 --steps 300 1500 1200 --mix 0.65 0.35 --out $(DRUN)/checkpoint
+	$(PY) -m training.train --run $(DRUN) --stage 3 --steps 300 3000 1200 --mix 0.8 0.2 --out $(DRUN)/checkpoint
+EVAL ?= $(RUN)
 evaluate: setup-train
-	$(PY) -m training.evaluate --checkpoint $(DRUN)/checkpoint --logs data/logs --run $(DRUN) --out $(DRUN)/eval --closed-loop-seeds 4
+	$(PY) -m training.evaluate --checkpoint $(EVAL)/checkpoint --logs data/logs --run $(EVAL) --out $(EVAL)/eval
 
 lint: setup
 	$(VENV)/bin/ruff check .

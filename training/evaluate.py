@@ -431,7 +431,7 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="runs/default/eval")
     ap.add_argument("--every", type=int, default=4, help="take every k-th frame of each test episode as a scene")
     ap.add_argument("--limit", type=int, default=400)
-    ap.add_argument("--closed-loop-seeds", type=int, default=2, help="test episodes per scenario")
+    ap.add_argument("--closed-loop-seeds", type=int, default=4, help="test episodes per scenario")
     ap.add_argument("--skip", nargs="*", default=[], choices=["closed_loop", "schedulers", "world", "surprise"])
     args = ap.parse_args(argv)
     out_dir = Path(args.out)
