@@ -211,23 +211,60 @@ def ego_frame_image(img: np.ndarray, heading: float) -> np.ndarray:
     return np.asarray(pil.crop((left, top, left + IMAGE_W, top + IMAGE_H)), dtype=np.uint8)
 
 
-def record_step(u) -> tuple[list[float], np.ndarray]:
-    """The log's rows of one step (see logs.py): the ego's pose and velocity, and the other
-    vehicles within AGENT_RADIUS_M, nearest first."""
-    v = u.vehicle
-    agents = np.full((MAX_AGENTS, 6), np.nan, dtype=np.float32)
-    others = [o for o in u.road.vehicles if o is not v and np.linalg.norm(o.position - v.position) < AGENT_RADIUS_M]
-    others.sort(key=lambda o: np.linalg.norm(o.position - v.position))
-    for k, o in enumerate(others[:MAX_AGENTS]):
-        agents[k] = [*o.position, o.heading, o.speed, o.LENGTH, o.WIDTH]
-    return [*v.position, v.heading, *v.velocity, v.speed], agents
+class LogRows:
+    """A log's rows as they are recorded (format: logs.py): per step the ego, the other vehicles
+    and whether the ego is in a collision; per frame the camera frame and the drivable raster."""
 
+    def __init__(self) -> None:
+        self.ego: list = []
+        self.agents: list = []
+        self.crashed: list = []
+        self.frames: list = []
+        self.drivable: list = []
 
-def record_frame(env) -> tuple[np.ndarray, np.ndarray]:
-    """The camera frame and the drivable raster around the ego now."""
-    u = env.unwrapped
-    v = u.vehicle
-    return ego_frame_image(env.render(), v.heading), drivable_raster(u.road, v.position, v.heading)
+    def add_step(self, u) -> None:
+        """This step of the simulator ``u``: the ego's pose and velocity, and the other vehicles
+        within AGENT_RADIUS_M, nearest first."""
+        v = u.vehicle
+        agents = np.full((MAX_AGENTS, 6), np.nan, dtype=np.float32)
+        near = [o for o in u.road.vehicles if o is not v and np.linalg.norm(o.position - v.position) < AGENT_RADIUS_M]
+        near.sort(key=lambda o: np.linalg.norm(o.position - v.position))
+        for k, o in enumerate(near[:MAX_AGENTS]):
+            agents[k] = [*o.position, o.heading, o.speed, o.LENGTH, o.WIDTH]
+        self.ego.append([*v.position, v.heading, *v.velocity, v.speed])
+        self.agents.append(agents)
+        self.crashed.append(bool(v.crashed))
+
+    def add_frame(self, env, frame: np.ndarray | None = None) -> None:
+        """The camera frame (rendered here unless given) and the drivable raster around the ego now."""
+        u = env.unwrapped
+        v = u.vehicle
+        self.frames.append(ego_frame_image(env.render(), v.heading) if frame is None else frame)
+        self.drivable.append(drivable_raster(u.road, v.position, v.heading))
+
+    def since(self, step: int, frame: int) -> LogRows:
+        """The rows from this step and this frame on."""
+        out = LogRows()
+        out.ego, out.agents, out.crashed = self.ego[step:], self.agents[step:], self.crashed[step:]
+        out.frames, out.drivable = self.frames[frame:], self.drivable[frame:]
+        return out
+
+    def __add__(self, later: LogRows) -> LogRows:
+        out = LogRows()
+        for k in vars(out):
+            setattr(out, k, getattr(self, k) + getattr(later, k))
+        return out
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The log's arrays of these rows, frames every FRAME_EVERY steps from the first."""
+        return {
+            "ego": np.array(self.ego),
+            "agents": np.stack(self.agents),
+            "crashed": np.array(self.crashed),
+            "frame_steps": np.arange(len(self.frames)) * FRAME_EVERY,
+            "frames": np.stack(self.frames),
+            "drivable": np.stack(self.drivable),
+        }
 
 
 def log_meta(scenario: str, seed: int, **extra) -> dict:
@@ -257,18 +294,12 @@ def run_episode(scenario: str, seed: int, perturb: bool = False, push_scale: flo
     u = env.unwrapped
     n_steps = int(round(config["duration"] / DT))
     yaw_push, acc_push = perturbations(seed, n_steps + 1, push_scale) if perturb else (np.zeros(n_steps + 1),) * 2
-    ego_rows, agent_rows, crashed, frames, frame_steps, rasters = [], [], [], [], [], []
+    rows = LogRows()
     for step in range(n_steps + 1):
         push(expert, yaw_push[step], acc_push[step])
-        ego_row, agents = record_step(u)
-        ego_rows.append(ego_row)
-        agent_rows.append(agents)
-        crashed.append(bool(u.vehicle.crashed))
+        rows.add_step(u)
         if step % FRAME_EVERY == 0:
-            frame, raster = record_frame(env)
-            frames.append(frame)
-            frame_steps.append(step)
-            rasters.append(raster)
+            rows.add_frame(env)
         if step == n_steps:
             break
         _, _, terminated, truncated, _ = env.step(np.zeros(2, dtype=np.float32))
@@ -276,16 +307,8 @@ def run_episode(scenario: str, seed: int, perturb: bool = False, push_scale: flo
             break
     env.close()
     meta = log_meta(scenario, seed, perturbed=perturb, push_scale=push_scale if perturb else None)
-    return {
-        "meta": json.dumps(meta),
-        "ego": np.array(ego_rows),
-        "agents": np.stack(agent_rows),
-        "crashed": np.array(crashed),
-        "perturbed": (yaw_push != 0)[: len(crashed)] | (acc_push != 0)[: len(crashed)],
-        "frame_steps": np.array(frame_steps),
-        "frames": np.stack(frames),
-        "drivable": np.stack(rasters),
-    }
+    n = len(rows.ego)
+    return {"meta": json.dumps(meta), **rows.arrays(), "perturbed": (yaw_push != 0)[:n] | (acc_push != 0)[:n]}
 
 
 def episode_path(root: Path, scenario: str, seed: int) -> Path:

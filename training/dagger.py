@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .collect import LogRows
 from .logs import DT, FRAME_EVERY, split_of
 
 HISTORY_S = 1.0  # of the model's driving before each fork: the scene's context frames
@@ -52,27 +53,22 @@ def _init_worker(checkpoint: str, threads: int) -> None:
     _engine = load_checkpoint(checkpoint)
 
 
-def expert_future(env, route: list, target_speed: float, steps: int = HORIZON_STEPS) -> dict:
+def expert_future(env, route: list, target_speed: float, steps: int = HORIZON_STEPS) -> LogRows:
     """Copy the simulator, put the expert at the wheel of the copy in the ego's present state,
-    and record its next ``steps`` steps (rows as the logs hold them, frames every 0.5 s). The
-    original simulator is left as it was."""
-    from .collect import install_expert, record_frame, record_step
+    and record its next ``steps`` steps (frames every 0.5 s). The original simulator is left as
+    it was."""
+    from .collect import install_expert
     from .evaluate import route_ahead
 
     fork = copy.deepcopy(env.unwrapped)  # highway-env copies everything but the viewer
     install_expert(fork, target_speed=target_speed, route=route_ahead(route, fork.vehicle.lane_index))
-    rows: dict[str, list] = {k: [] for k in ("ego", "agents", "crashed", "frames", "drivable")}
+    rows = LogRows()
     try:
         for step in range(1, steps + 1):
             _, _, terminated, truncated, _ = fork.step(np.zeros(2, dtype=np.float32))
-            ego, agents = record_step(fork)
-            rows["ego"].append(ego)
-            rows["agents"].append(agents)
-            rows["crashed"].append(bool(fork.vehicle.crashed))
+            rows.add_step(fork)
             if step % FRAME_EVERY == 0:
-                frame, raster = record_frame(fork)
-                rows["frames"].append(frame)
-                rows["drivable"].append(raster)
+                rows.add_frame(fork)
             if terminated or truncated:
                 break
     finally:
@@ -89,25 +85,18 @@ class ForkRecorder:
         self.warmup, self.fork_every, self.history = warmup, fork_every, round(HISTORY_S / DT)
         self.off_road = off_road
         assert self.history % FRAME_EVERY == 0 and fork_every % FRAME_EVERY == 0
-        self.past: dict[str, list] = {k: [] for k in ("ego", "agents", "crashed", "frames", "drivable")}
+        self.past = LogRows()
         self.forks: list[dict] = []
         self.route: list = []
         self.target_speed = 0.0
 
     def __call__(self, env, step: int, frame: np.ndarray | None) -> None:
-        from .collect import drivable_raster, record_step
-
-        u = env.unwrapped
-        v = u.vehicle
+        v = env.unwrapped.vehicle
         if step == 0:  # the expert is at the wheel: its route and speed are the forks' too
             self.route, self.target_speed = list(v.route or []), float(v.target_speed)
-        ego, agents = record_step(u)
-        self.past["ego"].append(ego)
-        self.past["agents"].append(agents)
-        self.past["crashed"].append(bool(v.crashed))
+        self.past.add_step(env.unwrapped)
         if frame is not None:
-            self.past["frames"].append(frame)
-            self.past["drivable"].append(drivable_raster(u.road, v.position, v.heading))
+            self.past.add_frame(env, frame)
         driven = step - self.warmup  # steps the model has driven
         due = driven >= max(self.fork_every, self.history) and driven % self.fork_every == 0
         if due and not v.crashed and (self.off_road or v.on_road):
@@ -115,22 +104,12 @@ class ForkRecorder:
 
     def _fork(self, env, step: int) -> dict:
         """The fork's log: the model's last ``history`` steps and this one, then the expert's future."""
-        fut = expert_future(env, self.route, self.target_speed)
-        first, f0 = step - self.history, (step - self.history) // FRAME_EVERY
-        rows = {k: self.past[k][first:] + fut[k] for k in ("ego", "agents", "crashed")}
-        frames = self.past["frames"][f0:] + fut["frames"]
-        perturbed = np.zeros(len(rows["ego"]), dtype=bool)
+        first = step - self.history
+        future = expert_future(env, self.route, self.target_speed)
+        log = (self.past.since(first, first // FRAME_EVERY) + future).arrays()
+        perturbed = np.zeros(len(log["ego"]), dtype=bool)
         perturbed[: self.history] = True  # the model's actions, not the expert's
-        return {
-            "step": step,
-            "ego": np.array(rows["ego"]),
-            "agents": np.stack(rows["agents"]),
-            "crashed": np.array(rows["crashed"]),
-            "perturbed": perturbed,
-            "frame_steps": np.arange(len(frames)) * FRAME_EVERY,
-            "frames": np.stack(frames),
-            "drivable": np.stack(self.past["drivable"][f0:] + fut["drivable"]),
-        }
+        return {"step": step, **log, "perturbed": perturbed}
 
 
 def run_episode(

@@ -240,7 +240,7 @@ def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0, 
             _take_over(env, steered)
         v = u.vehicle
         frame = ego_frame_image(env.render(), v.heading) if step % 5 == 0 else None
-        driver.observe(v, frame)
+        driver.observe(v, frame if policy == "model" else None)  # only the model reads the frames
         if observer is not None:
             observer(env, step, frame)
         action = np.zeros(2, dtype=np.float32)

@@ -79,6 +79,9 @@ class Scenes:
         if len(mix) != len(self.sources):
             raise ValueError(f"--mix has {len(mix)} shares for {len(self.sources)} sources {self.sources}")
         counts = torch.bincount(self.source, minlength=len(mix)).double()
+        empty = [self.sources[k] for k, share in enumerate(mix) if share > 0 and counts[k] == 0]
+        if empty:
+            raise ValueError(f"--mix asks for scenes from {empty}, which has none")
         share = torch.tensor(mix, dtype=torch.float64) / sum(mix)
         return (share / counts.clamp(min=1))[self.source]
 

@@ -38,9 +38,9 @@ def test_the_expert_fork_recovers_and_leaves_the_simulator_alone():
     assert u.time == t and all(
         np.array_equal(o.position, p) and o.speed == v for o, (p, v) in zip(u.road.vehicles, before, strict=True)
     )
-    ego = np.array(rows["ego"])
-    assert len(ego) == 40 and len(rows["frames"]) == len(rows["drivable"]) == 8
-    assert rows["frames"][0].std() > 5  # a real render of the fork
+    ego = np.array(rows.ego)
+    assert len(ego) == 40 and len(rows.frames) == len(rows.drivable) == 8
+    assert rows.frames[0].std() > 5  # a real render of the fork
     lat, dh = _lane_offset(_at(u, ego[-1]))
     assert abs(lat) < 0.5 and abs(dh) < 0.03
     assert abs(ego[-1, 5] - 20.0) < 2.0
@@ -117,6 +117,10 @@ def test_sampling_shares_per_source(tmp_path):
     assert abs(float((draws >= 90).float().mean()) - 0.5) < 0.02
     with pytest.raises(ValueError, match="2 sources"):
         scenes.sampling_weights([1.0])
+    z["source"] = np.zeros(n, np.int16)
+    np.savez(tmp_path / "s.npz", **z)
+    with pytest.raises(ValueError, match="which has none"):
+        train.Scenes(tmp_path / "s.npz").sampling_weights([0.5, 0.5])
 
 
 def test_route_ahead():
