@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .logs import DT, FRAME_EVERY, RASTER, split_of
+from .logs import DT, FRAME_EVERY, RASTER, from_ego, split_of
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
@@ -181,11 +181,7 @@ def drivable_raster(road, ego_xy: np.ndarray, ego_heading: float) -> np.ndarray:
     xs = g["raster_x0"] + g["raster_res"] * (np.arange(g["raster_nx"]) + 0.5)
     ys = g["raster_y0"] + g["raster_res"] * (np.arange(g["raster_ny"]) + 0.5)
     ex, ey = np.meshgrid(xs, ys, indexing="ij")
-    c, s = np.cos(ego_heading), np.sin(ego_heading)
-    # ego (forward, left) -> world: left is -right, right = (-s, c)
-    wx = ego_xy[0] + c * ex.ravel() + s * ey.ravel()
-    wy = ego_xy[1] + s * ex.ravel() - c * ey.ravel()
-    pts = np.stack([wx, wy], axis=1)
+    pts = from_ego(np.stack([ex.ravel(), ey.ravel()], axis=1), ego_xy, ego_heading)
     on = np.zeros(len(pts), dtype=bool)
     for _, tos in road.network.graph.items():
         for _, lanes in tos.items():

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from .collect import LogRows
+from .evaluate import on_road
 from .logs import DT, FRAME_EVERY, split_of
 
 HISTORY_S = 1.0  # of the model's driving before each fork: the scene's context frames
@@ -99,7 +100,7 @@ class ForkRecorder:
             self.past.add_frame(env, frame)
         driven = step - self.warmup  # steps the model has driven
         due = driven >= max(self.fork_every, self.history) and driven % self.fork_every == 0
-        if due and not v.crashed and (self.off_road or v.on_road):
+        if due and not v.crashed and (self.off_road or on_road(env.unwrapped.road, v.position)):
             self.forks.append(self._fork(env, step))
 
     def _fork(self, env, step: int) -> dict:

@@ -1,4 +1,5 @@
-"""Evaluation of a checkpoint on the test split: tables printed, JSON and PNG plots written.
+"""Evaluation of a checkpoint on the test split (``--split val`` to choose between checkpoints):
+tables printed, JSON and PNG plots written.
 
     python -m training.evaluate --checkpoint checkpoints/default --logs data/logs --out runs/default/eval
 
@@ -7,8 +8,8 @@
 - the paper's scheduler table: full_replace R1/R3, replace_confidence R1-R3, replace_js_entropy
   R2-R3, replace_js_freeze R4/R6, mean L2 and PDMS;
 - closed loop: the model drives highway-env (replanning every 0.5 s, a pure-pursuit and speed
-  controller follows the plan), collisions, off-road, progress and mean speed, against the IDM
-  expert and constant velocity;
+  controller follows the plan from where the car is), collisions, off-road (off every lane of the
+  road network), progress and mean speed, against the IDM expert and constant velocity;
 - world model: imagined futures (the log's actions) against the real future frames: token
   accuracy and PSNR, and a PNG strip;
 - surprise: lateral counterfactual sweeps of held-out scenes scored by PDMS and by surprise, and
@@ -30,7 +31,7 @@ from scipy.stats import spearmanr
 
 from model_core import Actions, EditOptions, LateralShift, PlanOptions, Scene, load_checkpoint
 
-from .logs import Episode, ego_motion, episodes, scene_at
+from .logs import Episode, ego_motion, episodes, from_ego, scene_at, to_ego
 from .scoring import ScoringScene, score
 
 SCHEDULER_TABLE = [
@@ -158,18 +159,24 @@ def scheduler_table(engine, data) -> list[dict]:
 
 
 # ----------------------------------------------------------------------------- closed loop
-def pure_pursuit(poses: np.ndarray, speed: float, length: float) -> tuple[float, float]:
-    """Plan (40, 3) in the ego frame -> (acceleration m/s^2, steering angle rad, left positive) for
-    highway-env's kinematic bicycle of this length, aiming at the plan's pose one look-ahead away."""
+def pure_pursuit(path: np.ndarray, speed: float, length: float, elapsed: int = 0) -> tuple[float, float]:
+    """A plan's positions (40, 2+), 0.1 .. 4.0 s after it was made, seen from the car now (its
+    ego frame: x forward, y left), ``elapsed`` steps after it was made -> (acceleration m/s^2,
+    steering angle rad, left positive) for highway-env's kinematic bicycle of this length: steer
+    on the circle through the car and the plan's first point one look-ahead away (among those not
+    yet due and ahead of the car), and hold the plan's speed 0.5 s from now."""
     from .collect import bicycle_steering
 
-    dist = np.hypot(poses[:, 0], poses[:, 1])
-    look = max(4.0, 0.6 * speed)
-    k = int(np.searchsorted(dist, look)) if dist[-1] > look else len(poses) - 1
-    x, y = poses[k, 0], poses[k, 1]
+    xy = np.asarray(path, dtype=np.float64)[:, :2]
+    ahead = xy[min(elapsed, len(xy) - 1) :]
+    ahead = ahead[ahead[:, 0] > 0.0] if (ahead[:, 0] > 0.0).any() else ahead[-1:]
+    dist = np.hypot(ahead[:, 0], ahead[:, 1])
+    look = max(6.0, 0.8 * speed)  # shorter, and the slip's feedback sets the wheel swinging each step
+    x, y = ahead[int(np.argmax(dist >= look))] if (dist >= look).any() else ahead[-1]
     ld = max(np.hypot(x, y), 1e-3)
-    steer = bicycle_steering(2.0 * y / ld**2, length)  # the circle through the car and the aim point
-    v_target = float(np.hypot(*(poses[5, :2] - poses[4, :2])) / 0.1)  # the plan's speed at 0.5 s
+    steer = bicycle_steering(2.0 * y / ld**2, length)
+    k = min(elapsed + 5, len(xy) - 1)
+    v_target = float(np.hypot(*(xy[k] - xy[k - 1])) / 0.1)  # the plan's speed 0.5 s from now
     return float(np.clip((v_target - speed) / 0.5, -5.0, 5.0)), float(np.clip(steer, -np.pi / 4, np.pi / 4))
 
 
@@ -177,14 +184,15 @@ class ModelDriver:
     """The model at the wheel of highway-env's action-steered ego: it sees a camera frame every
     0.5 s (tokenised by the checkpoint's tokenizer), replans every 0.5 s from its frames, its ego
     motion and the route's command, and a pure-pursuit and speed controller follows the plan
-    in between."""
+    in between. The plan is kept where it was made (in the world) and followed from where the car
+    really is at each step, so a step the bicycle does not quite take is corrected at the next."""
 
     def __init__(self, engine, route: list, options: PlanOptions | None = None) -> None:
         self.engine, self.route = engine, route
         self.options = options or PlanOptions(rounds=3)
         self.tokens: deque = deque(maxlen=engine.cfg.n_context_frames)
         self.past: deque = deque(maxlen=3)  # (position, heading) of the last steps, the current last
-        self.plan, self.plan_step = None, 0
+        self.path, self.plan_step = None, 0  # the plan's positions in the world, the step it was made
 
     def observe(self, vehicle, frame: np.ndarray | None = None) -> None:
         """Every step, before acting: the car's pose, and the camera frame where one was taken."""
@@ -192,23 +200,30 @@ class ModelDriver:
         if frame is not None:
             self.tokens.append(self.engine.encode_frames(_resized(frame[None], self.engine.cfg))[0])
 
+    def plan(self, road, vehicle) -> np.ndarray:
+        """The model's plan (40, 3) from the car's present state, in its ego frame."""
+        velocity, acceleration, yaw_rate = ego_motion(
+            np.stack([p for p, _ in self.past]), np.array([h for _, h in self.past][1:])
+        )
+        scene = Scene(
+            velocity=tuple(velocity),
+            acceleration=tuple(acceleration),
+            yaw_rate=yaw_rate,
+            command=_command(road, vehicle, self.route),
+            frame_tokens=np.stack(self.tokens),
+        )
+        return self.engine.plan([scene], self.options)[0].samples[0].poses
+
     def act(self, road, vehicle, step: int, replan: bool) -> np.ndarray:
         """highway-env's normalised (acceleration, steering) action for this step."""
-        if replan or self.plan is None:
-            velocity, acceleration, yaw_rate = ego_motion(
-                np.stack([p for p, _ in self.past]), np.array([h for _, h in self.past][1:])
-            )
-            scene = Scene(
-                velocity=tuple(velocity),
-                acceleration=tuple(acceleration),
-                yaw_rate=yaw_rate,
-                command=_command(road, vehicle, self.route),
-                frame_tokens=np.stack(self.tokens),
-            )
-            self.plan, self.plan_step = self.engine.plan([scene], self.options)[0].samples[0].poses, step
-        # the rest of the plan, seen from where the car should be now
-        rest = self.plan if step == self.plan_step else _reframe(self.plan, step - self.plan_step)
-        acc, steer = pure_pursuit(rest, vehicle.speed, vehicle.LENGTH)
+        if replan or self.path is None:
+            poses = self.plan(road, vehicle)
+            self.path, self.plan_step = from_ego(poses[:, :2], vehicle.position, vehicle.heading), step
+        # seen along the way the car moves: the bicycle's centre slips off its heading by
+        # beta = atan(tan(steering) / 2), 0.1 rad in a 20 m curve, as much as a 4 m look-ahead's aim
+        beta = np.arctan(0.5 * np.tan(vehicle.action.get("steering", 0.0)))
+        path = to_ego(self.path, vehicle.position, vehicle.heading + beta)
+        acc, steer = pure_pursuit(path, vehicle.speed, vehicle.LENGTH, step - self.plan_step)
         # highway-env steers clockwise on its y-down screen: positive is to the ego's right
         return np.array([acc / 5.0, -steer / (np.pi / 4)], dtype=np.float32)
 
@@ -251,7 +266,7 @@ def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0, 
         dist += v.speed * 0.1
         speeds.append(v.speed)
         crashed |= bool(v.crashed)
-        offroad |= not bool(v.on_road)
+        offroad |= not on_road(u.road, v.position)
         if terminated or truncated or crashed:
             break
     env.close()
@@ -262,6 +277,15 @@ def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0, 
         "mean_speed": float(np.mean(speeds)),
         "seconds": len(speeds) * 0.1,
     }
+
+
+def on_road(road, position: np.ndarray) -> bool:
+    """Whether a position is on the road: on any lane of the network (within its width, or a
+    car's length past its ends), the drivable area the scorer's DAC uses. highway-env's own
+    ``vehicle.on_road`` asks only the one lane nearest the car, which at a junction (a
+    roundabout's entry joining its ring) can be the lane it is leaving."""
+    lanes = (lane for tos in road.network.graph.values() for lanes in tos.values() for lane in lanes)
+    return any(lane.on_lane(position) for lane in lanes)
 
 
 def _take_over(env, vehicle) -> None:
@@ -309,18 +333,10 @@ def route_ahead(route: list, lane_index) -> list:
     return list(route[done[0] :] if done else route)
 
 
-def _reframe(plan: np.ndarray, k: int) -> np.ndarray:
-    """The plan's poses after step k, in the frame of its pose k-1 (where the car should be now)."""
-    origin = plan[k - 1]
-    c, s = np.cos(origin[2]), np.sin(origin[2])
-    d = plan[k:, :2] - origin[:2]
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], plan[k:, 2] - origin[2]], axis=1)
-
-
-def closed_loop(engine, logs: str, per_scenario: int) -> dict:
+def closed_loop(engine, logs: str, per_scenario: int, split: str = "test") -> dict:
     from .collect import SCENARIOS
 
-    seeds = sorted({int(p.stem.rsplit("-", 1)[1]) for p in episodes(logs, "test")})[:per_scenario]
+    seeds = sorted({int(p.stem.rsplit("-", 1)[1]) for p in episodes(logs, split)})[:per_scenario]
     out = {}
     for policy in ("model", "expert", "constant_velocity"):
         runs = {(sc, seed): drive(engine, sc, seed, policy) for sc in SCENARIOS for seed in seeds}
@@ -431,15 +447,18 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="runs/default/eval")
     ap.add_argument("--every", type=int, default=4, help="take every k-th frame of each test episode as a scene")
     ap.add_argument("--limit", type=int, default=400)
-    ap.add_argument("--closed-loop-seeds", type=int, default=4, help="test episodes per scenario")
+    ap.add_argument("--closed-loop-seeds", type=int, default=4, help="episodes per scenario")
+    ap.add_argument(
+        "--split", default="test", choices=["val", "test"], help="scenes and closed-loop seeds (val: to choose)"
+    )
     ap.add_argument("--skip", nargs="*", default=[], choices=["closed_loop", "schedulers", "world", "surprise"])
     args = ap.parse_args(argv)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(0)
     engine = load_checkpoint(args.checkpoint)
-    data = test_scenes(engine, args.logs, "test", args.every, args.limit)
-    report: dict = {"checkpoint": engine.checkpoint_id, "scenes": len(data)}
+    data = test_scenes(engine, args.logs, args.split, args.every, args.limit)
+    report: dict = {"checkpoint": engine.checkpoint_id, "split": args.split, "scenes": len(data)}
     t = time.time()
     report["open_loop"] = open_loop(engine, data)
     _print_open_loop(report["open_loop"])
@@ -455,7 +474,7 @@ def main(argv=None) -> None:
         report["surprise"] = surprise_sweep(engine, small)
         print("surprise:", report["surprise"])
     if "closed_loop" not in args.skip:
-        report["closed_loop"] = closed_loop(engine, args.logs, args.closed_loop_seeds)
+        report["closed_loop"] = closed_loop(engine, args.logs, args.closed_loop_seeds, args.split)
         cols = ["episodes", "collision_rate", "offroad_rate", "progress_m", "mean_speed"]
         _print_rows("closed loop", [{"policy": k, **v} for k, v in report["closed_loop"].items()], ["policy", *cols])
         _print_rows(

@@ -51,6 +51,14 @@ def to_ego(xy: np.ndarray, ego_xy: np.ndarray, ego_heading: float) -> np.ndarray
     return np.stack([forward, -right], axis=-1)
 
 
+def from_ego(xy: np.ndarray, ego_xy: np.ndarray, ego_heading: float) -> np.ndarray:
+    """Ego-frame positions (..., 2) (x forward, y left) of a car at ego_xy, ego_heading -> world:
+    the inverse of ``to_ego``."""
+    xy = np.asarray(xy, dtype=np.float64)
+    c, s = np.cos(ego_heading), np.sin(ego_heading)
+    return np.stack([ego_xy[0] + c * xy[..., 0] + s * xy[..., 1], ego_xy[1] + s * xy[..., 0] - c * xy[..., 1]], axis=-1)
+
+
 def ego_motion(xy: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """Velocity, acceleration (ego frame now, m/s and m/s^2) and yaw rate (rad/s, left positive)
     from the last three world positions (3, 2) and the last two headings (2,), oldest first,

@@ -153,3 +153,54 @@ def test_forks_only_on_the_road_unless_asked():
         out[off_road] = len(rec.forks)
     env.close()
     assert out == {False: 0, True: 1}
+
+
+class _ExpertPlans(evaluate.ModelDriver):
+    """The closed loop's driver with the expert's own 4 s future (forked) as its plan."""
+
+    def __init__(self, env, route: list, target_speed: float) -> None:
+        self.env, self.route, self.target_speed = env, route, target_speed
+        self.path, self.plan_step = None, 0
+
+    def plan(self, road, vehicle) -> np.ndarray:
+        ego = np.array(dagger.expert_future(self.env, self.route, self.target_speed).ego)
+        return np.concatenate([to_ego(ego[:, :2], vehicle.position, vehicle.heading), ego[:, 2:3] * 0], axis=1)
+
+
+def test_the_controller_follows_the_experts_plans_round_the_racetrack():
+    """Fed the expert's own plans, replanned every 0.5 s as the model's are, the closed loop's
+    controller keeps the car on the racetrack through its curves for 15 s, steadily (following
+    each plan from where the car really is; from where the plan said it would be, it swung
+    +-2 m across the lane and left the track after 5.4 s)."""
+    env, _ = collect.make_env("racetrack")
+    env.reset(seed=20)
+    u = env.unwrapped
+    car = u.vehicle
+    expert = collect.install_expert(env, 7.0)
+    for _ in range(10):
+        env.step(np.zeros(2, dtype=np.float32))
+    driver = _ExpertPlans(env, list(expert.route or []), float(expert.target_speed))
+    evaluate._take_over(env, car)
+    offsets = []
+    for step in range(150):
+        env.step(driver.act(u.road, car, step, replan=step % 5 == 0))
+        assert evaluate.on_road(u.road, car.position) and not car.crashed, step
+        offsets.append(_lane_offset(car)[0])
+    env.close()
+    assert np.abs(np.diff(offsets)).mean() < 0.1  # no swinging from step to step
+
+
+def test_on_road_is_on_any_lane():
+    """Off-road means off every lane of the network: 2.1 m left of the roundabout entry's centre,
+    where it meets the ring, the car is on the lane beside it, though highway-env's nearest-lane
+    check says otherwise; 12 m left of the entry, before the ring, it is off the road."""
+    env, _ = collect.make_env("roundabout")
+    env.reset(seed=30)
+    net = env.unwrapped.road.network
+    lane = net.get_lane(("ses", "se", 0))
+    beside, out = lane.position(lane.length, -2.1), lane.position(5.0, -12.0)
+    nearest = net.get_lane(net.get_closest_lane_index(beside, lane.heading_at(lane.length)))
+    assert not nearest.on_lane(beside)
+    assert evaluate.on_road(env.unwrapped.road, beside) and not evaluate.on_road(env.unwrapped.road, out)
+    assert evaluate.on_road(env.unwrapped.road, lane.position(5.0, 0.0))
+    env.close()
