@@ -54,10 +54,10 @@ def _init_worker(checkpoint: str, threads: int) -> None:
     _engine = load_checkpoint(checkpoint)
 
 
-def expert_future(env, route: list, target_speed: float, steps: int = HORIZON_STEPS) -> LogRows:
+def expert_future(env, route: list, target_speed: float, steps: int = HORIZON_STEPS, frames: bool = True) -> LogRows:
     """Copy the simulator, put the expert at the wheel of the copy in the ego's present state,
-    and record its next ``steps`` steps (frames every 0.5 s). The original simulator is left as
-    it was."""
+    and record its next ``steps`` steps (with ``frames``, the camera frame and raster every 0.5 s).
+    The original simulator is left as it was."""
     from .collect import install_expert
     from .evaluate import route_ahead
 
@@ -68,7 +68,7 @@ def expert_future(env, route: list, target_speed: float, steps: int = HORIZON_ST
         for step in range(1, steps + 1):
             _, _, terminated, truncated, _ = fork.step(np.zeros(2, dtype=np.float32))
             rows.add_step(fork)
-            if step % FRAME_EVERY == 0:
+            if frames and step % FRAME_EVERY == 0:
                 rows.add_frame(fork)
             if terminated or truncated:
                 break

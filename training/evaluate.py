@@ -48,6 +48,7 @@ SCHEDULER_TABLE = [
 HORIZONS = (1, 2, 3, 4)
 OFFSETS = (-6.0, -4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0, 6.0)
 FRAME_S = 0.5  # camera frames at 2 Hz
+POLICIES = ("model", "expert", "expert_plans", "constant_velocity")  # the closed loop's
 
 
 def test_scenes(engine, logs: str, split: str, every: int, limit: int | None):
@@ -180,39 +181,22 @@ def pure_pursuit(path: np.ndarray, speed: float, length: float, elapsed: int = 0
     return float(np.clip((v_target - speed) / 0.5, -5.0, 5.0)), float(np.clip(steer, -np.pi / 4, np.pi / 4))
 
 
-class ModelDriver:
-    """The model at the wheel of highway-env's action-steered ego: it sees a camera frame every
-    0.5 s (tokenised by the checkpoint's tokenizer), replans every 0.5 s from its frames, its ego
-    motion and the route's command, and a pure-pursuit and speed controller follows the plan
-    in between. The plan is kept where it was made (in the world) and followed from where the car
-    really is at each step, so a step the bicycle does not quite take is corrected at the next."""
+class PlanFollower:
+    """At the wheel of highway-env's action-steered ego: a plan every 0.5 s, and a pure-pursuit
+    and speed controller following it in between. The plan is kept where it was made (in the
+    world) and followed from where the car really is at each step, so a step the bicycle does not
+    quite take is corrected at the next. Subclasses say where the plans come from."""
 
-    def __init__(self, engine, route: list, options: PlanOptions | None = None) -> None:
-        self.engine, self.route = engine, route
-        self.options = options or PlanOptions(rounds=3)
-        self.tokens: deque = deque(maxlen=engine.cfg.n_context_frames)
-        self.past: deque = deque(maxlen=3)  # (position, heading) of the last steps, the current last
+    def __init__(self, route: list) -> None:
+        self.route = route
         self.path, self.plan_step = None, 0  # the plan's positions in the world, the step it was made
 
     def observe(self, vehicle, frame: np.ndarray | None = None) -> None:
-        """Every step, before acting: the car's pose, and the camera frame where one was taken."""
-        self.past.append((vehicle.position.copy(), vehicle.heading))
-        if frame is not None:
-            self.tokens.append(self.engine.encode_frames(_resized(frame[None], self.engine.cfg))[0])
+        """Every step, before acting: the car now, and the camera frame where one was taken."""
 
     def plan(self, road, vehicle) -> np.ndarray:
-        """The model's plan (40, 3) from the car's present state, in its ego frame."""
-        velocity, acceleration, yaw_rate = ego_motion(
-            np.stack([p for p, _ in self.past]), np.array([h for _, h in self.past][1:])
-        )
-        scene = Scene(
-            velocity=tuple(velocity),
-            acceleration=tuple(acceleration),
-            yaw_rate=yaw_rate,
-            command=_command(road, vehicle, self.route),
-            frame_tokens=np.stack(self.tokens),
-        )
-        return self.engine.plan([scene], self.options)[0].samples[0].poses
+        """A plan (40, 2+) from the car's present state, in its ego frame."""
+        raise NotImplementedError
 
     def act(self, road, vehicle, step: int, replan: bool) -> np.ndarray:
         """highway-env's normalised (acceleration, steering) action for this step."""
@@ -228,6 +212,53 @@ class ModelDriver:
         return np.array([acc / 5.0, -steer / (np.pi / 4)], dtype=np.float32)
 
 
+class ModelDriver(PlanFollower):
+    """The model's plans: it sees a camera frame every 0.5 s (tokenised by the checkpoint's
+    tokenizer) and plans from its frames, its ego motion and the route's command."""
+
+    def __init__(self, engine, route: list, options: PlanOptions | None = None) -> None:
+        super().__init__(route)
+        self.engine = engine
+        self.options = options or PlanOptions(rounds=3)
+        self.tokens: deque = deque(maxlen=engine.cfg.n_context_frames)
+        self.past: deque = deque(maxlen=3)  # (position, heading) of the last steps, the current last
+
+    def observe(self, vehicle, frame: np.ndarray | None = None) -> None:
+        self.past.append((vehicle.position.copy(), vehicle.heading))
+        if frame is not None:
+            self.tokens.append(self.engine.encode_frames(_resized(frame[None], self.engine.cfg))[0])
+
+    def plan(self, road, vehicle) -> np.ndarray:
+        velocity, acceleration, yaw_rate = ego_motion(
+            np.stack([p for p, _ in self.past]), np.array([h for _, h in self.past][1:])
+        )
+        scene = Scene(
+            velocity=tuple(velocity),
+            acceleration=tuple(acceleration),
+            yaw_rate=yaw_rate,
+            command=_command(road, vehicle, self.route),
+            frame_tokens=np.stack(self.tokens),
+        )
+        return self.engine.plan([scene], self.options)[0].samples[0].poses
+
+
+class ExpertPlans(PlanFollower):
+    """The expert's own plans: at each replan the simulator is forked and the IDM + MOBIL expert
+    drives the copy 4 s from the car's state (``dagger.expert_future``). Driven by these, the
+    closed loop measures what the controller alone loses."""
+
+    def __init__(self, env, route: list, target_speed: float) -> None:
+        super().__init__(route)
+        self.env, self.target_speed = env, target_speed
+
+    def plan(self, road, vehicle) -> np.ndarray:
+        from .dagger import expert_future
+
+        ego = np.array(expert_future(self.env, self.route, self.target_speed, frames=False).ego)
+        xy = to_ego(ego[:, :2], vehicle.position, vehicle.heading)
+        return np.concatenate([xy, np.repeat(xy[-1:], 40 - len(xy), axis=0)])  # held where the log ends
+
+
 def warmup_steps(cfg) -> int:
     """The steps the expert drives before a policy takes over: until the context frames fill."""
     return round((cfg.n_context_frames - 1) * FRAME_S / 0.1)
@@ -236,17 +267,26 @@ def warmup_steps(cfg) -> int:
 def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0, observer=None) -> dict:
     """One closed-loop episode. Every policy starts the same way: the expert drives the first
     second, while the model's context frames fill (the logs' scenes have that history too); then
-    the policy takes the wheel: the model replanning every 0.5 s, constant velocity holding speed
-    and heading, or the expert going on. ``observer(env, step, frame)``, where given, sees every
-    step before the policy acts (``frame``: the camera frame, every 0.5 s, else None)."""
+    the policy takes the wheel: the model replanning every 0.5 s, the expert's own plans
+    (``expert_plans``) followed by the model's controller, constant velocity holding speed and
+    heading, or the expert going on. ``observer(env, step, frame)``, where given, sees every step
+    before the policy acts (``frame``: the camera frame, every 0.5 s, else None)."""
     from .collect import SCENARIOS, ego_frame_image, install_expert, make_env
 
+    if policy not in POLICIES:
+        raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
     env, config = make_env(scenario)
     env.reset(seed=seed)
     u = env.unwrapped
     steered = u.vehicle  # follows the actions passed to step
-    install_expert(env, SCENARIOS[scenario].get("expert_speed"))
-    driver = ModelDriver(engine, list(u.vehicle.route or []))  # commands lead along the expert's route
+    expert = install_expert(env, SCENARIOS[scenario].get("expert_speed"))
+    route = list(expert.route or [])  # commands lead along the expert's route
+    driver = None  # the expert and constant velocity need none: zero actions, for a car that ignores them or holds on
+    if policy == "model":
+        driver = ModelDriver(engine, route)
+    elif policy == "expert_plans":
+        driver = ExpertPlans(env, route, expert.target_speed)
+    camera = policy == "model" or observer is not None
     warmup = warmup_steps(engine.cfg)
     crashed = offroad = False
     dist, speeds, steps = 0.0, [], int(min(seconds, config["duration"]) / 0.1)
@@ -254,12 +294,13 @@ def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0, 
         if step == warmup and policy != "expert":
             _take_over(env, steered)
         v = u.vehicle
-        frame = ego_frame_image(env.render(), v.heading) if step % 5 == 0 else None
-        driver.observe(v, frame if policy == "model" else None)  # only the model reads the frames
+        frame = ego_frame_image(env.render(), v.heading) if camera and step % 5 == 0 else None
+        if driver is not None:
+            driver.observe(v, frame)
         if observer is not None:
             observer(env, step, frame)
         action = np.zeros(2, dtype=np.float32)
-        if policy == "model" and step >= warmup:
+        if driver is not None and step >= warmup:
             action = driver.act(u.road, v, step, replan=(step - warmup) % 5 == 0)
         _, _, terminated, truncated, _ = env.step(action)
         v = u.vehicle
@@ -338,7 +379,7 @@ def closed_loop(engine, logs: str, per_scenario: int, split: str = "test") -> di
 
     seeds = sorted({int(p.stem.rsplit("-", 1)[1]) for p in episodes(logs, split)})[:per_scenario]
     out = {}
-    for policy in ("model", "expert", "constant_velocity"):
+    for policy in POLICIES:
         runs = {(sc, seed): drive(engine, sc, seed, policy) for sc in SCENARIOS for seed in seeds}
         out[policy] = {
             **_closed_summary(list(runs.values())),

@@ -155,18 +155,6 @@ def test_forks_only_on_the_road_unless_asked():
     assert out == {False: 0, True: 1}
 
 
-class _ExpertPlans(evaluate.ModelDriver):
-    """The closed loop's driver with the expert's own 4 s future (forked) as its plan."""
-
-    def __init__(self, env, route: list, target_speed: float) -> None:
-        self.env, self.route, self.target_speed = env, route, target_speed
-        self.path, self.plan_step = None, 0
-
-    def plan(self, road, vehicle) -> np.ndarray:
-        ego = np.array(dagger.expert_future(self.env, self.route, self.target_speed).ego)
-        return np.concatenate([to_ego(ego[:, :2], vehicle.position, vehicle.heading), ego[:, 2:3] * 0], axis=1)
-
-
 def test_the_controller_follows_the_experts_plans_round_the_racetrack():
     """Fed the expert's own plans, replanned every 0.5 s as the model's are, the closed loop's
     controller keeps the car on the racetrack through its curves for 15 s, steadily (following
@@ -179,7 +167,7 @@ def test_the_controller_follows_the_experts_plans_round_the_racetrack():
     expert = collect.install_expert(env, 7.0)
     for _ in range(10):
         env.step(np.zeros(2, dtype=np.float32))
-    driver = _ExpertPlans(env, list(expert.route or []), float(expert.target_speed))
+    driver = evaluate.ExpertPlans(env, list(expert.route or []), expert.target_speed)
     evaluate._take_over(env, car)
     offsets = []
     for step in range(150):
@@ -204,3 +192,12 @@ def test_on_road_is_on_any_lane():
     assert evaluate.on_road(env.unwrapped.road, beside) and not evaluate.on_road(env.unwrapped.road, out)
     assert evaluate.on_road(env.unwrapped.road, lane.position(5.0, 0.0))
     env.close()
+
+
+def test_drive_with_the_experts_plans(engine):
+    """The closed loop's ``expert_plans`` policy: the controller drives merge on the expert's own
+    plans, on the road and without a collision; an unknown policy is refused."""
+    out = evaluate.drive(engine, "merge", 2, "expert_plans", seconds=4.0)
+    assert not out["collision"] and not out["offroad"] and out["seconds"] == 4.0 and out["mean_speed"] > 15
+    with pytest.raises(ValueError, match="policy"):
+        evaluate.drive(engine, "merge", 2, "autopilot", seconds=1.0)
