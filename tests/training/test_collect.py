@@ -147,3 +147,14 @@ def test_closed_loop_command():
         env.step(np.zeros(2, dtype=np.float32))
     env.close()
     assert commands & {"left", "right"}
+
+
+def test_from_ego_inverts_to_ego():
+    from training.logs import from_ego
+
+    rng = np.random.default_rng(0)
+    world, ego, heading = rng.normal(0, 50, (20, 2)), rng.normal(0, 50, 2), 2.3
+    local = to_ego(world, ego, heading)
+    assert np.allclose(from_ego(local, ego, heading), world)
+    # heading 0: forward is world +x, left is world -y (highway-env y points right)
+    assert np.allclose(from_ego([[1.0, 0.0], [0.0, 1.0]], ego, 0.0) - ego, [[1.0, 0.0], [0.0, -1.0]])
