@@ -181,10 +181,16 @@ def drivable_raster(road, ego_xy: np.ndarray, ego_heading: float) -> np.ndarray:
     xs = g["raster_x0"] + g["raster_res"] * (np.arange(g["raster_nx"]) + 0.5)
     ys = g["raster_y0"] + g["raster_res"] * (np.arange(g["raster_ny"]) + 0.5)
     ex, ey = np.meshgrid(xs, ys, indexing="ij")
-    pts = from_ego(np.stack([ex.ravel(), ey.ravel()], axis=1), ego_xy, ego_heading)
+    return np.packbits(drivable(road, from_ego(np.stack([ex.ravel(), ey.ravel()], axis=1), ego_xy, ego_heading)))
+
+
+def drivable(road, pts: np.ndarray) -> np.ndarray:
+    """(N,) bool: which world points (N, 2) lie on the road, on any lane of the network (within
+    its width, or a car's length past its ends): the drivable area of the logs' rasters, the
+    scorer's DAC and the closed loop's off-road."""
     on = np.zeros(len(pts), dtype=bool)
-    for _, tos in road.network.graph.items():
-        for _, lanes in tos.items():
+    for tos in road.network.graph.values():
+        for lanes in tos.values():
             for lane in lanes:
                 lon, lat = _lane_local(lane, pts)
                 on |= (
@@ -192,7 +198,14 @@ def drivable_raster(road, ego_xy: np.ndarray, ego_heading: float) -> np.ndarray:
                     & (lon >= -lane.VEHICLE_LENGTH)
                     & (lon < lane.length + lane.VEHICLE_LENGTH)
                 )
-    return np.packbits(on)
+    return on
+
+
+def on_road(road, position: np.ndarray) -> bool:
+    """Whether a car's position is on the road (``drivable``). highway-env's own
+    ``vehicle.on_road`` asks only the one lane nearest the car, which at a junction (a
+    roundabout's entry joining its ring) can be the lane it is leaving."""
+    return bool(drivable(road, np.asarray(position, dtype=np.float64)[None])[0])
 
 
 def ego_frame_image(img: np.ndarray, heading: float) -> np.ndarray:

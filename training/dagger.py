@@ -33,8 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .collect import LogRows
-from .evaluate import on_road
+from .collect import LogRows, on_road
 from .logs import DT, FRAME_EVERY, split_of
 
 HISTORY_S = 1.0  # of the model's driving before each fork: the scene's context frames

@@ -271,7 +271,7 @@ def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0, 
     (``expert_plans``) followed by the model's controller, constant velocity holding speed and
     heading, or the expert going on. ``observer(env, step, frame)``, where given, sees every step
     before the policy acts (``frame``: the camera frame, every 0.5 s, else None)."""
-    from .collect import SCENARIOS, ego_frame_image, install_expert, make_env
+    from .collect import SCENARIOS, ego_frame_image, install_expert, make_env, on_road
 
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
@@ -318,15 +318,6 @@ def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0, 
         "mean_speed": float(np.mean(speeds)),
         "seconds": len(speeds) * 0.1,
     }
-
-
-def on_road(road, position: np.ndarray) -> bool:
-    """Whether a position is on the road: on any lane of the network (within its width, or a
-    car's length past its ends), the drivable area the scorer's DAC uses. highway-env's own
-    ``vehicle.on_road`` asks only the one lane nearest the car, which at a junction (a
-    roundabout's entry joining its ring) can be the lane it is leaving."""
-    lanes = (lane for tos in road.network.graph.values() for lanes in tos.values() for lane in lanes)
-    return any(lane.on_lane(position) for lane in lanes)
 
 
 def _take_over(env, vehicle) -> None:

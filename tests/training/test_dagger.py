@@ -146,9 +146,7 @@ def test_forks_only_on_the_road_unless_asked():
                 evaluate._take_over(env, car)
             if step == 20:
                 car.position = lane.position(s, -12.0)  # beyond the leftmost lane's edge
-                car.lane_index = u.road.network.get_closest_lane_index(car.position, car.heading)
-                car.lane = u.road.network.get_lane(car.lane_index)
-                assert not car.on_road
+                assert not collect.on_road(u.road, car.position)
             rec(env, step, np.zeros((128, 256, 3), np.uint8) if step % 5 == 0 else None)
         out[off_road] = len(rec.forks)
     env.close()
@@ -172,7 +170,7 @@ def test_the_controller_follows_the_experts_plans_round_the_racetrack():
     offsets = []
     for step in range(150):
         env.step(driver.act(u.road, car, step, replan=step % 5 == 0))
-        assert evaluate.on_road(u.road, car.position) and not car.crashed, step
+        assert collect.on_road(u.road, car.position) and not car.crashed, step
         offsets.append(_lane_offset(car)[0])
     env.close()
     assert np.abs(np.diff(offsets)).mean() < 0.1  # no swinging from step to step
@@ -189,8 +187,8 @@ def test_on_road_is_on_any_lane():
     beside, out = lane.position(lane.length, -2.1), lane.position(5.0, -12.0)
     nearest = net.get_lane(net.get_closest_lane_index(beside, lane.heading_at(lane.length)))
     assert not nearest.on_lane(beside)
-    assert evaluate.on_road(env.unwrapped.road, beside) and not evaluate.on_road(env.unwrapped.road, out)
-    assert evaluate.on_road(env.unwrapped.road, lane.position(5.0, 0.0))
+    assert collect.on_road(env.unwrapped.road, beside) and not collect.on_road(env.unwrapped.road, out)
+    assert collect.on_road(env.unwrapped.road, lane.position(5.0, 0.0))
     env.close()
 
 
