@@ -294,8 +294,11 @@ class WorldActionModel:
 
     def encode_frames(self, frames) -> np.ndarray:
         """uint8 RGB (B, H, W, 3) -> VQ ids (B, tokens_per_frame)."""
+        frames = np.asarray(frames)
+        if not frames.flags.writeable:  # e.g. a PIL image's buffer: torch warns on read-only memory
+            frames = frames.copy()
         with torch.inference_mode():
-            return self.model.vq.encode(torch.as_tensor(np.asarray(frames))).cpu().numpy()
+            return self.model.vq.encode(torch.as_tensor(frames)).cpu().numpy()
 
     def decode_frames(self, tokens) -> np.ndarray:
         """VQ ids (B, tokens_per_frame) -> uint8 RGB (B, H, W, 3)."""

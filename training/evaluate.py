@@ -15,6 +15,7 @@ tables printed, JSON and PNG plots written.
 - surprise: lateral counterfactual sweeps of held-out scenes scored by PDMS and by surprise, and
   the Spearman correlation between them.
 Everything goes through the engine's public calls, pixels through the checkpoint's tokenizer.
+To screen checkpoints: ``--split val --skip schedulers world surprise --policies model``.
 """
 
 from __future__ import annotations
@@ -365,12 +366,12 @@ def route_ahead(route: list, lane_index) -> list:
     return list(route[done[0] :] if done else route)
 
 
-def closed_loop(engine, logs: str, per_scenario: int, split: str = "test") -> dict:
+def closed_loop(engine, logs: str, per_scenario: int, split: str = "test", policies=POLICIES) -> dict:
     from .collect import SCENARIOS
 
     seeds = sorted({int(p.stem.rsplit("-", 1)[1]) for p in episodes(logs, split)})[:per_scenario]
     out = {}
-    for policy in POLICIES:
+    for policy in policies:
         runs = {(sc, seed): drive(engine, sc, seed, policy) for sc in SCENARIOS for seed in seeds}
         out[policy] = {
             **_closed_summary(list(runs.values())),
@@ -484,6 +485,13 @@ def main(argv=None) -> None:
         "--split", default="test", choices=["val", "test"], help="scenes and closed-loop seeds (val: to choose)"
     )
     ap.add_argument("--skip", nargs="*", default=[], choices=["closed_loop", "schedulers", "world", "surprise"])
+    ap.add_argument(
+        "--policies",
+        nargs="+",
+        default=list(POLICIES),
+        choices=POLICIES,
+        help="the closed loop's (model alone: to screen)",
+    )
     args = ap.parse_args(argv)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -506,7 +514,7 @@ def main(argv=None) -> None:
         report["surprise"] = surprise_sweep(engine, small)
         print("surprise:", report["surprise"])
     if "closed_loop" not in args.skip:
-        report["closed_loop"] = closed_loop(engine, args.logs, args.closed_loop_seeds, args.split)
+        report["closed_loop"] = closed_loop(engine, args.logs, args.closed_loop_seeds, args.split, args.policies)
         cols = ["episodes", "collision_rate", "offroad_rate", "progress_m", "mean_speed"]
         _print_rows("closed loop", [{"policy": k, **v} for k, v in report["closed_loop"].items()], ["policy", *cols])
         _print_rows(

@@ -158,3 +158,37 @@ def test_from_ego_inverts_to_ego():
     assert np.allclose(from_ego(local, ego, heading), world)
     # heading 0: forward is world +x, left is world -y (highway-env y points right)
     assert np.allclose(from_ego([[1.0, 0.0], [0.0, 1.0]], ego, 0.0) - ego, [[1.0, 0.0], [0.0, -1.0]])
+
+
+def test_the_default_tokenizer_keeps_the_cars_offset_in_its_lane():
+    """The camera as the closed loop renders it, the car moved sideways in its lane by 0.5 and 1 m
+    (2 and 4 px at 4 px/m): the committed default's VQ reconstructions move the lane markings as
+    the rendered frames do, to a pixel, so the offset the plans must correct is in the tokens."""
+    from model_core import load_checkpoint
+    from service.settings import DEFAULT_CHECKPOINT
+
+    engine = load_checkpoint(DEFAULT_CHECKPOINT)
+    env, _ = collect.make_env("highway-sparse")
+    env.reset(seed=5)
+    car = env.unwrapped.vehicle
+    y0 = car.position[1]
+
+    def frame(offset: float) -> np.ndarray:
+        car.position[1] = y0 + offset
+        return evaluate._resized(collect.ego_frame_image(env.render(), car.heading)[None], engine.cfg)
+
+    def markings(img: np.ndarray) -> np.ndarray:  # brightness across the road, 19-48 m ahead
+        p = img[0, :, 140:].astype(float).mean(axis=(1, 2))
+        return p - p.mean()
+
+    def shift(img: np.ndarray, ref: np.ndarray) -> int:
+        return max(range(-8, 9), key=lambda lag: float(np.dot(np.roll(markings(ref), lag), markings(img))))
+
+    base = frame(0.0)
+    base_rec = engine.decode_frames(engine.encode_frames(base))
+    for offset in (-1.0, -0.5, 0.5, 1.0):
+        img = frame(offset)
+        rendered = shift(img, base)
+        assert rendered == -round(4 * offset)  # the car right (highway-env's +y): the road moves left
+        assert abs(shift(engine.decode_frames(engine.encode_frames(img)), base_rec) - rendered) <= 1
+    env.close()

@@ -1,6 +1,6 @@
 """The whole training pipeline on the test preset, tiny budgets: real highway-env logs, the
 VQ-VAE stage, the scene dataset with decision labels, three transformer stages, the exported
-checkpoint (LoRA merged at load) planning through the engine."""
+checkpoint (LoRA merged at load) planning through the engine, and its evaluation."""
 
 import json
 
@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("highway_env")
 
 from model_core import PlanOptions, Scene, load_checkpoint  # noqa: E402
-from training import card, collect, dagger, dataset, train, vq  # noqa: E402
+from training import card, collect, dagger, dataset, evaluate, train, vq  # noqa: E402
 from training.logs import Episode, scene_at, split_of  # noqa: E402
 
 
@@ -69,3 +69,16 @@ def test_pipeline_end_to_end(tmp_path, engine):
     scene = Scene(velocity=tuple(rec.velocity), command=rec.command, frames=ep.frames[rec.context_frames])
     (res,) = engine.plan([scene], PlanOptions(rounds=2))
     assert np.isfinite(res.samples[0].poses).all()
+
+    # the evaluation's command on the test split (one merge episode, seed 0), the closed loop
+    # screened with one policy: every scenario driven once at that seed
+    ev = tmp_path / "eval"
+    skip = ["--skip", "schedulers", "world", "surprise", "--policies", "constant_velocity"]
+    evaluate.main(["--checkpoint", str(out), "--logs", str(logs), "--run", str(run), "--out", str(ev), *skip])
+    report = json.loads((ev / "report.json").read_text())
+    assert report["split"] == "test" and report["scenes"] > 0
+    assert {"model", "log", "constant_velocity"} <= set(report["open_loop"]) and "schedulers" not in report
+    assert list(report["closed_loop"]) == ["constant_velocity"]
+    closed = report["closed_loop"]["constant_velocity"]
+    assert closed["seeds"] == [0] and closed["episodes"] == len(collect.SCENARIOS)
+    assert (ev / "loss_curves.png").stat().st_size > 0
