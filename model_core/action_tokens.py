@@ -11,9 +11,15 @@ Encoding a trajectory (40 poses at 10 Hz, or NAVSIM's 8 poses at 0.5 s):
    p_{-1} = p_0 - v_0 dt, i.e. the exact inverse of the integrator below;
 3. rotation into the heading of the velocity v_k (the heading is carried over where the car is
    nearly stopped or the velocity points backwards);
-4. clipping to [-accel_max, accel_max] and a bilinear soft label over the four grid prototypes
-   around (a_x, a_y). Grid centres are ``linspace(-accel_max, accel_max, action_grid)``, so every
-   value inside the clip range has an exact representation.
+4. where an acceleration falls outside [-accel_max, accel_max] (a sudden change of the slip angle
+   when a car's steering jumps, a lane change's turn-in, a tight curve), the accelerations within
+   the grid whose integrated path comes nearest the given poses instead (``fit_accelerations``):
+   the paper clips, which on its real-world logs loses little, but here clipping would integrate to
+   a path metres away from the poses (4 m at 4 s on average over the 19% of highway-env training
+   scenes that leave the grid); the grid and its range are the paper's;
+5. a bilinear soft label over the four grid prototypes around (a_x, a_y). Grid centres are
+   ``linspace(-accel_max, accel_max, action_grid)``, so every value inside the range has an exact
+   representation.
 
 Decoding: the expectation over the grid, or mode-aware decoding (a 1-3 component Gaussian
 mixture fitted to the distribution, the best fit by total-variation error plus a per-component
@@ -28,11 +34,14 @@ import math
 import numpy as np
 import torch
 from scipy.interpolate import CubicSpline
+from scipy.optimize import lsq_linear
 from torch import Tensor
 
 from .config import ModelConfig
 
 STOPPED_SPEED = 0.05  # m/s: below this the heading is carried over
+SMOOTHING = 1e-3  # fit_accelerations: m^2 of position error per (m/s^2)^2 of change between steps
+FIT_ITERATIONS = 4
 MODE_FIT_POINTS = 256  # grid points per distribution that mode-aware decoding fits
 
 
@@ -56,7 +65,8 @@ class ActionTokenizer:
     # ------------------------------------------------------------------ encoding
     def trajectory_to_accelerations(self, poses, velocity) -> np.ndarray:
         """poses: (N, 2|3) ego-frame positions (a heading column is ignored) at 10 Hz (N=40) or
-        0.5 s (N=8); velocity: (vx, vy) now, m/s, ego frame. Returns (n_steps, 2) a_x, a_y, unclipped."""
+        0.5 s (N=8); velocity: (vx, vy) now, m/s, ego frame. Returns (n_steps, 2) a_x, a_y: the exact
+        inverse of the integrator where that stays within the grid, else the nearest path within it."""
         poses = np.asarray(poses, dtype=np.float64)
         v0 = np.asarray(velocity, dtype=np.float64).reshape(2)
         if poses.ndim != 2 or poses.shape[1] not in (2, 3):
@@ -81,8 +91,41 @@ class ActionTokenizer:
         vel = (p - p_prev) / self.dt  # v_k for k = 0..n_steps, v_0 = velocity
         acc = (vel[1:] - vel[:-1]) / self.dt  # (n_steps, 2), current-ego frame
         heading = headings_from_velocity(torch.from_numpy(vel[None, :-1])).numpy()[0]
-        c, s = np.cos(heading), np.sin(heading)
-        return np.stack([c * acc[:, 0] + s * acc[:, 1], -s * acc[:, 0] + c * acc[:, 1]], axis=-1)
+        out = _rotate(acc, -heading)
+        if np.abs(out).max() <= self.accel_max:
+            return out
+        return self.fit_accelerations(p[1:], v0, heading)
+
+    def fit_accelerations(self, target: np.ndarray, velocity: np.ndarray, heading: np.ndarray) -> np.ndarray:
+        """The accelerations (n_steps, 2), instantaneous frame, within [-accel_max, accel_max], whose
+        integrated positions come nearest ``target`` (n_steps, 2) at 0.1 .. 4.0 s (least squares, a
+        light penalty on the change of acceleration between steps). Positions are linear in the
+        ego-frame accelerations, p_k = k dt v0 + dt^2 sum_{i<k} (k - i) R(theta_i) a_i, for given
+        headings theta_i; the fit alternates solving for a with the headings fixed (from
+        ``heading`` first) and taking the headings its velocities give."""
+        n, dt, amax = self.n_steps, self.dt, self.accel_max
+        k = np.arange(1, n + 1)
+        lower = np.clip(k[:, None] - np.arange(n)[None, :], 0, None) * dt * dt  # (n, n): (k - i) dt^2, i < k
+        rhs = (target - k[:, None] * dt * velocity[None, :]).reshape(-1)  # x and y of each step interleaved
+        smooth = np.sqrt(SMOOTHING) * (np.eye(n, k=1) - np.eye(n))[:-1]  # (n - 1, n) differences
+        for _ in range(FIT_ITERATIONS):
+            c, s = np.cos(heading), np.sin(heading)
+            # columns: a_x and a_y of each step (instantaneous frame), rotated into the ego frame
+            A = np.zeros((2 * n, 2 * n))
+            A[0::2, 0::2], A[0::2, 1::2] = lower * c, -lower * s
+            A[1::2, 0::2], A[1::2, 1::2] = lower * s, lower * c
+            D = np.zeros((2 * (n - 1), 2 * n))
+            D[0::2, 0::2], D[1::2, 1::2] = smooth, smooth
+            sol = lsq_linear(np.vstack([A, D]), np.concatenate([rhs, np.zeros(2 * (n - 1))]), bounds=(-amax, amax))
+            a = sol.x.reshape(n, 2)
+            vel = velocity[None, :] + np.cumsum(_rotate(a, heading), axis=0) * dt  # v_1 .. v_n
+            vel = np.concatenate([velocity[None, :], vel[:-1]])  # v_0 .. v_{n-1}
+            new = headings_from_velocity(torch.from_numpy(vel[None])).numpy()[0]
+            if np.abs(new - heading).max() < 1e-4:
+                heading = new
+                break
+            heading = new
+        return np.clip(a, -amax, amax)
 
     def soft_labels(self, accel: Tensor) -> tuple[Tensor, Tensor]:
         """accel (..., 2) -> (ids (..., 4) long, weights (..., 4)): bilinear weights on the four
@@ -214,6 +257,12 @@ class ActionTokenizer:
         s = np.arange(1, poses.shape[0] + 1) / poses.shape[0]
         poses[:, 1] += offset_m * quintic_blend(s)
         return poses
+
+
+def _rotate(xy: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """(N, 2) vectors rotated counter-clockwise by ``angle`` (N,)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.stack([c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]], axis=-1)
 
 
 def _heading_step(v: Tensor, carry: Tensor) -> Tensor:

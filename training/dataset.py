@@ -4,6 +4,7 @@ per split in the run directory (``scenes_<split>.npz``).
     python -m training.dataset --logs data/logs --run runs/default
     python -m training.dataset --logs data/logs data/dagger/v2 --run runs/v4   # several roots, one set
     python -m training.dataset --logs data/dagger/v4 --run runs/v5 --append    # one more, to scenes there
+    python -m training.dataset --run runs/v5 --relabel                         # action labels made again
 
 Per scene (ego frame at the scene's time): the context frames' and the future frames' VQ tokens,
 the ego state (vx, vy, ax, ay, yaw rate), the navigation command, the log's 40 future poses, its
@@ -58,8 +59,7 @@ def _label_episode(args: tuple[str, str]) -> dict:
     }
     for rec in scene_records(ep, cfg):
         scene = ScoringScene.from_record(rec)
-        acc = tok.trajectory_to_accelerations(rec.future, rec.velocity)
-        ids, w = tok.soft_labels(torch.from_numpy(acc))
+        acc, ids, w = action_labels(tok, rec.future, rec.velocity)
         label, _ = label_decision(vocab, scene, float(np.hypot(*rec.velocity)), LABEL_CANDIDATES)
         rows["frame"].append(rec.frame)
         rows["ctx"].append(rec.context_frames)
@@ -67,12 +67,48 @@ def _label_episode(args: tuple[str, str]) -> dict:
         rows["ego"].append([*rec.velocity, *rec.acceleration, rec.yaw_rate])
         rows["command"].append(NAV_COMMANDS.index(rec.command))
         rows["future"].append(rec.future)
-        rows["accel"].append(np.clip(acc, -cfg.accel_max, cfg.accel_max))
-        rows["ids"].append(ids.numpy())
-        rows["weights"].append(w.numpy())
+        rows["accel"].append(acc)
+        rows["ids"].append(ids)
+        rows["weights"].append(w)
         rows["decision"].append(label)
         rows["log_pdms"].append(float(score(rec.future, scene)["pdms"][0]))
     return {"episode": Path(path).stem, **{k: np.asarray(v) for k, v in rows.items()}}
+
+
+def action_labels(tok: ActionTokenizer, future: np.ndarray, velocity) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A scene's future (40, 3) and velocity -> accelerations (40, 2) within the grid, soft-label
+    ids (40, 4) and weights (40, 4)."""
+    acc = tok.trajectory_to_accelerations(future, velocity)
+    ids, w = tok.soft_labels(torch.from_numpy(acc))
+    return acc, ids.numpy(), w.numpy()
+
+
+def _relabel_chunk(args: tuple[np.ndarray, np.ndarray, str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    future, velocity, preset = args
+    tok = ActionTokenizer(ModelConfig.from_name(preset))
+    out = [action_labels(tok, f, v) for f, v in zip(future, velocity, strict=True)]
+    return tuple(np.stack(x) for x in zip(*out, strict=True))
+
+
+def relabel(path: Path, cfg: ModelConfig, workers: int) -> int:
+    """Recompute a scenes file's action labels (``accel``, ``ids``, ``weights``) from its futures
+    and velocities, in place, with the tokenizer as it encodes now (frames, decisions and the rest
+    are kept: their tokens take far longer to make). Returns how many scenes' labels changed."""
+    with np.load(path) as z:
+        data = dict(z)
+    chunks = np.array_split(np.arange(len(data["frame"])), max(1, workers * 8))
+    jobs = [(data["future"][c], data["ego"][c, :2], cfg.name) for c in chunks if len(c)]
+    with mp.get_context("spawn").Pool(workers) as pool:
+        parts = pool.map(_relabel_chunk, jobs)
+    acc, ids, w = (np.concatenate(x) for x in zip(*parts, strict=True))
+    changed = int((np.abs(acc - data["accel"]) > 1e-6).any(axis=(1, 2)).sum())
+    data.update(
+        accel=acc.astype(data["accel"].dtype),
+        ids=ids.astype(data["ids"].dtype),
+        weights=w.astype(data["weights"].dtype),
+    )
+    np.savez(path, **data)
+    return changed
 
 
 def encode_episode_frames(vq: VQVAE, ep: Episode, batch: int = 64) -> np.ndarray:
@@ -131,9 +167,17 @@ def main(argv=None) -> None:
     ap.add_argument("--splits", nargs="*", default=list(SPLITS))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--append", action="store_true", help="add these roots to the run's existing scenes")
+    ap.add_argument(
+        "--relabel", action="store_true", help="recompute the run's scenes' action labels in place (no --logs read)"
+    )
     args = ap.parse_args(argv)
     run = Path(args.run)
     cfg = ModelConfig.from_name(args.preset)
+    if args.relabel:
+        for split in args.splits:
+            path = run / f"scenes_{split}.npz"
+            print(f"{split}: {relabel(path, cfg, args.workers)} scenes relabelled -> {path}")
+        return
     vq = load_vq(cfg, run)
     for split in args.splits:
         build_split(args.logs, run, split, cfg, vq, args.workers, args.append)

@@ -113,7 +113,7 @@ def open_loop(engine, data) -> dict:
     model = np.stack([r.samples[0].poses for r in plans])
     cv = np.stack([constant_velocity(rec) for _, rec in data])
     tok = engine.tokenizer
-    log_acc = np.stack([np.clip(tok.trajectory_to_accelerations(rec.future, rec.velocity), -4, 4) for _, rec in data])
+    log_acc = np.stack([tok.trajectory_to_accelerations(rec.future, rec.velocity) for _, rec in data])  # as labelled
     model_acc = np.stack([r.samples[0].accelerations for r in plans])
     result = {}
     scenario = np.array([ep.meta["scenario"] for ep, _ in data])

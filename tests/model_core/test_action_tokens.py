@@ -40,6 +40,43 @@ def test_round_trip_within_a_millimetre(tok, name):
     assert np.abs(out[:, :2] - poses).max() < 1e-3
 
 
+def _slip_jump():
+    """highway-env's bicycle when its steering jumps: the direction of travel turns 0.1 rad at
+    once (0.2 m sideways in the first 0.1 s at 20 m/s) and the car goes on that way. The exact
+    inverse needs 20 m/s^2 sideways in the first step; clipped to the grid, the path would end
+    6 m to the right of the poses."""
+    v1 = 20.0 * np.array([np.cos(0.1), np.sin(0.1)])
+    exact = np.zeros((40, 2))
+    exact[0] = (v1 - [20.0, 0.0]) / 0.1  # the heading of v0 is 0: the instantaneous frame is the ego's
+    return np.array([20.0, 0.0]), T[:, None] * v1, exact
+
+
+def _tight_curve():
+    """A 14 m curve at 8 m/s: 4.6 m/s^2 sideways at every step, 4 m/s^2 once clipped."""
+    r, v = 14.0, 8.0
+    exact = np.tile([0.0, v * v / r], (40, 1))
+    return np.array([v, 0.0]), np.stack([r * np.sin(v * T / r), r * (1 - np.cos(v * T / r))], 1), exact
+
+
+@pytest.mark.parametrize("case", [_slip_jump, _tight_curve])
+def test_beyond_the_grid_the_nearest_path_within_it(tok, case):
+    """Where the exact accelerations leave the grid, the encoding takes the accelerations within it
+    whose integrated path comes nearest the poses, not the exact ones clipped: it misses them by at
+    most half as much on average and ends within 0.3 of the clipped path's miss (the slip jump: 0.07
+    m against 3.3 on average, 0 against 6.4 at 4 s; the curve, which no path within the grid can
+    follow: 0.6 against 1.3, 1.1 against 4.1), and the soft labels decode to it."""
+    v0, poses, exact = case()
+    acc = tok.trajectory_to_accelerations(poses, v0)
+    assert np.abs(acc).max() <= tok.accel_max + 1e-9
+    v = torch.tensor(v0)[None]
+    fitted = tok.integrate(torch.from_numpy(acc)[None], v)[0].numpy()[:, :2]
+    clipped = tok.integrate(torch.from_numpy(np.clip(exact, -tok.accel_max, tok.accel_max))[None], v)[0].numpy()
+    miss = np.linalg.norm(clipped[-1, :2] - poses[-1])
+    assert miss > 2.0 and np.linalg.norm(fitted[-1] - poses[-1]) < 0.3 * miss
+    assert np.linalg.norm(fitted - poses, axis=1).mean() < 0.5 * np.linalg.norm(clipped[:, :2] - poses, axis=1).mean()
+    assert np.abs(_round_trip(tok, poses, v0)[:, :2] - fitted).max() < 1e-3  # the labels decode to the fit
+
+
 def test_navsim_eight_poses_round_trip(tok):
     """NAVSIM's 8 poses at 0.5 s are accepted, and decoding gives them back at 0.5 s."""
     poses = TRAJECTORIES["curve"][4::5]

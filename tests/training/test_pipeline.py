@@ -52,6 +52,14 @@ def test_pipeline_end_to_end(tmp_path, engine):
     ) + [1, 2]
     assert np.array_equal(more["ctx_tokens"][-1], more["ctx_tokens"][-2])  # the same fork, appended again
     np.savez(run / "scenes_train.npz", **scenes)  # back to the two sources
+    # labels made again in place: a set built by the same tokenizer is unchanged, a spoilt label mended
+    spoilt = {**scenes, "accel": scenes["accel"].copy()}
+    spoilt["accel"][0] += 1.0
+    np.savez(run / "scenes_train.npz", **spoilt)
+    relabel = ["--run", str(run), "--preset", "test", "--splits", "train", "--relabel", "--workers", "1"]
+    dataset.main(relabel)
+    with np.load(run / "scenes_train.npz") as z:
+        assert all(np.array_equal(z[k], scenes[k]) for k in scenes)
     out = tmp_path / "checkpoint"
     mix = ["--mix", "0.7", "0.3"]
     train.main(["--run", str(run), "--preset", "test", "--steps", "3", "3", "3", "--out", str(out), *mix])
