@@ -501,7 +501,7 @@ def main(argv=None) -> None:
     report: dict = {"checkpoint": engine.checkpoint_id, "split": args.split, "scenes": len(data)}
     t = time.time()
     report["open_loop"] = open_loop(engine, data)
-    _print_open_loop(report["open_loop"])
+    _print_open_loop(report["open_loop"], args.split)
     if "schedulers" not in args.skip:
         spread = np.unique(np.linspace(0, len(data) - 1, min(len(data), 200)).round().astype(int))
         report["schedulers"] = scheduler_table(engine, [data[i] for i in spread])  # every scenario
@@ -532,9 +532,9 @@ def main(argv=None) -> None:
     print(f"wrote {out_dir / 'report.json'}")
 
 
-def _print_open_loop(r: dict) -> None:
+def _print_open_loop(r: dict, split: str) -> None:
     _print_rows(
-        f"open loop ({r['scenes']} test scenes)",
+        f"open loop ({r['scenes']} {split} scenes)",
         [{"method": k, **v} for k, v in r.items() if k != "by_scenario" and isinstance(v, dict)],
         ["method", "l2_1s", "l2_2s", "l2_3s", "l2_4s", "pdms", "nc", "dac", "ttc", "ep", "c"],
     )
