@@ -108,23 +108,21 @@ class ActionTokenizer:
         lower = np.clip(k[:, None] - np.arange(n)[None, :], 0, None) * dt * dt  # (n, n): (k - i) dt^2, i < k
         rhs = (target - k[:, None] * dt * velocity[None, :]).reshape(-1)  # x and y of each step interleaved
         smooth = np.sqrt(SMOOTHING) * (np.eye(n, k=1) - np.eye(n))[:-1]  # (n - 1, n) differences
+        M = np.zeros((2 * n + 2 * (n - 1), 2 * n))  # position rows (x, y of each step), then smoothing rows
+        M[2 * n :: 2, 0::2], M[2 * n + 1 :: 2, 1::2] = smooth, smooth
+        b = np.concatenate([rhs, np.zeros(2 * (n - 1))])
         for _ in range(FIT_ITERATIONS):
             c, s = np.cos(heading), np.sin(heading)
             # columns: a_x and a_y of each step (instantaneous frame), rotated into the ego frame
-            A = np.zeros((2 * n, 2 * n))
-            A[0::2, 0::2], A[0::2, 1::2] = lower * c, -lower * s
-            A[1::2, 0::2], A[1::2, 1::2] = lower * s, lower * c
-            D = np.zeros((2 * (n - 1), 2 * n))
-            D[0::2, 0::2], D[1::2, 1::2] = smooth, smooth
-            sol = lsq_linear(np.vstack([A, D]), np.concatenate([rhs, np.zeros(2 * (n - 1))]), bounds=(-amax, amax))
-            a = sol.x.reshape(n, 2)
+            M[0 : 2 * n : 2, 0::2], M[0 : 2 * n : 2, 1::2] = lower * c, -lower * s
+            M[1 : 2 * n : 2, 0::2], M[1 : 2 * n : 2, 1::2] = lower * s, lower * c
+            a = lsq_linear(M, b, bounds=(-amax, amax)).x.reshape(n, 2)
             vel = velocity[None, :] + np.cumsum(_rotate(a, heading), axis=0) * dt  # v_1 .. v_n
             vel = np.concatenate([velocity[None, :], vel[:-1]])  # v_0 .. v_{n-1}
             new = headings_from_velocity(torch.from_numpy(vel[None])).numpy()[0]
-            if np.abs(new - heading).max() < 1e-4:
-                heading = new
+            converged, heading = np.abs(new - heading).max() < 1e-4, new
+            if converged:
                 break
-            heading = new
         return np.clip(a, -amax, amax)
 
     def soft_labels(self, accel: Tensor) -> tuple[Tensor, Tensor]:
