@@ -87,10 +87,17 @@ def make_env(name: str):
     return env, config
 
 
-def install_expert(env, speed: float | None = None, target_speed: float | None = None, route: list | None = None):
+def install_expert(
+    env,
+    speed: float | None = None,
+    target_speed: float | None = None,
+    route: list | None = None,
+    lane_change: bool = True,
+):
     """Put an IDM + MOBIL vehicle in the ego's place, keeping its position, lane and route (driving
     at ``speed`` where given, else at the ego's; aiming for ``target_speed``, else that speed;
-    following ``route`` where given, else the ego's); returns it."""
+    following ``route`` where given, else the ego's; without ``lane_change``, MOBIL never moves it
+    off its lane); returns it."""
     from highway_env.vehicle.behavior import IDMVehicle
 
     u = env.unwrapped
@@ -103,6 +110,7 @@ def install_expert(env, speed: float | None = None, target_speed: float | None =
         target_lane_index=getattr(ego, "target_lane_index", None) or ego.lane_index,
         target_speed=target_speed,
         route=list(route or getattr(ego, "route", None) or []) or None,
+        enable_lane_change=lane_change,
     )
     expert.color = EGO_COLOUR
     u.road.vehicles[u.road.vehicles.index(ego)] = expert

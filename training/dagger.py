@@ -15,6 +15,11 @@ scene from each fork, at the moment the expert took over, with the expert's futu
 Forks are taken only while the car is on the road (``--fork-off-road`` for all): a car that has
 left the road stays off it for seconds, and the expert's way back from there (heading changes of
 0.2-0.4 rad, hard braking) outweighed the corrections on the road in a first round.
+With ``--keep-lane`` the forks' expert makes no MOBIL lane change: from a small drift, MOBIL
+often chose the next lane (on the highways, 29-33% of the forks of two rounds that began
+within 1 m of their lane's centre went more than 2 m sideways in 4 s), a label that reads as
+"carry on drifting"; kept in its lane,
+the expert's answer is the way back to its centre and heading.
 
 Files: ``<out>/train/<scenario>-<seed:05d>-<step:04d>.npz``, one per fork, and
 ``<out>/rollouts/<scenario>-<seed:05d>.json`` per episode (the model's own run: collision,
@@ -53,15 +58,20 @@ def _init_worker(checkpoint: str, threads: int) -> None:
     _engine = load_checkpoint(checkpoint)
 
 
-def expert_future(env, route: list, target_speed: float, steps: int = HORIZON_STEPS, frames: bool = True) -> LogRows:
+def expert_future(
+    env, route: list, target_speed: float, steps: int = HORIZON_STEPS, frames: bool = True, lane_change: bool = True
+) -> LogRows:
     """Copy the simulator, put the expert at the wheel of the copy in the ego's present state,
-    and record its next ``steps`` steps (with ``frames``, the camera frame and raster every 0.5 s).
+    and record its next ``steps`` steps (with ``frames``, the camera frame and raster every 0.5 s;
+    without ``lane_change``, the expert keeps the lane nearest the car: no MOBIL lane change).
     The original simulator is left as it was."""
     from .collect import install_expert
     from .evaluate import route_ahead
 
     fork = copy.deepcopy(env.unwrapped)  # highway-env copies everything but the viewer
-    install_expert(fork, target_speed=target_speed, route=route_ahead(route, fork.vehicle.lane_index))
+    install_expert(
+        fork, target_speed=target_speed, route=route_ahead(route, fork.vehicle.lane_index), lane_change=lane_change
+    )
     rows = LogRows()
     try:
         for step in range(1, steps + 1):
@@ -81,9 +91,9 @@ class ForkRecorder:
     ``fork_every`` steps of the model's driving it forks the expert's future (``expert_future``)
     and keeps the fork's log."""
 
-    def __init__(self, warmup: int, fork_every: int, off_road: bool = False) -> None:
+    def __init__(self, warmup: int, fork_every: int, off_road: bool = False, lane_change: bool = True) -> None:
         self.warmup, self.fork_every, self.history = warmup, fork_every, round(HISTORY_S / DT)
-        self.off_road = off_road
+        self.off_road, self.lane_change = off_road, lane_change
         assert self.history % FRAME_EVERY == 0 and fork_every % FRAME_EVERY == 0
         self.past = LogRows()
         self.forks: list[dict] = []
@@ -105,7 +115,7 @@ class ForkRecorder:
     def _fork(self, env, step: int) -> dict:
         """The fork's log: the model's last ``history`` steps and this one, then the expert's future."""
         first = step - self.history
-        future = expert_future(env, self.route, self.target_speed)
+        future = expert_future(env, self.route, self.target_speed, lane_change=self.lane_change)
         log = (self.past.since(first, first // FRAME_EVERY) + future).arrays()
         perturbed = np.zeros(len(log["ego"]), dtype=bool)
         perturbed[: self.history] = True  # the model's actions, not the expert's
@@ -113,12 +123,18 @@ class ForkRecorder:
 
 
 def run_episode(
-    engine, scenario: str, seed: int, seconds: float, fork_every_s: float, off_road: bool = False
+    engine,
+    scenario: str,
+    seed: int,
+    seconds: float,
+    fork_every_s: float,
+    off_road: bool = False,
+    lane_change: bool = True,
 ) -> tuple[list[dict], dict]:
     """The model drives one episode (``evaluate.drive``); returns the forks' logs and its own outcome."""
     from .evaluate import drive, warmup_steps
 
-    recorder = ForkRecorder(warmup_steps(engine.cfg), round(fork_every_s / DT), off_road)
+    recorder = ForkRecorder(warmup_steps(engine.cfg), round(fork_every_s / DT), off_road, lane_change)
     outcome = drive(engine, scenario, seed, "model", seconds, observer=recorder)
     return recorder.forks, {**outcome, "forks": len(recorder.forks)}
 
@@ -127,21 +143,26 @@ def rollout_path(root: Path, scenario: str, seed: int) -> Path:
     return root / "rollouts" / f"{scenario}-{seed:05d}.json"
 
 
-def _job(args: tuple[str, int, str, float, float, bool]) -> tuple[str, int, dict | None]:
+def _job(args: tuple[str, int, str, float, float, bool, bool]) -> tuple[str, int, dict | None]:
     from .collect import log_meta
 
-    scenario, seed, root, seconds, fork_every, off_road = args
+    scenario, seed, root, seconds, fork_every, off_road, lane_change = args
     done = rollout_path(Path(root), scenario, seed)
     if done.exists():
         return scenario, seed, None
     np.random.seed(seed)
-    forks, outcome = run_episode(_engine, scenario, seed, seconds, fork_every, off_road)
+    forks, outcome = run_episode(_engine, scenario, seed, seconds, fork_every, off_road, lane_change)
     for fork in forks:
         step = fork.pop("step")
         path = Path(root) / split_of(seed) / f"{scenario}-{seed:05d}-{step:04d}.npz"
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.npz")
-        dag = {"checkpoint": _engine.checkpoint_id, "fork_step": step, "model_steps": round(HISTORY_S / DT)}
+        dag = {
+            "checkpoint": _engine.checkpoint_id,
+            "fork_step": step,
+            "model_steps": round(HISTORY_S / DT),
+            "lane_change": lane_change,
+        }
         meta = log_meta(scenario, seed, perturbed=False, dagger=dag)
         np.savez_compressed(tmp, meta=json.dumps(meta), **fork)
         tmp.replace(path)
@@ -174,12 +195,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--fork-off-road", action="store_true", help="fork also where the car is off the road (default: on it only)"
     )
+    ap.add_argument(
+        "--keep-lane",
+        action="store_true",
+        help="the forks' expert keeps the lane nearest the car (no MOBIL lane change): labels that bring "
+        "the car back to its lane's centre and heading rather than into the next lane",
+    )
     ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
     jobs = [
-        (sc, seed, args.out, args.seconds, args.fork_every, args.fork_off_road)
+        (sc, seed, args.out, args.seconds, args.fork_every, args.fork_off_road, not args.keep_lane)
         for seed in train_seeds(args.first_seed, args.episodes)
         for sc in args.scenarios
     ]

@@ -47,6 +47,32 @@ def test_the_expert_fork_recovers_and_leaves_the_simulator_alone():
     env.close()
 
 
+def test_a_keep_lane_fork_stays_in_its_lane_where_mobil_would_leave_it():
+    """Behind a car 10 m/s slower, 30 m ahead in its lane, with the lane to its left free, the
+    forked expert overtakes by MOBIL (more than 3 m sideways within 4 s); with ``lane_change``
+    off it stays within 0.5 m of its lane's centre and brakes behind the slow car instead."""
+    env, _ = collect.make_env("highway-sparse")
+    env.reset(seed=4)
+    u = env.unwrapped
+    car = u.vehicle
+    lane_index = ("0", "1", 2)
+    lane = u.road.network.get_lane(lane_index)
+    car.position, car.heading, car.speed = lane.position(100.0, 0.0), lane.heading_at(100.0), 25.0
+    car.lane_index, car.lane = lane_index, lane
+    slow = u.road.vehicles[-1]
+    slow.position, slow.heading, slow.speed = lane.position(130.0, 0.0), lane.heading_at(130.0), 15.0
+    slow.target_speed, slow.lane_index, slow.lane, slow.target_lane_index = 15.0, lane_index, lane, lane_index
+    u.road.vehicles = [car, slow]
+    sideways = {}
+    for lane_change in (True, False):
+        ego = np.array(dagger.expert_future(env, [], target_speed=25.0, frames=False, lane_change=lane_change).ego)
+        sideways[lane_change] = np.abs(ego[:, 1] - car.position[1]).max()
+        if not lane_change:
+            assert ego[-1, 5] < 20.0  # braking behind the slow car
+    env.close()
+    assert sideways[True] > 3.0 and sideways[False] < 0.5, sideways
+
+
 def _at(u, row):
     """A probe vehicle at a logged pose (for its lane coordinates)."""
     from highway_env.vehicle.kinematics import Vehicle
@@ -61,8 +87,8 @@ def forks(tmp_path_factory, engine):
     root = tmp_path_factory.mktemp("dagger")
     dagger._engine = engine
     torch.manual_seed(0)
-    scenario, seed, outcome = dagger._job(("merge", 2, str(root), 4.0, 1.0, False))
-    assert dagger._job(("merge", 2, str(root), 4.0, 1.0, False))[2] is None  # done: skipped on resume
+    scenario, seed, outcome = dagger._job(("merge", 2, str(root), 4.0, 1.0, False, True))
+    assert dagger._job(("merge", 2, str(root), 4.0, 1.0, False, True))[2] is None  # done: skipped on resume
     return root, outcome
 
 
