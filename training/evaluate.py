@@ -13,7 +13,9 @@ tables printed, JSON and PNG plots written.
 - world model: imagined futures (the log's actions) against the real future frames: token
   accuracy and PSNR, and a PNG strip;
 - surprise: lateral counterfactual sweeps of held-out scenes scored by PDMS and by surprise, and
-  the Spearman correlation between them.
+  the Spearman correlation between them;
+- lane response: the car set off its lane's centre or direction on the highways, the model's
+  plans against the keep-lane expert's way back (slope 1 is the expert's answer, 0 none).
 Everything goes through the engine's public calls, pixels through the checkpoint's tokenizer.
 To screen checkpoints: ``--split val --skip schedulers world surprise --policies model``.
 """
@@ -366,10 +368,15 @@ def route_ahead(route: list, lane_index) -> list:
     return list(route[done[0] :] if done else route)
 
 
+def split_seeds(logs: str, split: str, n: int) -> list[int]:
+    """The first n episode seeds of a split of the logs."""
+    return sorted({int(p.stem.rsplit("-", 1)[1]) for p in episodes(logs, split)})[:n]
+
+
 def closed_loop(engine, logs: str, per_scenario: int, split: str = "test", policies=POLICIES) -> dict:
     from .collect import SCENARIOS
 
-    seeds = sorted({int(p.stem.rsplit("-", 1)[1]) for p in episodes(logs, split)})[:per_scenario]
+    seeds = split_seeds(logs, split, per_scenario)
     out = {}
     for policy in policies:
         runs = {(sc, seed): drive(engine, sc, seed, policy) for sc in SCENARIOS for seed in seeds}
@@ -388,6 +395,66 @@ def _closed_summary(runs: list[dict]) -> dict:
         "offroad_rate": float(np.mean([r["offroad"] for r in runs])),
         "progress_m": float(np.mean([r["progress_m"] for r in runs])),
         "mean_speed": float(np.mean([r["mean_speed"] for r in runs])),
+    }
+
+
+# ----------------------------------------------------------------------------- lane response
+LANE_CASES = tuple((lat, 0.0) for lat in (-1.5, -1.0, -0.5, 0.5, 1.0, 1.5)) + tuple(
+    (0.0, h) for h in (-0.04, -0.02, 0.02, 0.04)
+)
+LANE_SCENARIOS = ("highway-sparse", "highway-3lane")
+
+
+def lane_response(engine, seeds: list[int], scenarios=LANE_SCENARIOS, cases=LANE_CASES, after_s: float = 3.0) -> dict:
+    """How the model answers a car off its lane's centre or direction, the state its closed-loop
+    drift reaches: on each episode, after the expert's first ``after_s`` seconds, the car is
+    carried 1 s along a line ending ``lateral`` m off the lane's centre, turned ``heading`` rad
+    off its direction (each case of ``cases``, left positive; ``offsets.offset_log``), and the
+    model plans from that second's frames and motion; the label is the keep-lane expert's way
+    back. Reported: the sideways position at 2 s of the plans against the labels' (slope and
+    correlation over every case; 1 is the expert's answer, 0 no answer), the mean error there,
+    and the mean of each over the cases."""
+    from .collect import SCENARIOS, install_expert, log_meta, make_env
+    from .offsets import offset_log
+
+    model, label, rows = [], [], []
+    for scenario in scenarios:
+        for seed in seeds:
+            env, _ = make_env(scenario)
+            env.reset(seed=seed)
+            expert = install_expert(env, SCENARIOS[scenario].get("expert_speed"))
+            for _ in range(round(after_s / 0.1)):
+                env.step(np.zeros(2, dtype=np.float32))
+            meta = log_meta(scenario, seed)
+            for lateral, heading in cases:
+                log = offset_log(env, list(expert.route or []), float(expert.target_speed), lateral, heading)
+                if log is None:
+                    continue
+                ep = Episode(Path(f"{scenario}-{seed}"), meta, **{k: v for k, v in log.items()})
+                rec = scene_at(ep, 2)
+                plan = engine.plan([to_scene(ep, rec)], PlanOptions(rounds=3))[0].samples[0].poses
+                model.append(float(plan[19, 1]))
+                label.append(float(rec.future[19, 1]))
+                rows.append((lateral, heading))
+            env.close()
+    model_y, label_y = np.array(model), np.array(label)
+    slope = float(np.polyfit(label_y, model_y, 1)[0])
+    by_case = {}
+    for case in cases:
+        m = np.array([r == case for r in rows])
+        if m.any():
+            by_case[f"{case[0]:+.1f} m {case[1]:+.2f} rad"] = {
+                "label_y2": float(label_y[m].mean()),
+                "model_y2": float(model_y[m].mean()),
+            }
+    return {
+        "states": len(rows),
+        "slope_y2": slope,
+        "correlation_y2": float(np.corrcoef(label_y, model_y)[0, 1]),
+        "error_y2_m": float(np.abs(model_y - label_y).mean()),
+        "by_case": by_case,
+        "scenarios": list(scenarios),
+        "seeds": seeds,
     }
 
 
@@ -484,7 +551,9 @@ def main(argv=None) -> None:
     ap.add_argument(
         "--split", default="test", choices=["val", "test"], help="scenes and closed-loop seeds (val: to choose)"
     )
-    ap.add_argument("--skip", nargs="*", default=[], choices=["closed_loop", "schedulers", "world", "surprise"])
+    ap.add_argument(
+        "--skip", nargs="*", default=[], choices=["closed_loop", "schedulers", "world", "surprise", "lane_response"]
+    )
     ap.add_argument(
         "--policies",
         nargs="+",
@@ -513,6 +582,14 @@ def main(argv=None) -> None:
     if "surprise" not in args.skip:
         report["surprise"] = surprise_sweep(engine, small)
         print("surprise:", report["surprise"])
+    if "lane_response" not in args.skip:
+        report["lane_response"] = lane_response(engine, split_seeds(args.logs, args.split, args.closed_loop_seeds))
+        _print_rows(
+            "lane response (the sideways position at 2 s, m, left positive)",
+            [{"case": k, **v} for k, v in report["lane_response"]["by_case"].items()],
+            ["case", "label_y2", "model_y2"],
+        )
+        print({k: v for k, v in report["lane_response"].items() if k != "by_case"})
     if "closed_loop" not in args.skip:
         report["closed_loop"] = closed_loop(engine, args.logs, args.closed_loop_seeds, args.split, args.policies)
         cols = ["episodes", "collision_rate", "offroad_rate", "progress_m", "mean_speed"]
