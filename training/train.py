@@ -96,10 +96,12 @@ def corrupt_uniform(tokens: Tensor, vocab: int, gen: torch.Generator) -> Tensor:
     return torch.where(hit, torch.randint(0, vocab, (B, N), generator=gen), tokens)
 
 
-def corrupt_suffix(tokens: Tensor, vocab: int, gen: torch.Generator) -> Tensor:
-    """Each row: the first floor((1 - gamma) H) tokens clean, the rest uniform random."""
+def corrupt_suffix(tokens: Tensor, vocab: int, gen: torch.Generator, full: float = 0.0) -> Tensor:
+    """Each row: the first floor((1 - gamma) H) tokens clean, the rest uniform random; gamma is
+    uniform on [0, 1], and 1 (every token corrupted) for a share ``full`` of the rows."""
     B, H = tokens.shape
-    keep = ((1 - torch.rand(B, 1, generator=gen)) * H).floor()
+    gamma = torch.where(torch.rand(B, 1, generator=gen) < full, 1.0, torch.rand(B, 1, generator=gen))
+    keep = ((1 - gamma) * H).floor()
     hit = torch.arange(H)[None] >= keep
     return torch.where(hit, torch.randint(0, vocab, (B, H), generator=gen), tokens)
 
@@ -121,8 +123,9 @@ def position_targets(values: Tensor, lo: float, res: float, n: int) -> Tensor:
 
 
 class Trainer:
-    def __init__(self, cfg: ModelConfig, model: DiscreteWAM, data: Scenes, seed: int) -> None:
+    def __init__(self, cfg: ModelConfig, model: DiscreteWAM, data: Scenes, seed: int, full_noise: float = 0.0) -> None:
         self.cfg, self.model, self.data = cfg, model, data
+        self.full_noise = full_noise  # the policy task's share of rows with every action token corrupted
         self.tok = ActionTokenizer(cfg)
         self.layouts = {
             "policy": policy_layout(cfg),
@@ -148,7 +151,7 @@ class Trainer:
         p = self._context("policy", idx)
         p["decision_query"] = torch.full((len(idx), 1), int(Special.DECISION_QUERY))
         p["decision"] = d.decision[idx][:, None]
-        p["actions"] = corrupt_suffix(self.hard[idx], cfg.action_vocab, self.gen)
+        p["actions"] = corrupt_suffix(self.hard[idx], cfg.action_vocab, self.gen, self.full_noise)
         h = self._forward("policy", p)
         ha = h[:, L.span("actions")]
         logits = m.logits(m.action_head, ha)
@@ -253,11 +256,19 @@ def remove_lora(model: DiscreteWAM, wrapped: dict[str, LoRALinear]) -> dict[str,
 
 # ----------------------------------------------------------------------------- running a stage
 def run_stage(
-    stage: int, cfg: ModelConfig, run: Path, steps: int, seed: int, init: Path | None = None, mix=None
+    stage: int,
+    cfg: ModelConfig,
+    run: Path,
+    steps: int,
+    seed: int,
+    init: Path | None = None,
+    mix=None,
+    full_noise: float = 0.0,
 ) -> dict:
     """Train one stage from the previous stage's weights (stage 1: from the VQ-VAE), or from the
     full weights ``init`` (to go on training a model on new data); ``mix``: shares of the
-    scenes drawn from each data source."""
+    scenes drawn from each data source; ``full_noise``: the policy task's share of rows whose
+    every action token is corrupted (``corrupt_suffix``)."""
     spec = STAGES[stage]
     seed_everything(seed + stage)
     model = build_model(cfg, seed=seed)
@@ -272,7 +283,7 @@ def run_stage(
     wrapped = add_lora(model, seed) if spec["lora"] else {}
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=spec["lr"], betas=(0.9, 0.95), weight_decay=0.01)
-    trainer = Trainer(cfg, model, Scenes(run / "scenes_train.npz"), seed + stage)
+    trainer = Trainer(cfg, model, Scenes(run / "scenes_train.npz"), seed + stage, full_noise)
     weights = trainer.data.sampling_weights(mix)
     state_path = run / f"stage{stage}_state.pt"
     start = 0
@@ -321,6 +332,8 @@ def run_stage(
         out["init"] = str(init)
     if mix is not None:
         out["mix"] = dict(zip(trainer.data.sources, mix, strict=True))
+    if full_noise:
+        out["full_noise"] = full_noise
     return out
 
 
@@ -350,6 +363,13 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=None, help="after stage 3, write the checkpoint here")
     ap.add_argument("--init", default=None, help="start the first stage run from these full weights (.safetensors)")
     ap.add_argument("--mix", type=float, nargs="+", default=None, help="shares of scenes from each data source")
+    ap.add_argument(
+        "--full-noise",
+        type=float,
+        default=0.0,
+        help="share of the policy task's rows with every action token corrupted (gamma = 1), the state "
+        "plan() starts from; otherwise gamma is uniform and the first tokens are nearly always clean",
+    )
     args = ap.parse_args(argv)
     run = Path(args.run)
     cfg = ModelConfig.from_name(args.preset)
@@ -359,7 +379,7 @@ def main(argv=None) -> None:
     report = json.loads(report_path.read_text()) if report_path.exists() else {}
     for k, s in enumerate(stages):
         init = Path(args.init) if args.init and k == 0 else None
-        report[f"stage{s}"] = run_stage(s, cfg, run, args.steps[s - 1], args.seed, init, args.mix)
+        report[f"stage{s}"] = run_stage(s, cfg, run, args.steps[s - 1], args.seed, init, args.mix, args.full_noise)
         report_path.write_text(json.dumps(report, indent=1))
     if args.out and 3 in stages:
         export(cfg, run, Path(args.out), {"name": f"discrete-wam-{cfg.name}", "trained": True, "training": report})
