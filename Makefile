@@ -51,18 +51,24 @@ RUN ?= runs/default
 data: setup-train
 	$(PY) -m training.collect --out data/logs --episodes 80
 	$(PY) -m training.collect --out data/logs --episodes 20 --first-seed 80 --perturb
+	$(PY) -m training.collect --out data/logs --episodes 20 --first-seed 100 --perturb --push-scale 0.3
+	$(PY) -m training.offsets --out data/offsets --episodes 24 --first-seed 400 --every 1.0
+# stages 1 and 2 on the logs; stage 3 with 40% of its batches from the lane-offset logs and half of
+# its rows planned from fully corrupted actions (--full-noise), as plan() starts
 train: setup-train
 	$(PY) -m training.vq --logs data/logs --run $(RUN) --steps 1500 --batch 16
-	$(PY) -m training.dataset --logs data/logs --run $(RUN)
-	$(PY) -m training.train --run $(RUN) --stage all --steps 300 3000 1200 --out $(RUN)/checkpoint
+	$(PY) -m training.dataset --logs data/logs data/offsets --run $(RUN)
+	$(PY) -m training.train --run $(RUN) --stage 1 --steps 300 3000 1500 --mix 1 0
+	$(PY) -m training.train --run $(RUN) --stage 2 --steps 300 3000 1500 --mix 1 0
+	$(PY) -m training.train --run $(RUN) --stage 3 --steps 300 3000 1500 --mix 0.6 0.4 --full-noise 0.5 --out $(RUN)/checkpoint
 # a DAgger round on the trained model (not part of the default: it did not drive better, see
 # README): its own driving forked to the expert, then stage 3 again over both sets of scenes
 DRUN ?= $(RUN)-dagger
 dagger: setup-train
 	$(PY) -m training.dagger --checkpoint $(RUN)/checkpoint --out data/dagger/1 --episodes 30
 	mkdir -p $(DRUN) && cp $(RUN)/vq.safetensors $(RUN)/vq_eval.json $(RUN)/stage2.safetensors $(DRUN)/
-	$(PY) -m training.dataset --logs data/logs data/dagger/1 --run $(DRUN) --splits train
-	$(PY) -m training.train --run $(DRUN) --stage 3 --steps 300 3000 1200 --mix 0.8 0.2 --out $(DRUN)/checkpoint
+	$(PY) -m training.dataset --logs data/logs data/offsets data/dagger/1 --run $(DRUN) --splits train
+	$(PY) -m training.train --run $(DRUN) --stage 3 --steps 300 3000 1500 --mix 0.5 0.3 0.2 --full-noise 0.5 --out $(DRUN)/checkpoint
 EVAL ?= $(RUN)
 evaluate: setup-train
 	$(PY) -m training.evaluate --checkpoint $(EVAL)/checkpoint --logs data/logs --run $(EVAL) --out $(EVAL)/eval

@@ -28,13 +28,14 @@ COMMANDS = [  # the recipe from nothing (``make data train evaluate``)
 
 def describe_logs(*roots: Path) -> str:
     """What the logs hold: episodes per scenario and split, seeds, the pushed (recovery) ones, the
-    DAgger forks."""
+    DAgger forks, the lane-offset logs."""
     metas = []
     for path in sorted(p for logs in roots for p in logs.glob("*/*.npz")):
         with np.load(path, allow_pickle=False) as z:
             metas.append(json.loads(str(z["meta"])))
     forks = [m for m in metas if "dagger" in m]
-    metas = [m for m in metas if "dagger" not in m]
+    offsets = [m for m in metas if "offset" in m]
+    metas = [m for m in metas if "dagger" not in m and "offset" not in m]
     if not metas:
         return "no logs found"
     first = metas[0]
@@ -63,6 +64,13 @@ def describe_logs(*roots: Path) -> str:
             f"; DAgger: {len(forks)} forks (the expert taking over from a state the model drove into, its 4 s "
             f"the label) from the driving of model {', '.join(models)} on training seeds {seeds[0]}-{seeds[-1]} "
             f"({len(seeds)} seeds x {len({m['scenario'] for m in forks})} scenarios)"
+        )
+    if offsets:
+        seeds = sorted({m["seed"] for m in offsets})
+        text += (
+            f"; lane offsets: {len(offsets)} logs (the car carried 1 s off its lane's centre and direction, the "
+            f"keep-lane expert's way back its label) from the expert's driving on training seeds "
+            f"{seeds[0]}-{seeds[-1]} ({len(seeds)} seeds x {len({m['scenario'] for m in offsets})} scenarios)"
         )
     return text + (
         f"; split by seed (0 mod 10 test, 1 mod 10 val): {splits}; evaluation on clean test episodes only; "

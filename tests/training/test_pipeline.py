@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("highway_env")
 
 from model_core import PlanOptions, Scene, load_checkpoint  # noqa: E402
-from training import card, collect, dagger, dataset, evaluate, train, vq  # noqa: E402
+from training import card, collect, dagger, dataset, evaluate, offsets, train, vq  # noqa: E402
 from training.logs import Episode, scene_at, split_of  # noqa: E402
 
 
@@ -33,10 +33,13 @@ def test_pipeline_end_to_end(tmp_path, engine):
     assert rec is not None and rec.future.shape == (40, 3) and rec.raster.any()
 
     dagger._engine = engine  # a random model of the test preset drives
-    dagger._job(("merge", 2, str(forks), 3.0, 1.0, True))
-    text = card.describe_logs(logs, forks)
+    dagger._job(("merge", 2, str(forks), 3.0, 1.0, True, True))
+    offset_logs = tmp_path / "offsets"
+    offsets._job(("merge", 2, str(offset_logs), 3.0, 0.5, 1.5, 0.05))
+    text = card.describe_logs(logs, forks, offset_logs)
     assert "3 episodes, clean driving on seeds 0-2" in text
     assert "DAgger: 1 forks (" in text and f"model {engine.checkpoint_id} on training seeds 2-2" in text
+    assert "lane offsets: 2 logs" in text and "training seeds 2-2 (1 seeds x 1 scenarios)" in text
 
     vq.main(["--logs", str(logs), "--run", str(run), "--preset", "test", "--steps", "4", "--batch", "4"])
     dataset.main(["--logs", str(logs), str(forks), "--run", str(run), "--preset", "test", "--workers", "1"])
@@ -67,9 +70,10 @@ def test_pipeline_end_to_end(tmp_path, engine):
     report = json.loads((run / "train_report.json").read_text())
     assert report["stage2"]["mix"] == {str(logs): 0.7, str(forks): 0.3}
     again = ["--run", str(run), "--preset", "test", "--stage", "3", "--steps", "3", "3", "6"]
-    train.main([*again, "--init", str(run / "stage2.safetensors")])
+    train.main([*again, "--init", str(run / "stage2.safetensors"), "--full-noise", "0.5"])
     report = json.loads((run / "train_report.json").read_text())
     assert report["stage3"]["init"] == str(run / "stage2.safetensors") and report["stage3"]["steps"] == 6
+    assert report["stage3"]["full_noise"] == 0.5
     for stage in (1, 2, 3):
         assert (run / f"stage{stage}.jsonl").read_text().strip()
     engine = load_checkpoint(out)
@@ -81,7 +85,7 @@ def test_pipeline_end_to_end(tmp_path, engine):
     # the evaluation's command on the test split (one merge episode, seed 0), the closed loop
     # screened with one policy: every scenario driven once at that seed
     ev = tmp_path / "eval"
-    skip = ["--skip", "schedulers", "world", "surprise", "--policies", "constant_velocity"]
+    skip = ["--skip", "schedulers", "world", "surprise", "lane_response", "--policies", "constant_velocity"]
     evaluate.main(["--checkpoint", str(out), "--logs", str(logs), "--run", str(run), "--out", str(ev), *skip])
     report = json.loads((ev / "report.json").read_text())
     assert report["split"] == "test" and report["scenes"] > 0
