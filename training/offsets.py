@@ -1,6 +1,6 @@
 """Lane-offset logs: the expert's way back from a car set off its lane's centre and direction.
 
-    python -m training.offsets --out data/offsets --episodes 24 --first-seed 400
+    python -m training.offsets --out data/offsets --episodes 24 --first-seed 400 --every 1.0
 
 Closed loop, the model's cars drift slowly: a heading 0.01-0.04 rad off the lane's and 0.5-1.8 m
 off its centre, with no sideways motion of their own to speak of. In the expert's logs such a
@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--first-seed", type=int, default=400)
     ap.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
     ap.add_argument("--seconds", type=float, default=20.0, help="of each episode (at most the scenario's)")
-    ap.add_argument("--every", type=float, default=0.5, help="seconds between the copies (a multiple of 0.5)")
+    ap.add_argument("--every", type=float, default=1.0, help="seconds between the copies (a multiple of 0.5)")
     ap.add_argument("--max-lateral", type=float, default=1.5, help="m off the lane's centre, at most")
     ap.add_argument("--max-heading", type=float, default=0.05, help="rad off the lane's direction, at most")
     ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
