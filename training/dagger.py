@@ -59,16 +59,24 @@ def _init_worker(checkpoint: str, threads: int) -> None:
 
 
 def expert_future(
-    env, route: list, target_speed: float, steps: int = HORIZON_STEPS, frames: bool = True, lane_change: bool = True
+    env,
+    route: list,
+    target_speed: float,
+    steps: int = HORIZON_STEPS,
+    frames: bool = True,
+    lane_change: bool = True,
+    in_place: bool = False,
 ) -> LogRows:
     """Copy the simulator, put the expert at the wheel of the copy in the ego's present state,
     and record its next ``steps`` steps (with ``frames``, the camera frame and raster every 0.5 s;
     without ``lane_change``, the expert keeps the lane nearest the car: no MOBIL lane change).
-    The original simulator is left as it was."""
+    The original simulator is left as it was; with ``in_place`` (a simulator that is itself a
+    throwaway copy) it is driven and closed instead of copied."""
     from .collect import install_expert
     from .evaluate import route_ahead
 
-    fork = copy.deepcopy(env.unwrapped)  # highway-env copies everything but the viewer
+    # highway-env copies everything but the viewer
+    fork = env.unwrapped if in_place else copy.deepcopy(env.unwrapped)
     install_expert(
         fork, target_speed=target_speed, route=route_ahead(route, fork.vehicle.lane_index), lane_change=lane_change
     )

@@ -430,7 +430,7 @@ def lane_response(engine, seeds: list[int], scenarios=LANE_SCENARIOS, cases=LANE
                 log = offset_log(env, list(expert.route or []), float(expert.target_speed), lateral, heading)
                 if log is None:
                     continue
-                ep = Episode(Path(f"{scenario}-{seed}"), meta, **{k: v for k, v in log.items()})
+                ep = Episode(Path(f"{scenario}-{seed}"), meta, **log)
                 rec = scene_at(ep, 2)
                 plan = engine.plan([to_scene(ep, rec)], PlanOptions(rounds=3))[0].samples[0].poses
                 model.append(float(plan[19, 1]))

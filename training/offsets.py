@@ -47,8 +47,8 @@ def offset_log(env, route: list, target_speed: float, lateral: float, heading: f
     carried steps ``perturbed``), or None where the line leaves the lane segment, the car collides
     or leaves the road on it. The original simulator is left as it was."""
     u = copy.deepcopy(env.unwrapped)
+    car = u.vehicle
     try:
-        car = u.vehicle
         index = car.lane_index
         lane = u.road.network.get_lane(index)
         s0, _ = lane.local_coordinates(car.position)
@@ -72,9 +72,9 @@ def offset_log(env, route: list, target_speed: float, lateral: float, heading: f
             if k % FRAME_EVERY == 0:
                 rows.add_frame(u)
         car.target_lane_index = index
-        future = expert_future(u, route, target_speed, lane_change=False)
+        future = expert_future(u, route, target_speed, lane_change=False, in_place=True)  # drives the copy on
     finally:
-        u.close()
+        u.close()  # (closing twice is harmless: expert_future closes it too)
     log = (rows + future).arrays()
     perturbed = np.zeros(len(log["ego"]), dtype=bool)
     perturbed[:HISTORY_STEPS] = True
