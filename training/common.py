@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+BRAKE_MPS2 = 0.5  # a scene brakes where its future's mean longitudinal acceleration is below minus this
+
 
 def seed_everything(seed: int) -> None:
     random.seed(seed)

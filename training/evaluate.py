@@ -34,6 +34,7 @@ from scipy.stats import spearmanr
 
 from model_core import Actions, EditOptions, LateralShift, PlanOptions, Scene, load_checkpoint
 
+from .common import BRAKE_MPS2
 from .logs import Episode, ego_motion, episodes, from_ego, scene_at, to_ego
 from .scoring import ScoringScene, score
 
@@ -458,6 +459,48 @@ def lane_response(engine, seeds: list[int], scenarios=LANE_SCENARIOS, cases=LANE
     }
 
 
+# ----------------------------------------------------------------------------- braking response
+def braking_response(engine, logs: str, split: str, seed: int = 0) -> dict:
+    """How the model answers the expert's braking (a closing lead car, a merge, a roundabout's
+    entry): every scene of the split whose future brakes (its labelled mean longitudinal
+    acceleration over 4 s below -BRAKE_MPS2, the same rule as ``train --brake-weight``), and as many
+    steady ones (within 0.2 m/s^2 of holding speed) drawn at random. Reported: the mean
+    acceleration over 4 s of the plans and of the logs on the braking scenes, the slope and
+    correlation of the one against the other over both sets (1 is the log's answer, 0 no answer),
+    and the error of the distance covered in 4 s on the braking scenes, against constant velocity
+    (only the count where fewer than two scenes brake)."""
+    data = test_scenes(engine, logs, split, 1, None)
+    tok = engine.tokenizer
+    log_a = np.array([tok.trajectory_to_accelerations(rec.future, rec.velocity)[:, 0].mean() for _, rec in data])
+    braking = np.flatnonzero(log_a < -BRAKE_MPS2)
+    if len(braking) < 2:  # nothing to fit
+        return {"braking_scenes": len(braking)}
+    steady = np.flatnonzero(np.abs(log_a) < 0.2)
+    steady = np.random.default_rng(seed).choice(steady, min(len(steady), len(braking)), replace=False)
+    pick = np.concatenate([braking, np.sort(steady)])
+    plans = plan_all(engine, [to_scene(*data[i]) for i in pick], PlanOptions(rounds=3))
+    model_a = np.array([r.samples[0].accelerations[:, 0].mean() for r in plans])
+    n = len(braking)
+    arc = lambda xy: np.linalg.norm(np.diff(np.vstack([np.zeros((1, 2)), xy[:, :2]]), axis=0), axis=1).sum()  # noqa: E731
+    log_s = np.array([arc(data[i][1].future) for i in braking])
+    model_s = np.array([arc(r.samples[0].poses) for r in plans[:n]])
+    cv_s = np.array([4.0 * np.hypot(*data[i][1].velocity) for i in braking])
+    return {
+        "braking_scenes": n,
+        "steady_scenes": len(steady),
+        "log_accel": float(log_a[braking].mean()),
+        "model_accel": float(model_a[:n].mean()),
+        "slope": float(np.polyfit(log_a[pick], model_a, 1)[0]),
+        "correlation": float(np.corrcoef(log_a[pick], model_a)[0, 1]),
+        "distance_error_4s_m": float(np.abs(model_s - log_s).mean()),
+        "constant_velocity_distance_error_4s_m": float(np.abs(cv_s - log_s).mean()),
+        "by_scenario": {
+            sc: int(sum(data[i][0].meta["scenario"] == sc for i in braking))
+            for sc in sorted({data[i][0].meta["scenario"] for i in braking})
+        },
+    }
+
+
 # ----------------------------------------------------------------------------- world model, surprise
 def world_model(engine, data, out_dir: Path, n_strip: int = 3) -> dict:
     acc, psnr = [], []
@@ -552,7 +595,10 @@ def main(argv=None) -> None:
         "--split", default="test", choices=["val", "test"], help="scenes and closed-loop seeds (val: to choose)"
     )
     ap.add_argument(
-        "--skip", nargs="*", default=[], choices=["closed_loop", "schedulers", "world", "surprise", "lane_response"]
+        "--skip",
+        nargs="*",
+        default=[],
+        choices=["closed_loop", "schedulers", "world", "surprise", "lane_response", "braking"],
     )
     ap.add_argument(
         "--policies",
@@ -590,6 +636,9 @@ def main(argv=None) -> None:
             ["case", "label_y2", "model_y2"],
         )
         print({k: v for k, v in report["lane_response"].items() if k != "by_case"})
+    if "braking" not in args.skip:
+        report["braking"] = braking_response(engine, args.logs, args.split)
+        print("braking response:", {k: v for k, v in report["braking"].items() if k != "by_scenario"})
     if "closed_loop" not in args.skip:
         report["closed_loop"] = closed_loop(engine, args.logs, args.closed_loop_seeds, args.split, args.policies)
         cols = ["episodes", "collision_rate", "offroad_rate", "progress_m", "mean_speed"]

@@ -39,7 +39,7 @@ from model_core import ActionTokenizer, ModelConfig, build_model, save_checkpoin
 from model_core.layouts import Special, policy_layout, world_layout, world_policy_layout
 from model_core.model import DiscreteWAM
 
-from .common import RunLog, cosine_lr, load_state, save_state, seed_everything
+from .common import BRAKE_MPS2, RunLog, cosine_lr, load_state, save_state, seed_everything
 
 STAGES = {
     1: {"tasks": {"world": 0.75, "world_policy": 0.25}, "losses": "vision", "lr": 1e-3, "lora": False},
@@ -71,19 +71,30 @@ class Scenes:
         self.source = torch.from_numpy(source.astype(np.int64))
         self.sources = [str(x) for x in z["sources"]] if "sources" in z else ["logs"]
 
-    def sampling_weights(self, mix: list[float] | None) -> Tensor | None:
+    def braking(self) -> Tensor:
+        """Scenes whose future brakes: a mean longitudinal acceleration below -BRAKE_MPS2 over 4 s."""
+        return self.accel[:, :, 0].mean(1) < -BRAKE_MPS2
+
+    def sampling_weights(self, mix: list[float] | None, brake_weight: float = 1.0) -> Tensor | None:
         """Per-scene weights that draw a share ``mix[k]`` of the scenes from source k (``--logs``
-        order in ``dataset.py``), uniformly within it; None (uniform over all) without a mix."""
-        if mix is None:
+        order in ``dataset.py``), uniformly within it; None (uniform over all) without a mix.
+        ``brake_weight``: within each source, a braking scene (``braking``) is drawn that many
+        times as often as another (the logs brake in 3% of their scenes)."""
+        if mix is None and brake_weight == 1.0:
             return None
+        if brake_weight <= 0:
+            raise ValueError(f"--brake-weight must be positive, got {brake_weight}")
+        factor = torch.where(self.braking(), brake_weight, 1.0).double()
+        if mix is None:
+            return factor
         if len(mix) != len(self.sources):
             raise ValueError(f"--mix has {len(mix)} shares for {len(self.sources)} sources {self.sources}")
-        counts = torch.bincount(self.source, minlength=len(mix)).double()
+        counts = torch.zeros(len(mix), dtype=torch.float64).index_add_(0, self.source, factor)
         empty = [self.sources[k] for k, share in enumerate(mix) if share > 0 and counts[k] == 0]
         if empty:
             raise ValueError(f"--mix asks for scenes from {empty}, which has none")
         share = torch.tensor(mix, dtype=torch.float64) / sum(mix)
-        return (share / counts.clamp(min=1))[self.source]
+        return (share / counts.clamp(min=1))[self.source] * factor
 
 
 # ----------------------------------------------------------------------------- corruption
@@ -264,11 +275,13 @@ def run_stage(
     init: Path | None = None,
     mix=None,
     full_noise: float = 0.0,
+    brake_weight: float = 1.0,
 ) -> dict:
     """Train one stage from the previous stage's weights (stage 1: from the VQ-VAE), or from the
     full weights ``init`` (to go on training a model on new data); ``mix``: shares of the
     scenes drawn from each data source; ``full_noise``: the policy task's share of rows whose
-    every action token is corrupted (``corrupt_suffix``)."""
+    every action token is corrupted (``corrupt_suffix``); ``brake_weight``: how much more often a
+    braking scene is drawn (``Scenes.sampling_weights``)."""
     spec = STAGES[stage]
     seed_everything(seed + stage)
     model = build_model(cfg, seed=seed)
@@ -284,7 +297,7 @@ def run_stage(
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=spec["lr"], betas=(0.9, 0.95), weight_decay=0.01)
     trainer = Trainer(cfg, model, Scenes(run / "scenes_train.npz"), seed + stage, full_noise)
-    weights = trainer.data.sampling_weights(mix)
+    weights = trainer.data.sampling_weights(mix, brake_weight)
     state_path = run / f"stage{stage}_state.pt"
     start = 0
     if (st := load_state(state_path)) is not None:
@@ -334,6 +347,8 @@ def run_stage(
         out["mix"] = dict(zip(trainer.data.sources, mix, strict=True))
     if full_noise:
         out["full_noise"] = full_noise
+    if brake_weight != 1.0:
+        out["brake_weight"] = brake_weight
     return out
 
 
@@ -370,6 +385,12 @@ def main(argv=None) -> None:
         help="share of the policy task's rows with every action token corrupted (gamma = 1), the state "
         "plan() starts from; otherwise gamma is uniform and the first tokens are nearly always clean",
     )
+    ap.add_argument(
+        "--brake-weight",
+        type=float,
+        default=1.0,
+        help="draw the scenes whose future brakes (mean below -0.5 m/s^2 over 4 s) this many times as often",
+    )
     args = ap.parse_args(argv)
     run = Path(args.run)
     cfg = ModelConfig.from_name(args.preset)
@@ -379,7 +400,9 @@ def main(argv=None) -> None:
     report = json.loads(report_path.read_text()) if report_path.exists() else {}
     for k, s in enumerate(stages):
         init = Path(args.init) if args.init and k == 0 else None
-        report[f"stage{s}"] = run_stage(s, cfg, run, args.steps[s - 1], args.seed, init, args.mix, args.full_noise)
+        report[f"stage{s}"] = run_stage(
+            s, cfg, run, args.steps[s - 1], args.seed, init, args.mix, args.full_noise, args.brake_weight
+        )
         report_path.write_text(json.dumps(report, indent=1))
     if args.out and 3 in stages:
         export(cfg, run, Path(args.out), {"name": f"discrete-wam-{cfg.name}", "trained": True, "training": report})

@@ -148,6 +148,23 @@ def test_sampling_shares_per_source(tmp_path):
     with pytest.raises(ValueError, match="which has none"):
         train.Scenes(tmp_path / "s.npz").sampling_weights([0.5, 0.5])
 
+    # --brake-weight: braking scenes drawn k times as often within their source, the shares kept
+    z["source"] = source
+    z["accel"][:10, :, 0] = -1.0  # 10 of the logs' 90 brake
+    z["accel"][10:20, :, 0] = -0.4  # gently: not braking
+    z["accel"][95:, :20, 0] = -2.0  # 5 of the other source's 10: a mean of -1.0
+    np.savez(tmp_path / "s.npz", **z)
+    scenes = train.Scenes(tmp_path / "s.npz")
+    assert scenes.braking().nonzero().flatten().tolist() == [*range(10), *range(95, 100)]
+    w = scenes.sampling_weights([0.5, 0.5], brake_weight=4.0)
+    assert np.isclose(float(w[source == 1].sum()), 0.5) and np.isclose(float(w[source == 0].sum()), 0.5)
+    assert np.isclose(float(w[0] / w[10]), 4.0) and np.isclose(float(w[99] / w[90]), 4.0)
+    assert np.allclose(scenes.sampling_weights([0.5, 0.5], brake_weight=1.0), scenes.sampling_weights([0.5, 0.5]))
+    alone = scenes.sampling_weights(None, brake_weight=4.0)  # no mix: uniform over all, braking x4
+    assert np.isclose(float(alone[0] / alone[50]), 4.0) and np.isclose(float(alone[99] / alone[50]), 4.0)
+    with pytest.raises(ValueError, match="positive"):
+        scenes.sampling_weights([0.5, 0.5], brake_weight=0.0)
+
 
 def test_route_ahead():
     route = [("a", "b", 0), ("b", "c", 0), ("c", "d", 0)]

@@ -3,6 +3,7 @@ VQ-VAE stage, the scene dataset with decision labels, three transformer stages, 
 checkpoint (LoRA merged at load) planning through the engine, and its evaluation."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from training.logs import Episode, scene_at, split_of  # noqa: E402
 
 
 @pytest.mark.slow
-def test_pipeline_end_to_end(tmp_path, engine):
+def test_pipeline_end_to_end(tmp_path, engine, monkeypatch):
     """collect (+ DAgger forks of a model's driving) -> vq -> dataset over both -> stages 1-3 with a
     mix of the two -> checkpoint -> plan; a further stage 3 from given weights."""
     logs, run, forks = tmp_path / "logs", tmp_path / "run", tmp_path / "dagger"
@@ -70,10 +71,10 @@ def test_pipeline_end_to_end(tmp_path, engine):
     report = json.loads((run / "train_report.json").read_text())
     assert report["stage2"]["mix"] == {str(logs): 0.7, str(forks): 0.3}
     again = ["--run", str(run), "--preset", "test", "--stage", "3", "--steps", "3", "3", "6"]
-    train.main([*again, "--init", str(run / "stage2.safetensors"), "--full-noise", "0.5"])
+    train.main([*again, "--init", str(run / "stage2.safetensors"), "--full-noise", "0.5", "--brake-weight", "3"])
     report = json.loads((run / "train_report.json").read_text())
     assert report["stage3"]["init"] == str(run / "stage2.safetensors") and report["stage3"]["steps"] == 6
-    assert report["stage3"]["full_noise"] == 0.5
+    assert report["stage3"]["full_noise"] == 0.5 and report["stage3"]["brake_weight"] == 3.0
     for stage in (1, 2, 3):
         assert (run / f"stage{stage}.jsonl").read_text().strip()
     engine = load_checkpoint(out)
@@ -91,6 +92,24 @@ def test_pipeline_end_to_end(tmp_path, engine):
     assert report["split"] == "test" and report["scenes"] > 0
     assert {"model", "log", "constant_velocity"} <= set(report["open_loop"]) and "schedulers" not in report
     assert list(report["closed_loop"]) == ["constant_velocity"]
+    assert report["braking"]["braking_scenes"] >= 2  # the merge episode brakes twice
+    assert -1.0 < report["braking"]["correlation"] <= 1.0
+
+    # the braking response of plans that are the log's own future: slope 1, no distance error
+    def oracle(engine, recs, options):
+        tok = engine.tokenizer
+        acc = [tok.trajectory_to_accelerations(r.future, r.velocity) for r in recs]
+        return [
+            SimpleNamespace(samples=[SimpleNamespace(poses=r.future, accelerations=a)])
+            for r, a in zip(recs, acc, strict=True)
+        ]
+
+    monkeypatch.setattr(evaluate, "to_scene", lambda ep, rec: rec)
+    monkeypatch.setattr(evaluate, "plan_all", oracle)
+    exact = evaluate.braking_response(load_checkpoint(out), str(logs), "test")
+    assert exact["braking_scenes"] == report["braking"]["braking_scenes"] and exact["log_accel"] < -0.5
+    assert np.isclose(exact["slope"], 1.0) and np.isclose(exact["correlation"], 1.0)
+    assert exact["model_accel"] == pytest.approx(exact["log_accel"]) and exact["distance_error_4s_m"] < 1e-6
     closed = report["closed_loop"]["constant_velocity"]
     assert closed["seeds"] == [0] and closed["episodes"] == len(collect.SCENARIOS)
     assert (ev / "loss_curves.png").stat().st_size > 0
