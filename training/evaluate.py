@@ -25,7 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections import deque
+from collections import Counter, deque
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +36,7 @@ from model_core import Actions, EditOptions, LateralShift, PlanOptions, Scene, l
 
 from .common import BRAKE_MPS2
 from .logs import Episode, ego_motion, episodes, from_ego, scene_at, to_ego
-from .scoring import ScoringScene, score
+from .scoring import ScoringScene, arc_length, score
 
 SCHEDULER_TABLE = [
     ("full_replace", 1),
@@ -481,9 +481,8 @@ def braking_response(engine, logs: str, split: str, seed: int = 0) -> dict:
     plans = plan_all(engine, [to_scene(*data[i]) for i in pick], PlanOptions(rounds=3))
     model_a = np.array([r.samples[0].accelerations[:, 0].mean() for r in plans])
     n = len(braking)
-    arc = lambda xy: np.linalg.norm(np.diff(np.vstack([np.zeros((1, 2)), xy[:, :2]]), axis=0), axis=1).sum()  # noqa: E731
-    log_s = np.array([arc(data[i][1].future) for i in braking])
-    model_s = np.array([arc(r.samples[0].poses) for r in plans[:n]])
+    log_s = np.array([arc_length(data[i][1].future)[-1] for i in braking])
+    model_s = np.array([arc_length(r.samples[0].poses)[-1] for r in plans[:n]])
     cv_s = np.array([4.0 * np.hypot(*data[i][1].velocity) for i in braking])
     return {
         "braking_scenes": n,
@@ -494,10 +493,7 @@ def braking_response(engine, logs: str, split: str, seed: int = 0) -> dict:
         "correlation": float(np.corrcoef(log_a[pick], model_a)[0, 1]),
         "distance_error_4s_m": float(np.abs(model_s - log_s).mean()),
         "constant_velocity_distance_error_4s_m": float(np.abs(cv_s - log_s).mean()),
-        "by_scenario": {
-            sc: int(sum(data[i][0].meta["scenario"] == sc for i in braking))
-            for sc in sorted({data[i][0].meta["scenario"] for i in braking})
-        },
+        "by_scenario": dict(sorted(Counter(data[i][0].meta["scenario"] for i in braking).items())),
     }
 
 

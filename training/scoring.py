@@ -151,14 +151,15 @@ def drivable_area(poses: np.ndarray, scene: ScoringScene) -> np.ndarray:
     return on.all(axis=(1, 2))
 
 
-def _arc_length(path: np.ndarray) -> np.ndarray:
+def arc_length(path: np.ndarray) -> np.ndarray:
+    """Distance along a path of ego-frame positions (N, 2+) from the origin: (N + 1,), 0 first."""
     xy = np.concatenate([np.zeros((1, 2)), path[:, :2]])
     return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
 
 
 def ego_progress(poses: np.ndarray, scene: ScoringScene) -> np.ndarray:
     ref = np.concatenate([np.zeros((1, 2)), scene.reference[:, :2]])
-    s = _arc_length(scene.reference)
+    s = arc_length(scene.reference)
     total = s[-1]
     if total < MIN_PROGRESS_M:
         return np.ones(poses.shape[0])
