@@ -159,7 +159,7 @@ def markdown(card: dict) -> str:
             for sc in by[policies[0]]:
                 cells = [f"{by[k][sc]['collision_rate']:.2f} / {by[k][sc]['offroad_rate']:.2f}" for k in policies]
                 lines.append(f"| {sc} | " + " | ".join(cells) + " |")
-    for key in ("world_model", "surprise", "lane_response", "braking"):
+    for key in ("world_model", "surprise", "lane_response", "braking", "curve_speed"):
         if ev.get(key):
             lines += ["", f"## {key.replace('_', ' ')}", "", "```", json.dumps(ev[key], indent=1), "```"]
     if card.get("shortfalls"):

@@ -11,6 +11,16 @@ With ``--perturb``, the expert's controls are pushed off now and then (the wheel
 recovers by itself: the logs then show the car off the lane centre or off its speed and the way
 back, states a learned policy reaches on its own in closed loop and that clean expert driving
 never shows; the pushed steps are logged, and no training scene has one in its future.
+With ``--lead-brake``, the car ahead of the expert in its lane is made to brake now and then
+(2-4.5 m/s^2 for 1.5-3 s): the logs then show a lead car closing in and the expert braking for
+it, which the IDM's wide gaps otherwise hardly ever ask of it. With ``--headway LO HI`` the
+expert keeps a time gap drawn per episode from that range (the IDM's own is 1.5 s), so that it
+also follows as close as a learned policy does and brakes from there. The expert itself is not
+pushed, so every scene of such a log is a label. With ``--speed-range LO HI`` the expert drives at
+a speed drawn per episode from that range (m/s) instead of the scenario's: in the same curves at
+other speeds, the logs then show that the sideways acceleration a curve needs goes with the
+square of the speed (a model that has only seen one speed per curve plans the same sideways
+acceleration when it drives slower, and so a tighter curve).
 Rendering is headless (``SDL_VIDEODRIVER=offscreen``, ``offscreen_rendering``; the ``dummy``
 driver renders black frames).
 """
@@ -137,6 +147,27 @@ def perturbations(seed: int, n_steps: int, scale: float = 1.0) -> tuple[np.ndarr
     return yaw, acc
 
 
+def lead_brakes(seed: int, n_steps: int) -> np.ndarray:
+    """Per step the deceleration (m/s^2, zero outside the events) forced on the car ahead of the
+    ego: one event every 4-8 s, the first after 3-6 s, 2-4.5 m/s^2 held for 1.5-3 s."""
+    rng = np.random.default_rng([seed, 11])
+    brake = np.zeros(n_steps)
+    step = int(rng.uniform(3, 6) / DT)
+    while step < n_steps:
+        n = int(rng.uniform(1.5, 3.0) / DT)
+        brake[step : step + n] = rng.uniform(2.0, 4.5)
+        step += n + int(rng.uniform(4, 8) / DT)
+    return brake
+
+
+def car_ahead(road, vehicle, within_m: float = 60.0):
+    """The car ahead of this vehicle in its lane, within this distance, or None."""
+    front, _ = road.neighbour_vehicles(vehicle, vehicle.lane_index)
+    if front is None or np.linalg.norm(front.position - vehicle.position) > within_m:
+        return None
+    return front
+
+
 def bicycle_steering(curvature: float, length: float) -> float:
     """The steering angle (rad, left positive) that holds highway-env's kinematic bicycle of this
     length on a path of this curvature (1/m, left positive): slip angle beta = atan(tan(steer) / 2),
@@ -146,10 +177,11 @@ def bicycle_steering(curvature: float, length: float) -> float:
     return float(np.arctan(2.0 * np.tan(beta)))
 
 
-def push(vehicle, yaw_rate: float, acceleration: float) -> None:
+def push(vehicle, yaw_rate: float, acceleration: float, brake: float = 0.0) -> None:
     """Override what the vehicle's own controller decides, every time it decides: a yaw-rate push
     takes the wheel (the lane controller, strong as it is, would cancel an added offset at once),
-    an acceleration push adds to the IDM's."""
+    an acceleration push adds to the IDM's, a brake holds its acceleration at -brake or below
+    (the IDM, slowed below its speed, would otherwise speed up against it)."""
     decide = type(vehicle).act
 
     def act(action=None):
@@ -158,6 +190,8 @@ def push(vehicle, yaw_rate: float, acceleration: float) -> None:
             steer = bicycle_steering(yaw_rate / max(vehicle.speed, 1.0), vehicle.LENGTH)
             vehicle.action["steering"] = -float(np.clip(steer, -np.pi / 4, np.pi / 4))
         vehicle.action["acceleration"] += acceleration
+        if brake:
+            vehicle.action["acceleration"] = min(vehicle.action["acceleration"], -brake)
 
     vehicle.act = act
 
@@ -304,16 +338,40 @@ def log_meta(scenario: str, seed: int, **extra) -> dict:
     }
 
 
-def run_episode(scenario: str, seed: int, perturb: bool = False, push_scale: float = 1.0) -> dict:
+def run_episode(
+    scenario: str,
+    seed: int,
+    perturb: bool = False,
+    push_scale: float = 1.0,
+    lead_brake: bool = False,
+    headway: tuple[float, float] | None = None,
+    speed_range: tuple[float, float] | None = None,
+) -> dict:
     env, config = make_env(scenario)
     env.reset(seed=seed)
-    expert = install_expert(env, SCENARIOS[scenario].get("expert_speed"))
+    speed = SCENARIOS[scenario].get("expert_speed")
+    if speed_range is not None:
+        speed = round(float(np.random.default_rng([seed, 17]).uniform(*speed_range)), 2)
+    expert = install_expert(env, speed)
+    if headway is not None:
+        expert.TIME_WANTED = round(float(np.random.default_rng([seed, 13]).uniform(*headway)), 3)
     u = env.unwrapped
     n_steps = int(round(config["duration"] / DT))
     yaw_push, acc_push = perturbations(seed, n_steps + 1, push_scale) if perturb else (np.zeros(n_steps + 1),) * 2
+    brake = lead_brakes(seed, n_steps + 1) if lead_brake else np.zeros(n_steps + 1)
+    lead = None  # the car braking in the event under way
+    braked = []  # (step, deceleration) of each event that found a car ahead
     rows = LogRows()
     for step in range(n_steps + 1):
         push(expert, yaw_push[step], acc_push[step])
+        if brake[step]:
+            if lead is None and (lead := car_ahead(u.road, expert)) is not None:
+                braked.append((step, round(float(brake[step]), 2)))
+            if lead is not None:
+                push(lead, 0.0, 0.0, brake[step])
+        elif lead is not None:
+            push(lead, 0.0, 0.0)
+            lead = None
         rows.add_step(u)
         if step % FRAME_EVERY == 0:
             rows.add_frame(env)
@@ -323,7 +381,15 @@ def run_episode(scenario: str, seed: int, perturb: bool = False, push_scale: flo
         if terminated or truncated:
             break
     env.close()
-    meta = log_meta(scenario, seed, perturbed=perturb, push_scale=push_scale if perturb else None)
+    meta = log_meta(
+        scenario,
+        seed,
+        perturbed=perturb,
+        push_scale=push_scale if perturb else None,
+        lead_brakes=braked if lead_brake else None,
+        headway_s=expert.TIME_WANTED,
+        drawn_speed=speed if speed_range is not None else None,
+    )
     n = len(rows.ego)
     return {"meta": json.dumps(meta), **rows.arrays(), "perturbed": (yaw_push != 0)[:n] | (acc_push != 0)[:n]}
 
@@ -332,13 +398,13 @@ def episode_path(root: Path, scenario: str, seed: int) -> Path:
     return root / split_of(seed) / f"{scenario}-{seed:05d}.npz"
 
 
-def _job(args: tuple[str, int, str, bool, float]) -> tuple[str, int, int]:
-    scenario, seed, root, perturb, push_scale = args
+def _job(args: tuple) -> tuple[str, int, int]:
+    scenario, seed, root, perturb, push_scale, lead_brake, headway, speed_range = args
     path = episode_path(Path(root), scenario, seed)
     if path.exists():
         return scenario, seed, -1
     np.random.seed(seed)
-    data = run_episode(scenario, seed, perturb, push_scale)
+    data = run_episode(scenario, seed, perturb, push_scale, lead_brake, headway, speed_range)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **data)
@@ -354,12 +420,28 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
     ap.add_argument("--perturb", action="store_true", help="push the expert off now and then (recovery data)")
     ap.add_argument("--push-scale", type=float, default=1.0, help="with --perturb: push magnitudes times this")
+    ap.add_argument("--lead-brake", action="store_true", help="make the car ahead brake now and then")
+    ap.add_argument(
+        "--headway", type=float, nargs=2, metavar=("LO", "HI"), help="the expert's time gap (s), per episode"
+    )
+    ap.add_argument(
+        "--speed-range", type=float, nargs=2, metavar=("LO", "HI"), help="the expert's speed (m/s), per episode"
+    )
     ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
     jobs = [
-        (sc, args.first_seed + k, args.out, args.perturb, args.push_scale)
+        (
+            sc,
+            args.first_seed + k,
+            args.out,
+            args.perturb,
+            args.push_scale,
+            args.lead_brake,
+            args.headway,
+            args.speed_range,
+        )
         for k in range(args.episodes)
         for sc in args.scenarios
     ]

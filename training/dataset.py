@@ -44,7 +44,7 @@ def scene_records(ep: Episode, cfg: ModelConfig):
             n_future=cfg.n_future_frames,
             horizon_steps=cfg.n_action_tokens,
         )
-        if rec is not None:
+        if rec is not None and not rec.crashed_ahead:  # a future that crashes is no label
             yield rec
 
 

@@ -15,7 +15,10 @@ tables printed, JSON and PNG plots written.
 - surprise: lateral counterfactual sweeps of held-out scenes scored by PDMS and by surprise, and
   the Spearman correlation between them;
 - lane response: the car set off its lane's centre or direction on the highways, the model's
-  plans against the keep-lane expert's way back (slope 1 is the expert's answer, 0 none).
+  plans against the keep-lane expert's way back (slope 1 is the expert's answer, 0 none);
+- braking response: the plans' mean acceleration against the log's where the log brakes;
+- curve speed: the scenes in curves planned again at 70% of the car's speed, the plans' curvature
+  against the one at its speed (1: the same path, slower; 2: the same sideways acceleration).
 Everything goes through the engine's public calls, pixels through the checkpoint's tokenizer.
 To screen checkpoints: ``--split val --skip schedulers world surprise --policies model``.
 """
@@ -23,6 +26,7 @@ To screen checkpoints: ``--split val --skip schedulers world surprise --policies
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from collections import Counter, deque
@@ -497,6 +501,48 @@ def braking_response(engine, logs: str, split: str, seed: int = 0) -> dict:
     }
 
 
+def chord_curvature(poses: np.ndarray, steps: int = 20) -> np.ndarray:
+    """(..., T, 2+) ego-frame poses -> (...,) signed curvature (1/m, left positive) of the circle
+    through the car, tangent to its x axis, and the pose after ``steps`` steps (2 s at 10 Hz)."""
+    x, y = poses[..., steps - 1, 0], poses[..., steps - 1, 1]
+    return 2.0 * y / np.maximum(x**2 + y**2, 1e-6)
+
+
+def curve_speed_response(engine, data, slower: float = 0.7, min_curvature: float = 0.02) -> dict:
+    """How the plans in a curve answer the car's speed: every scene whose log curves (its 2 s
+    chord curvature at least ``min_curvature``, a 50 m radius) planned at the car's speed and
+    again with its velocity times ``slower`` (the frames as they are). A curve driven slower
+    needs less sideways acceleration, the same path: the ratio of the slower plans' curvature to
+    the others' is 1 where the plans keep the path and 1 / slower^2 (2.04 at 0.7) where they keep
+    the sideways acceleration, the tighter curve a slowed car then drives. Reported: the mean
+    curvatures (the log's, the plans' at both speeds), that ratio (of the means), the plans' mean
+    sideways acceleration over 2 s at both speeds, and the scenes per scenario."""
+    curves = [(ep, rec) for ep, rec in data if abs(chord_curvature(rec.future)) >= min_curvature]
+    if not curves:
+        return {"scenes": 0}
+    scenes = [to_scene(ep, rec) for ep, rec in curves]
+    slow = [dataclasses.replace(sc, velocity=tuple(slower * np.array(sc.velocity))) for sc in scenes]
+    options = PlanOptions(rounds=3)
+    at_speed = [r.samples[0] for r in plan_all(engine, scenes, options)]
+    slowed = [r.samples[0] for r in plan_all(engine, slow, options)]
+    sign = np.sign([chord_curvature(rec.future) for _, rec in curves])  # toward the curve
+    k_log = np.mean([abs(chord_curvature(rec.future)) for _, rec in curves])
+    k_fast = float(np.mean(sign * np.array([chord_curvature(s.poses) for s in at_speed])))
+    k_slow = float(np.mean(sign * np.array([chord_curvature(s.poses) for s in slowed])))
+    return {
+        "scenes": len(curves),
+        "slower": slower,
+        "log_curvature": float(k_log),
+        "model_curvature": k_fast,
+        "model_curvature_slower": k_slow,
+        "ratio": k_slow / k_fast,
+        "ratio_same_sideways_acceleration": 1.0 / slower**2,
+        "model_ay": float(np.mean(sign * np.array([s.accelerations[:20, 1].mean() for s in at_speed]))),
+        "model_ay_slower": float(np.mean(sign * np.array([s.accelerations[:20, 1].mean() for s in slowed]))),
+        "by_scenario": dict(sorted(Counter(ep.meta["scenario"] for ep, _ in curves).items())),
+    }
+
+
 # ----------------------------------------------------------------------------- world model, surprise
 def world_model(engine, data, out_dir: Path, n_strip: int = 3) -> dict:
     acc, psnr = [], []
@@ -594,7 +640,7 @@ def main(argv=None) -> None:
         "--skip",
         nargs="*",
         default=[],
-        choices=["closed_loop", "schedulers", "world", "surprise", "lane_response", "braking"],
+        choices=["closed_loop", "schedulers", "world", "surprise", "lane_response", "braking", "curve_speed"],
     )
     ap.add_argument(
         "--policies",
@@ -635,6 +681,9 @@ def main(argv=None) -> None:
     if "braking" not in args.skip:
         report["braking"] = braking_response(engine, args.logs, args.split)
         print("braking response:", {k: v for k, v in report["braking"].items() if k != "by_scenario"})
+    if "curve_speed" not in args.skip:
+        report["curve_speed"] = curve_speed_response(engine, data)
+        print("curve speed response:", {k: v for k, v in report["curve_speed"].items() if k != "by_scenario"})
     if "closed_loop" not in args.skip:
         report["closed_loop"] = closed_loop(engine, args.logs, args.closed_loop_seeds, args.split, args.policies)
         cols = ["episodes", "collision_rate", "offroad_rate", "progress_m", "mean_speed"]

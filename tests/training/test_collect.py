@@ -52,6 +52,65 @@ def test_a_push_turns_the_expert_left_and_speeds_it_up():
     assert dv - dv_clean > 1.0  # the IDM brakes against part of it
 
 
+def test_lead_brakes_are_deterministic_sparse_and_bounded():
+    brake = collect.lead_brakes(3, 400)
+    assert np.array_equal(brake, collect.lead_brakes(3, 400))
+    assert not np.array_equal(brake, collect.lead_brakes(4, 400))
+    on = brake != 0
+    assert not on[:30].any() and 0.1 < on.mean() < 0.5  # the first 3 s are clean
+    assert np.all((brake[on] >= 2.0) & (brake[on] <= 4.5))
+    starts = np.flatnonzero(on[1:] & ~on[:-1]) + 1
+    ends = np.flatnonzero(on[:-1] & ~on[1:]) + 1
+    lengths = ends - starts[: len(ends)]
+    assert len(starts) >= 3 and np.all((lengths >= 15) & (lengths <= 30))  # 1.5-3 s each
+
+
+def test_a_braked_lead_slows_at_that_rate_and_the_expert_brakes_behind_it():
+    """A brake holds the car ahead at that deceleration against its own IDM, which would speed
+    it back up; the expert, closer than it wants, brakes behind it; releasing hands the car back
+    to its IDM."""
+    env, _ = collect.make_env("highway-dense")
+    env.reset(seed=602)
+    u = env.unwrapped
+    expert = collect.install_expert(env)
+    expert.TIME_WANTED = 0.6
+    for _ in range(50):  # close up to the short time gap
+        env.step(np.zeros(2, dtype=np.float32))
+    lead = collect.car_ahead(u.road, expert)
+    assert lead is not None and np.linalg.norm(lead.position - expert.position) < 60.0
+    lead_speed, expert_speed = lead.speed, expert.speed
+    for _ in range(20):
+        collect.push(lead, 0.0, 0.0, 3.0)
+        env.step(np.zeros(2, dtype=np.float32))
+    assert np.isclose(lead_speed - lead.speed, 6.0, atol=0.3)  # 2 s at 3 m/s^2
+    assert expert_speed - expert.speed > 1.0 and not expert.crashed
+    collect.push(lead, 0.0, 0.0)
+    slowest = lead.speed
+    for _ in range(20):
+        env.step(np.zeros(2, dtype=np.float32))
+    env.close()
+    assert lead.speed > slowest + 1.0
+
+
+def test_a_lead_brake_log_records_its_events_headway_and_speed(tmp_path):
+    """With --lead-brake, --headway and --speed-range the log's meta holds the events that found a
+    car ahead (step, deceleration), the expert's time gap and its speed, each drawn from its range
+    and the same again for the seed; nothing of the expert is marked pushed, so its scenes are
+    labels."""
+    job = ("highway-dense", 602, str(tmp_path), False, 1.0, True, (0.6, 1.5), (17.0, 19.0))
+    collect._job(job)
+    ep = Episode.load(collect.episode_path(tmp_path, "highway-dense", 602))
+    assert 0.6 <= ep.meta["headway_s"] <= 1.5 and ep.meta["lead_brakes"]
+    assert 17.0 <= ep.meta["drawn_speed"] <= 19.0 and np.isclose(ep.ego[0, 5], ep.meta["drawn_speed"])
+    brake = collect.lead_brakes(602, len(ep.ego))
+    for step, decel in ep.meta["lead_brakes"]:
+        assert np.isclose(decel, brake[step], atol=0.01)
+    assert not ep.perturbed.any()
+    assert collect._job(job)[2] == -1  # written: skipped on resume
+    again = collect.run_episode("highway-dense", 602, lead_brake=True, headway=(0.6, 1.5), speed_range=(17.0, 19.0))
+    assert np.array_equal(again["ego"], ep.ego)
+
+
 def _episode(n: int = 101, pushed=()) -> Episode:
     """A straight drive at 10 m/s with no one around, frames every 5 steps."""
     t = np.arange(n) * 0.1
