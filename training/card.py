@@ -28,14 +28,17 @@ COMMANDS = [  # the recipe from nothing (``make data train evaluate``)
 
 def describe_logs(*roots: Path) -> str:
     """What the logs hold: episodes per scenario and split, seeds, the pushed (recovery) ones, the
-    DAgger forks, the lane-offset logs."""
+    ones with a braking lead car or a drawn speed, the DAgger forks, the lane-offset logs."""
     metas = []
     for path in sorted(p for logs in roots for p in logs.glob("*/*.npz")):
         with np.load(path, allow_pickle=False) as z:
             metas.append(json.loads(str(z["meta"])))
     forks = [m for m in metas if "dagger" in m]
     offsets = [m for m in metas if "offset" in m]
-    metas = [m for m in metas if "dagger" not in m and "offset" not in m]
+    lead = [m for m in metas if m.get("lead_brakes") is not None]
+    speeds = [m for m in metas if m.get("drawn_speed") is not None and m.get("lead_brakes") is None]
+    drawn = {id(m) for m in lead + speeds}
+    metas = [m for m in metas if "dagger" not in m and "offset" not in m and id(m) not in drawn]
     if not metas:
         return "no logs found"
     first = metas[0]
@@ -57,6 +60,19 @@ def describe_logs(*roots: Path) -> str:
             "on seeds "
             + ", ".join(f"{min(v)}-{max(v)} (pushes x{k:g})" for k, v in sorted(scales.items(), key=lambda kv: -kv[0]))
         )
+    if lead:
+        headways = [m["headway_s"] for m in lead]
+        text += (
+            f"; braking lead cars: {len(lead)} episodes ({_seeds_and_scenarios(lead)}; "
+            f"{sum(len(m['lead_brakes']) for m in lead)} brakes of the car ahead, the expert's time gap "
+            f"{min(headways):.2f}-{max(headways):.2f} s)"
+        )
+    if speeds:
+        drawn_speeds = [m["drawn_speed"] for m in speeds]
+        text += (
+            f"; drawn speeds: {len(speeds)} episodes ({_seeds_and_scenarios(speeds)}; the expert at "
+            f"{min(drawn_speeds):.1f}-{max(drawn_speeds):.1f} m/s)"
+        )
     if forks:
         seeds = sorted({m["seed"] for m in forks})
         models = sorted({m["dagger"]["checkpoint"] for m in forks})
@@ -77,6 +93,11 @@ def describe_logs(*roots: Path) -> str:
         f"camera: bird's-eye render rotated to the ego, {first['image'][0]}x{first['image'][1]}, "
         f"{first['camera_px_per_m']:g} px/m, 2 Hz"
     )
+
+
+def _seeds_and_scenarios(metas: list[dict]) -> str:
+    seeds = sorted({m["seed"] for m in metas})
+    return f"seeds {seeds[0]}-{seeds[-1]}, {', '.join(sorted({m['scenario'] for m in metas}))}"
 
 
 def build_card(run: Path, logs: list[Path], commands: list[str]) -> dict:

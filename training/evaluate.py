@@ -17,8 +17,9 @@ tables printed, JSON and PNG plots written.
 - lane response: the car set off its lane's centre or direction on the highways, the model's
   plans against the keep-lane expert's way back (slope 1 is the expert's answer, 0 none);
 - braking response: the plans' mean acceleration against the log's where the log brakes;
-- curve speed: the scenes in curves planned again at 70% of the car's speed, the plans' curvature
-  against the one at its speed (1: the same path, slower; 2: the same sideways acceleration).
+- curve speed: the scenes in curves planned again with 70% of the car's velocity in the ego state
+  (frames as they are), the plans' curvature against the one at its speed (1: the same path,
+  slower; 2: the same sideways acceleration).
 Everything goes through the engine's public calls, pixels through the checkpoint's tokenizer.
 To screen checkpoints: ``--split val --skip schedulers world surprise --policies model``.
 """
@@ -509,14 +510,15 @@ def chord_curvature(poses: np.ndarray, steps: int = 20) -> np.ndarray:
 
 
 def curve_speed_response(engine, data, slower: float = 0.7, min_curvature: float = 0.02) -> dict:
-    """How the plans in a curve answer the car's speed: every scene whose log curves (its 2 s
-    chord curvature at least ``min_curvature``, a 50 m radius) planned at the car's speed and
-    again with its velocity times ``slower`` (the frames as they are). A curve driven slower
-    needs less sideways acceleration, the same path: the ratio of the slower plans' curvature to
-    the others' is 1 where the plans keep the path and 1 / slower^2 (2.04 at 0.7) where they keep
-    the sideways acceleration, the tighter curve a slowed car then drives. Reported: the mean
-    curvatures (the log's, the plans' at both speeds), that ratio (of the means), the plans' mean
-    sideways acceleration over 2 s at both speeds, and the scenes per scenario."""
+    """How the plans in a curve answer the speed the model is given: every scene whose log curves
+    (its 2 s chord curvature at least ``min_curvature``, a 50 m radius) planned as it is and again
+    with the ego state's velocity times ``slower``, the context frames unchanged (they still show
+    the car at its own speed). The same path driven slower needs less sideways acceleration: the
+    ratio of the slower plans' curvature to the others' is 1 where the plans keep the path at the
+    speed they are given, and 1 / slower^2 (2.04 at 0.7) where they keep the sideways acceleration
+    (the velocity input not read, or read only through the frames). Reported: the mean curvatures
+    (the log's, the plans' at both speeds, toward the log's curve), that ratio (of the means), the
+    plans' mean sideways acceleration over 2 s at both speeds, and the scenes per scenario."""
     curves = [(ep, rec) for ep, rec in data if abs(chord_curvature(rec.future)) >= min_curvature]
     if not curves:
         return {"scenes": 0}

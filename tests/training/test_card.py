@@ -20,3 +20,33 @@ def test_closed_loop_tables_by_policy_and_scenario():
     assert "| scenario | model | expert |" in text
     assert "| merge | 1.00 / 0.00 | 1.00 / 0.00 |" in text and "| racetrack | 0.50 / 1.00 | 0.50 / 1.00 |" in text
     assert text.rstrip().endswith("- closed loop")
+
+
+def test_describe_logs_tells_the_drawn_logs_from_the_clean_ones(tmp_path):
+    """Logs with a braking lead car or a drawn speed are named with their seeds, scenarios and
+    ranges, and not counted as clean driving."""
+    import json
+
+    import numpy as np
+
+    from training.card import describe_logs
+
+    base = {"split": "train", "image": [128, 256], "camera_px_per_m": 4.0}
+    rows = [
+        ("merge", 1, {}),
+        ("merge", 2, {"perturbed": True, "push_scale": 0.3}),
+        ("highway-dense", 602, {"lead_brakes": [[59, 2.6], [152, 4.0]], "headway_s": 0.7, "drawn_speed": None}),
+        ("merge", 603, {"lead_brakes": [], "headway_s": 1.4, "drawn_speed": None}),
+        ("roundabout", 702, {"lead_brakes": None, "drawn_speed": 4.5}),
+        ("racetrack", 705, {"lead_brakes": None, "drawn_speed": 7.2}),
+    ]
+    (tmp_path / "train").mkdir()
+    for scenario, seed, extra in rows:
+        meta = {**base, "scenario": scenario, "seed": seed, **extra}
+        np.savez(tmp_path / "train" / f"{scenario}-{seed:05d}.npz", meta=json.dumps(meta))
+    text = describe_logs(tmp_path)
+    assert "in 1 scenarios (merge): 2 episodes, clean driving on seeds 1-1" in text
+    assert "recovery driving" in text and "on seeds 2-2 (pushes x0.3)" in text
+    assert "braking lead cars: 2 episodes (seeds 602-603, highway-dense, merge; 2 brakes of the car ahead" in text
+    assert "time gap 0.70-1.40 s" in text
+    assert "drawn speeds: 2 episodes (seeds 702-705, racetrack, roundabout; the expert at 4.5-7.2 m/s)" in text
