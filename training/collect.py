@@ -19,8 +19,8 @@ also follows as close as a learned policy does and brakes from there. The expert
 pushed, so every scene of such a log is a label. With ``--speed-range LO HI`` the expert drives at
 a speed drawn per episode from that range (m/s) instead of the scenario's: in the same curves at
 other speeds, the logs then show that the sideways acceleration a curve needs goes with the
-square of the speed (a model that has only seen one speed per curve plans the same sideways
-acceleration when it drives slower, and so a tighter curve).
+square of the speed (evaluate's curve-speed response: the default's plans keep theirs when given
+a lower speed).
 Rendering is headless (``SDL_VIDEODRIVER=offscreen``, ``offscreen_rendering``; the ``dummy``
 driver renders black frames).
 """
@@ -398,13 +398,15 @@ def episode_path(root: Path, scenario: str, seed: int) -> Path:
     return root / split_of(seed) / f"{scenario}-{seed:05d}.npz"
 
 
-def _job(args: tuple) -> tuple[str, int, int]:
-    scenario, seed, root, perturb, push_scale, lead_brake, headway, speed_range = args
+def _job(args: tuple[str, int, str, dict]) -> tuple[str, int, int]:
+    """(scenario, seed, root, run_episode's keyword options) -> (scenario, seed, steps written,
+    -1 where the episode was already there)."""
+    scenario, seed, root, options = args
     path = episode_path(Path(root), scenario, seed)
     if path.exists():
         return scenario, seed, -1
     np.random.seed(seed)
-    data = run_episode(scenario, seed, perturb, push_scale, lead_brake, headway, speed_range)
+    data = run_episode(scenario, seed, **options)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **data)
@@ -431,20 +433,14 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
-    jobs = [
-        (
-            sc,
-            args.first_seed + k,
-            args.out,
-            args.perturb,
-            args.push_scale,
-            args.lead_brake,
-            args.headway,
-            args.speed_range,
-        )
-        for k in range(args.episodes)
-        for sc in args.scenarios
-    ]
+    options = {
+        "perturb": args.perturb,
+        "push_scale": args.push_scale,
+        "lead_brake": args.lead_brake,
+        "headway": args.headway,
+        "speed_range": args.speed_range,
+    }
+    jobs = [(sc, args.first_seed + k, args.out, options) for k in range(args.episodes) for sc in args.scenarios]
     steps = 0
     with mp.get_context("spawn").Pool(args.workers) as pool, tqdm(total=len(jobs), desc="episodes") as bar:
         for scenario, seed, n in pool.imap_unordered(_job, jobs):

@@ -519,28 +519,32 @@ def curve_speed_response(engine, data, slower: float = 0.7, min_curvature: float
     (the velocity input not read, or read only through the frames). Reported: the mean curvatures
     (the log's, the plans' at both speeds, toward the log's curve), that ratio (of the means), the
     plans' mean sideways acceleration over 2 s at both speeds, and the scenes per scenario."""
-    curves = [(ep, rec) for ep, rec in data if abs(chord_curvature(rec.future)) >= min_curvature]
-    if not curves:
+    k_logs = chord_curvature(np.stack([rec.future for _, rec in data])) if data else np.zeros(0)
+    pick = np.flatnonzero(np.abs(k_logs) >= min_curvature)
+    if not len(pick):
         return {"scenes": 0}
+    curves, sign = [data[i] for i in pick], np.sign(k_logs[pick])  # toward the log's curve
     scenes = [to_scene(ep, rec) for ep, rec in curves]
     slow = [dataclasses.replace(sc, velocity=tuple(slower * np.array(sc.velocity))) for sc in scenes]
     options = PlanOptions(rounds=3)
-    at_speed = [r.samples[0] for r in plan_all(engine, scenes, options)]
-    slowed = [r.samples[0] for r in plan_all(engine, slow, options)]
-    sign = np.sign([chord_curvature(rec.future) for _, rec in curves])  # toward the curve
-    k_log = np.mean([abs(chord_curvature(rec.future)) for _, rec in curves])
-    k_fast = float(np.mean(sign * np.array([chord_curvature(s.poses) for s in at_speed])))
-    k_slow = float(np.mean(sign * np.array([chord_curvature(s.poses) for s in slowed])))
+    plans = {}
+    for name, batch in (("fast", scenes), ("slow", slow)):
+        samples = [r.samples[0] for r in plan_all(engine, batch, options)]
+        plans[name] = (
+            float(np.mean(sign * chord_curvature(np.stack([s.poses for s in samples])))),
+            float(np.mean(sign * np.array([s.accelerations[:20, 1].mean() for s in samples]))),
+        )
+    (k_fast, ay_fast), (k_slow, ay_slow) = plans["fast"], plans["slow"]
     return {
         "scenes": len(curves),
         "slower": slower,
-        "log_curvature": float(k_log),
+        "log_curvature": float(np.abs(k_logs[pick]).mean()),
         "model_curvature": k_fast,
         "model_curvature_slower": k_slow,
         "ratio": k_slow / k_fast,
         "ratio_same_sideways_acceleration": 1.0 / slower**2,
-        "model_ay": float(np.mean(sign * np.array([s.accelerations[:20, 1].mean() for s in at_speed]))),
-        "model_ay_slower": float(np.mean(sign * np.array([s.accelerations[:20, 1].mean() for s in slowed]))),
+        "model_ay": ay_fast,
+        "model_ay_slower": ay_slow,
         "by_scenario": dict(sorted(Counter(ep.meta["scenario"] for ep, _ in curves).items())),
     }
 

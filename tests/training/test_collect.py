@@ -97,7 +97,8 @@ def test_a_lead_brake_log_records_its_events_headway_and_speed(tmp_path):
     car ahead (step, deceleration), the expert's time gap and its speed, each drawn from its range
     and the same again for the seed; nothing of the expert is marked pushed, so its scenes are
     labels."""
-    job = ("highway-dense", 602, str(tmp_path), False, 1.0, True, (0.6, 1.5), (17.0, 19.0))
+    options = {"lead_brake": True, "headway": (0.6, 1.5), "speed_range": (17.0, 19.0)}
+    job = ("highway-dense", 602, str(tmp_path), options)
     collect._job(job)
     ep = Episode.load(collect.episode_path(tmp_path, "highway-dense", 602))
     assert 0.6 <= ep.meta["headway_s"] <= 1.5 and ep.meta["lead_brakes"]
@@ -107,7 +108,7 @@ def test_a_lead_brake_log_records_its_events_headway_and_speed(tmp_path):
         assert np.isclose(decel, brake[step], atol=0.01)
     assert not ep.perturbed.any()
     assert collect._job(job)[2] == -1  # written: skipped on resume
-    again = collect.run_episode("highway-dense", 602, lead_brake=True, headway=(0.6, 1.5), speed_range=(17.0, 19.0))
+    again = collect.run_episode("highway-dense", 602, **options)
     assert np.array_equal(again["ego"], ep.ego)
 
 

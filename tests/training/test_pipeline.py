@@ -21,7 +21,7 @@ def test_pipeline_end_to_end(tmp_path, engine, monkeypatch):
     mix of the two -> checkpoint -> plan; a further stage 3 from given weights."""
     logs, run, forks = tmp_path / "logs", tmp_path / "run", tmp_path / "dagger"
     for seed in (2, 0, 1):  # one episode each for train, test, val
-        collect._job(("merge", seed, str(logs), False, 1.0, False, None, None))
+        collect._job(("merge", seed, str(logs), {}))
     path = collect.episode_path(logs, "merge", 2)
     ep = Episode.load(path)
     meta = json.loads(str(np.load(path)["meta"]))
