@@ -1,0 +1,17 @@
+#!/bin/bash
+# v21's recipe (lead-brake logs, offsets, --full-noise 0.5; stage 3 from v2's stage 2) with the
+# DAgger forks of runs/dagger_v20.sh at 10% in place of that share of the lead-brake logs: at 30%
+# (v20) they stopped every collision at 58% of the expert's speed; a small share, to find what
+# speed a smaller dose keeps. Waits for pipeline_v24 to finish (two trainings thrash 2 cores).
+set -e
+cd "$(dirname "$0")/.."
+PY=.venv/bin/python
+export SDL_VIDEODRIVER=offscreen
+while pgrep -f "pipeline_v24.sh" >/dev/null || pgrep -f "training.dataset" >/dev/null; do sleep 20; done
+mkdir -p runs/v25
+[ -f runs/v25/stage2.safetensors ] || cp runs/v2/stage2.safetensors runs/v25/
+# runs/v25/scenes_train.npz: runs/v23's scenes with data/dagger/v20 appended (dataset --append)
+OPTS="--mix 0.45 0 0 0 0.3 0.15 0 0.1 --full-noise 0.5"
+[ -f runs/v25/checkpoint/MANIFEST.json ] || $PY -m training.train --run runs/v25 --stage 3 --steps 300 3000 1500 $OPTS --out runs/v25/checkpoint
+$PY -m training.evaluate --checkpoint runs/v25/checkpoint --logs data/logs --run runs/v25 --out runs/v25/eval_val8 --split val --closed-loop-seeds 8 --skip schedulers world surprise lane_response --policies model
+echo PIPELINE_DONE
