@@ -28,7 +28,8 @@ COMMANDS = [  # the recipe from nothing (``make data train evaluate``)
 
 def describe_logs(*roots: Path) -> str:
     """What the logs hold: episodes per scenario and split, seeds, the pushed (recovery) ones, the
-    ones with a braking lead car or a drawn speed, the DAgger forks, the lane-offset logs."""
+    ones with a braking lead car, a drawn speed or a drawn time gap, the DAgger forks, the lane-offset
+    logs."""
     metas = []
     for path in sorted(p for logs in roots for p in logs.glob("*/*.npz")):
         with np.load(path, allow_pickle=False) as z:
@@ -37,7 +38,11 @@ def describe_logs(*roots: Path) -> str:
     offsets = [m for m in metas if "offset" in m]
     lead = [m for m in metas if m.get("lead_brakes") is not None]
     speeds = [m for m in metas if m.get("drawn_speed") is not None and m.get("lead_brakes") is None]
-    drawn = {id(m) for m in lead + speeds}
+    # logs before ``headway_drawn`` was recorded drew their gap only together with lead brakes
+    gaps = [
+        m for m in metas if m.get("headway_drawn") and m.get("lead_brakes") is None and m.get("drawn_speed") is None
+    ]
+    drawn = {id(m) for m in lead + speeds + gaps}
     metas = [m for m in metas if "dagger" not in m and "offset" not in m and id(m) not in drawn]
     if not metas:
         return "no logs found"
@@ -72,6 +77,12 @@ def describe_logs(*roots: Path) -> str:
         text += (
             f"; drawn speeds: {len(speeds)} episodes ({_seeds_and_scenarios(speeds)}; the expert at "
             f"{min(drawn_speeds):.1f}-{max(drawn_speeds):.1f} m/s)"
+        )
+    if gaps:
+        headways = [m["headway_s"] for m in gaps]
+        text += (
+            f"; drawn time gaps: {len(gaps)} episodes ({_seeds_and_scenarios(gaps)}; the expert's time gap "
+            f"{min(headways):.2f}-{max(headways):.2f} s)"
         )
     if forks:
         seeds = sorted({m["seed"] for m in forks})

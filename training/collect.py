@@ -388,6 +388,7 @@ def run_episode(
         push_scale=push_scale if perturb else None,
         lead_brakes=braked if lead_brake else None,
         headway_s=expert.TIME_WANTED,
+        headway_drawn=headway is not None,
         drawn_speed=speed if speed_range is not None else None,
     )
     n = len(rows.ego)

@@ -6,8 +6,9 @@ One compressed ``.npz`` per episode, ``<root>/<split>/<scenario>-<seed:05d>.npz`
                  raster geometry, camera geometry, highway-env config; how the expert was
                  driven: ``perturbed`` and ``push_scale`` (``collect --perturb``),
                  ``lead_brakes`` ([step, m/s^2] of each brake forced on the car ahead,
-                 ``--lead-brake``), ``headway_s`` (its IDM time gap, ``--headway``) and
-                 ``drawn_speed`` (``--speed-range``; null where the scenario's own).
+                 ``--lead-brake``), ``headway_s`` (its IDM time gap), ``headway_drawn`` (that gap
+                 drawn by ``--headway``; absent in older logs) and ``drawn_speed``
+                 (``--speed-range``; null where the scenario's own).
 - ``ego``        (T, 6) float64 per 0.1 s step: world x, y, heading (rad, highway-env's screen
                  convention: y down, heading clockwise), vx, vy (world m/s), speed (m/s).
 - ``agents``     (T, K, 6) float32: other vehicles within 150 m: world x, y, heading, speed,

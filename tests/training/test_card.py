@@ -23,8 +23,8 @@ def test_closed_loop_tables_by_policy_and_scenario():
 
 
 def test_describe_logs_tells_the_drawn_logs_from_the_clean_ones(tmp_path):
-    """Logs with a braking lead car or a drawn speed are named with their seeds, scenarios and
-    ranges, and not counted as clean driving."""
+    """Logs with a braking lead car, a drawn speed or a drawn time gap are named with their seeds,
+    scenarios and ranges, and not counted as clean driving."""
     import json
 
     import numpy as np
@@ -39,14 +39,17 @@ def test_describe_logs_tells_the_drawn_logs_from_the_clean_ones(tmp_path):
         ("merge", 603, {"lead_brakes": [], "headway_s": 1.4, "drawn_speed": None}),
         ("roundabout", 702, {"lead_brakes": None, "drawn_speed": 4.5}),
         ("racetrack", 705, {"lead_brakes": None, "drawn_speed": 7.2}),
+        ("highway-sparse", 801, {"lead_brakes": None, "drawn_speed": None, "headway_s": 0.9, "headway_drawn": True}),
+        ("merge", 4, {"lead_brakes": None, "drawn_speed": None, "headway_s": 1.5, "headway_drawn": False}),
     ]
     (tmp_path / "train").mkdir()
     for scenario, seed, extra in rows:
         meta = {**base, "scenario": scenario, "seed": seed, **extra}
         np.savez(tmp_path / "train" / f"{scenario}-{seed:05d}.npz", meta=json.dumps(meta))
     text = describe_logs(tmp_path)
-    assert "in 1 scenarios (merge): 2 episodes, clean driving on seeds 1-1" in text
+    assert "in 1 scenarios (merge): 3 episodes, clean driving on seeds 1-4" in text
     assert "recovery driving" in text and "on seeds 2-2 (pushes x0.3)" in text
     assert "braking lead cars: 2 episodes (seeds 602-603, highway-dense, merge; 2 brakes of the car ahead" in text
     assert "time gap 0.70-1.40 s" in text
     assert "drawn speeds: 2 episodes (seeds 702-705, racetrack, roundabout; the expert at 4.5-7.2 m/s)" in text
+    assert "drawn time gaps: 1 episodes (seeds 801-801, highway-sparse; the expert's time gap 0.90-0.90 s)" in text

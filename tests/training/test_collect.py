@@ -101,7 +101,7 @@ def test_a_lead_brake_log_records_its_events_headway_and_speed(tmp_path):
     job = ("highway-dense", 602, str(tmp_path), options)
     collect._job(job)
     ep = Episode.load(collect.episode_path(tmp_path, "highway-dense", 602))
-    assert 0.6 <= ep.meta["headway_s"] <= 1.5 and ep.meta["lead_brakes"]
+    assert 0.6 <= ep.meta["headway_s"] <= 1.5 and ep.meta["headway_drawn"] and ep.meta["lead_brakes"]
     assert 17.0 <= ep.meta["drawn_speed"] <= 19.0 and np.isclose(ep.ego[0, 5], ep.meta["drawn_speed"])
     brake = collect.lead_brakes(602, len(ep.ego))
     for step, decel in ep.meta["lead_brakes"]:
