@@ -53,22 +53,30 @@ data: setup-train
 	$(PY) -m training.collect --out data/logs --episodes 20 --first-seed 80 --perturb
 	$(PY) -m training.collect --out data/logs --episodes 20 --first-seed 100 --perturb --push-scale 0.3
 	$(PY) -m training.offsets --out data/offsets --episodes 24 --first-seed 400 --every 1.0
-# stages 1 and 2 on the logs; stage 3 with 40% of its batches from the lane-offset logs and half of
-# its rows planned from fully corrupted actions (--full-noise), as plan() starts
+	$(PY) -m training.collect --out data/leadbrake --episodes 48 --first-seed 600 --lead-brake --headway 0.6 1.5 \
+		--scenarios highway-sparse highway-dense highway-3lane merge
+	$(PY) -m training.collect --out data/speeds --episodes 48 --first-seed 700 --speed-range 3.5 8.5 --scenarios roundabout
+	$(PY) -m training.collect --out data/speeds --episodes 48 --first-seed 700 --speed-range 3.5 7.5 --scenarios racetrack
+# stage 1 and a first stage 2 on the logs alone; stage 2 again from it and stage 3 with the logs at
+# 50% of the batches, the lane-offset logs at 20%, the braking-lead logs at 10% and the drawn-speed
+# logs at 20%, half of the rows planned from fully corrupted actions (--full-noise), as plan() starts
+MIX = --mix 0.5 0.2 0.1 0.2 --full-noise 0.5
 train: setup-train
 	$(PY) -m training.vq --logs data/logs --run $(RUN) --steps 1500 --batch 16
-	$(PY) -m training.dataset --logs data/logs data/offsets --run $(RUN)
-	$(PY) -m training.train --run $(RUN) --stage 1 --steps 300 3000 1500 --mix 1 0
-	$(PY) -m training.train --run $(RUN) --stage 2 --steps 300 3000 1500 --mix 1 0
-	$(PY) -m training.train --run $(RUN) --stage 3 --steps 300 3000 1500 --mix 0.6 0.4 --full-noise 0.5 --out $(RUN)/checkpoint
+	$(PY) -m training.dataset --logs data/logs data/offsets data/leadbrake data/speeds --run $(RUN)
+	$(PY) -m training.train --run $(RUN) --stage 1 --steps 300 3000 1500 --mix 1 0 0 0
+	mkdir -p $(RUN)/logs-only && ln -sf ../scenes_train.npz ../stage1.safetensors ../vq.safetensors $(RUN)/logs-only/
+	$(PY) -m training.train --run $(RUN)/logs-only --stage 2 --steps 300 3000 1500 --mix 1 0 0 0
+	$(PY) -m training.train --run $(RUN) --stage 2 --steps 300 3000 1500 --init $(RUN)/logs-only/stage2.safetensors $(MIX)
+	$(PY) -m training.train --run $(RUN) --stage 3 --steps 300 3000 1500 $(MIX) --out $(RUN)/checkpoint
 # a DAgger round on the trained model (not part of the default: it did not drive better, see
 # README): its own driving forked to the expert, then stage 3 again over both sets of scenes
 DRUN ?= $(RUN)-dagger
 dagger: setup-train
 	$(PY) -m training.dagger --checkpoint $(RUN)/checkpoint --out data/dagger/1 --episodes 30
 	mkdir -p $(DRUN) && cp $(RUN)/vq.safetensors $(RUN)/vq_eval.json $(RUN)/stage2.safetensors $(DRUN)/
-	$(PY) -m training.dataset --logs data/logs data/offsets data/dagger/1 --run $(DRUN) --splits train
-	$(PY) -m training.train --run $(DRUN) --stage 3 --steps 300 3000 1500 --mix 0.5 0.3 0.2 --full-noise 0.5 --out $(DRUN)/checkpoint
+	$(PY) -m training.dataset --logs data/logs data/offsets data/leadbrake data/speeds data/dagger/1 --run $(DRUN) --splits train
+	$(PY) -m training.train --run $(DRUN) --stage 3 --steps 300 3000 1500 --mix 0.4 0.2 0.1 0.1 0.2 --full-noise 0.5 --out $(DRUN)/checkpoint
 EVAL ?= $(RUN)
 evaluate: setup-train
 	$(PY) -m training.evaluate --checkpoint $(EVAL)/checkpoint --logs data/logs --run $(EVAL) --out $(EVAL)/eval

@@ -1,13 +1,14 @@
 #!/bin/bash
 # v21's recipe (lead-brake logs, offsets, --full-noise 0.5; stage 3 from v2's stage 2) with the
-# DAgger forks of runs/dagger_v20.sh at 10% in place of that share of the lead-brake logs: at 30%
+# DAgger forks of runs/dagger_v20.sh at 10% in place of that share of the lead-brake logs: at 20%
 # (v20) they stopped every collision at 58% of the expert's speed; a small share, to find what
-# speed a smaller dose keeps. Waits for pipeline_v24 to finish (two trainings thrash 2 cores).
+# speed a smaller dose keeps. Waits for pipeline_v24's screen (two torch jobs thrash 2 cores; as
+# run it waited on pgrep, which let it start while that screen was still running, 7 min together).
 set -e
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python
 export SDL_VIDEODRIVER=offscreen
-while pgrep -f "pipeline_v24.sh" >/dev/null || pgrep -f "training.dataset" >/dev/null; do sleep 20; done
+while [ ! -f runs/v24/eval_val8/report.json ]; do sleep 20; done
 mkdir -p runs/v25
 [ -f runs/v25/stage2.safetensors ] || cp runs/v2/stage2.safetensors runs/v25/
 # runs/v25/scenes_train.npz: runs/v23's scenes with data/dagger/v20 appended (dataset --append)
