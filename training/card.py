@@ -14,15 +14,31 @@ import numpy as np
 
 from .train import export
 
-COMMANDS = [  # the recipe from nothing (``make data train evaluate``)
-    "python -m training.collect --out data/logs --episodes 80 --workers 2",
-    "python -m training.collect --out data/logs --episodes 20 --first-seed 80 --perturb --workers 2",
+_MIX = "--mix 0.5 0.2 0.1 0.2 --full-noise 0.5"
+COMMANDS = [  # the recipe from nothing, as ``make data train evaluate`` runs it
+    "python -m training.collect --out data/logs --episodes 80",
+    "python -m training.collect --out data/logs --episodes 20 --first-seed 80 --perturb",
+    "python -m training.collect --out data/logs --episodes 20 --first-seed 100 --perturb --push-scale 0.3",
+    "python -m training.offsets --out data/offsets --episodes 24 --first-seed 400 --every 1.0",
+    "python -m training.collect --out data/leadbrake --episodes 48 --first-seed 600 --lead-brake --headway 0.6 1.5 "
+    "--scenarios highway-sparse highway-dense highway-3lane merge",
+    "python -m training.collect --out data/speeds --episodes 48 --first-seed 700 --speed-range 3.5 8.5 "
+    "--scenarios roundabout",
+    "python -m training.collect --out data/speeds --episodes 48 --first-seed 700 --speed-range 3.5 7.5 "
+    "--scenarios racetrack",
     "python -m training.vq --logs data/logs --run runs/default --steps 1500 --batch 16",
-    "python -m training.dataset --logs data/logs --run runs/default",
-    "python -m training.train --run runs/default --stage all --steps 300 3000 1200 --out runs/default/checkpoint",
+    "python -m training.dataset --logs data/logs data/offsets data/leadbrake data/speeds --run runs/default",
+    "python -m training.train --run runs/default --stage 1 --steps 300 3000 1500 --mix 1 0 0 0",
+    "mkdir -p runs/default/logs-only && ln -sf ../scenes_train.npz ../stage1.safetensors ../vq.safetensors "
+    "runs/default/logs-only/",
+    "python -m training.train --run runs/default/logs-only --stage 2 --steps 300 3000 1500 --mix 1 0 0 0",
+    "python -m training.train --run runs/default --stage 2 --steps 300 3000 1500 "
+    f"--init runs/default/logs-only/stage2.safetensors {_MIX}",
+    f"python -m training.train --run runs/default --stage 3 --steps 300 3000 1500 {_MIX} --out runs/default/checkpoint",
     "python -m training.evaluate --checkpoint runs/default/checkpoint --logs data/logs --run runs/default "
     "--out runs/default/eval",
-    "python -m training.card --run runs/default --logs data/logs --out checkpoints/default",
+    "python -m training.card --run runs/default --logs data/logs data/offsets data/leadbrake data/speeds "
+    "--out checkpoints/default",
 ]
 
 
