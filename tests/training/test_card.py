@@ -53,3 +53,31 @@ def test_describe_logs_tells_the_drawn_logs_from_the_clean_ones(tmp_path):
     assert "time gap 0.70-1.40 s" in text
     assert "drawn speeds: 2 episodes (seeds 702-705, racetrack, roundabout; the expert at 4.5-7.2 m/s)" in text
     assert "drawn time gaps: 1 episodes (seeds 801-801, highway-sparse; the expert's time gap 0.90-0.90 s)" in text
+
+
+def test_the_card_recipe_is_the_one_the_makefile_runs():
+    """``card.COMMANDS`` (the recipe a card names when it is given no commands) is what ``make
+    data train evaluate`` runs, in that order, and then the card itself."""
+    import re
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    import pytest
+
+    from training.card import COMMANDS
+
+    if shutil.which("make") is None:
+        pytest.skip("make is not installed")
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run(
+        ["make", "-n", "--no-print-directory", "data", "train", "evaluate", "RUN=runs/default", "PY=python"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    lines = [re.sub(r"\s+", " ", x).strip() for x in out.replace("\\\n", " ").splitlines()]
+    recipe = [x for x in lines if x.startswith(("python -m training.", "mkdir -p runs/default"))]
+    assert recipe == COMMANDS[:-1]
+    assert COMMANDS[-1].startswith("python -m training.card --run runs/default")
