@@ -5,7 +5,7 @@
 Open-loop imitation only ever sees the expert's own states; in closed loop the model's small
 errors take it where the expert never was (a heading off the lane by 0.05 rad, a lane line
 half crossed, 25 m/s where the expert slows to 20), and it has no example of the way back. Here
-the model drives highway-env on training seeds as ``evaluate.drive`` does (the expert the first
+the model drives highway-env on training seeds as ``sim.driver.drive`` does (the expert the first
 second, then the model replanning every 0.5 s). Every ``--fork-every`` seconds of its driving
 the simulator is copied and, in the copy, the IDM + MOBIL expert takes the wheel from exactly
 that state (keeping its lane nearest the car, its route and the scenario's target speed) and
@@ -30,7 +30,6 @@ Deterministic per seed and checkpoint; multiprocess (each worker loads the check
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import multiprocessing as mp
 import os
@@ -38,11 +37,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .collect import LogRows, on_road
-from .logs import DT, FRAME_EVERY, split_of
-
-HISTORY_S = 1.0  # of the model's driving before each fork: the scene's context frames
-HORIZON_STEPS = 40
+from .logs import DT, split_of, split_seeds
+from .sim.driver import drive, warmup_steps
+from .sim.env import SCENARIOS
+from .sim.forks import HISTORY_S, ForkRecorder
+from .sim.record import log_meta
 
 _engine = None
 
@@ -58,78 +57,6 @@ def _init_worker(checkpoint: str, threads: int) -> None:
     _engine = load_checkpoint(checkpoint)
 
 
-def expert_future(
-    env,
-    route: list,
-    target_speed: float,
-    steps: int = HORIZON_STEPS,
-    frames: bool = True,
-    lane_change: bool = True,
-    in_place: bool = False,
-) -> LogRows:
-    """Copy the simulator, put the expert at the wheel of the copy in the ego's present state,
-    and record its next ``steps`` steps (with ``frames``, the camera frame and raster every 0.5 s;
-    without ``lane_change``, the expert keeps the lane nearest the car: no MOBIL lane change).
-    The original simulator is left as it was; with ``in_place`` (a simulator that is itself a
-    throwaway copy) it is driven and closed instead of copied."""
-    from .collect import install_expert
-    from .evaluate import route_ahead
-
-    # highway-env copies everything but the viewer
-    fork = env.unwrapped if in_place else copy.deepcopy(env.unwrapped)
-    install_expert(
-        fork, target_speed=target_speed, route=route_ahead(route, fork.vehicle.lane_index), lane_change=lane_change
-    )
-    rows = LogRows()
-    try:
-        for step in range(1, steps + 1):
-            _, _, terminated, truncated, _ = fork.step(np.zeros(2, dtype=np.float32))
-            rows.add_step(fork)
-            if frames and step % FRAME_EVERY == 0:
-                rows.add_frame(fork)
-            if terminated or truncated:
-                break
-    finally:
-        fork.close()
-    return rows
-
-
-class ForkRecorder:
-    """An observer of ``evaluate.drive``: it logs the model's run as the logs do, and every
-    ``fork_every`` steps of the model's driving it forks the expert's future (``expert_future``)
-    and keeps the fork's log."""
-
-    def __init__(self, warmup: int, fork_every: int, off_road: bool = False, lane_change: bool = True) -> None:
-        self.warmup, self.fork_every, self.history = warmup, fork_every, round(HISTORY_S / DT)
-        self.off_road, self.lane_change = off_road, lane_change
-        assert self.history % FRAME_EVERY == 0 and fork_every % FRAME_EVERY == 0
-        self.past = LogRows()
-        self.forks: list[dict] = []
-        self.route: list = []
-        self.target_speed = 0.0
-
-    def __call__(self, env, step: int, frame: np.ndarray | None) -> None:
-        v = env.unwrapped.vehicle
-        if step == 0:  # the expert is at the wheel: its route and speed are the forks' too
-            self.route, self.target_speed = list(v.route or []), float(v.target_speed)
-        self.past.add_step(env.unwrapped)
-        if frame is not None:
-            self.past.add_frame(env, frame)
-        driven = step - self.warmup  # steps the model has driven
-        due = driven >= max(self.fork_every, self.history) and driven % self.fork_every == 0
-        if due and not v.crashed and (self.off_road or on_road(env.unwrapped.road, v.position)):
-            self.forks.append(self._fork(env, step))
-
-    def _fork(self, env, step: int) -> dict:
-        """The fork's log: the model's last ``history`` steps and this one, then the expert's future."""
-        first = step - self.history
-        future = expert_future(env, self.route, self.target_speed, lane_change=self.lane_change)
-        log = (self.past.since(first, first // FRAME_EVERY) + future).arrays()
-        perturbed = np.zeros(len(log["ego"]), dtype=bool)
-        perturbed[: self.history] = True  # the model's actions, not the expert's
-        return {"step": step, **log, "perturbed": perturbed}
-
-
 def run_episode(
     engine,
     scenario: str,
@@ -139,9 +66,7 @@ def run_episode(
     off_road: bool = False,
     lane_change: bool = True,
 ) -> tuple[list[dict], dict]:
-    """The model drives one episode (``evaluate.drive``); returns the forks' logs and its own outcome."""
-    from .evaluate import drive, warmup_steps
-
+    """The model drives one episode (``sim.driver.drive``); returns the forks' logs and its own outcome."""
     recorder = ForkRecorder(warmup_steps(engine.cfg), round(fork_every_s / DT), off_road, lane_change)
     outcome = drive(engine, scenario, seed, "model", seconds, observer=recorder)
     return recorder.forks, {**outcome, "forks": len(recorder.forks)}
@@ -152,8 +77,6 @@ def rollout_path(root: Path, scenario: str, seed: int) -> Path:
 
 
 def _job(args: tuple[str, int, str, float, float, bool, bool]) -> tuple[str, int, dict | None]:
-    from .collect import log_meta
-
     scenario, seed, root, seconds, fork_every, off_road, lane_change = args
     done = rollout_path(Path(root), scenario, seed)
     if done.exists():
@@ -179,19 +102,7 @@ def _job(args: tuple[str, int, str, float, float, bool, bool]) -> tuple[str, int
     return scenario, seed, outcome
 
 
-def train_seeds(first: int, n: int) -> list[int]:
-    """The first n training seeds from ``first`` on (never a val or test seed)."""
-    out, seed = [], first
-    while len(out) < n:
-        if split_of(seed) == "train":
-            out.append(seed)
-        seed += 1
-    return out
-
-
 def main(argv: list[str] | None = None) -> None:
-    from .collect import SCENARIOS
-
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, help="the model that drives")
     ap.add_argument("--out", default="data/dagger")
@@ -215,7 +126,7 @@ def main(argv: list[str] | None = None) -> None:
 
     jobs = [
         (sc, seed, args.out, args.seconds, args.fork_every, args.fork_off_road, not args.keep_lane)
-        for seed in train_seeds(args.first_seed, args.episodes)
+        for seed in split_seeds("train", args.episodes, args.first_seed)
         for sc in args.scenarios
     ]
     threads = max(1, (os.cpu_count() or 2) // args.workers)

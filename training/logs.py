@@ -47,6 +47,19 @@ def split_of(seed: int) -> str:
     return {0: "test", 1: "val"}.get(seed % 10, "train")
 
 
+def split_seeds(split: str, n: int, first: int = 0) -> list[int]:
+    """The first n episode seeds of a split from ``first`` on (``split_of``): the closed loop's
+    val and test episodes, and the training seeds that the data commands drive."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    out, seed = [], first
+    while len(out) < n:
+        if split_of(seed) == split:
+            out.append(seed)
+        seed += 1
+    return out
+
+
 def to_ego(xy: np.ndarray, ego_xy: np.ndarray, ego_heading: float) -> np.ndarray:
     """World positions (..., 2) -> ego frame (x forward, y left) of a car at ego_xy, ego_heading."""
     d = np.asarray(xy, dtype=np.float64) - ego_xy

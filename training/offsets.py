@@ -25,7 +25,6 @@ resume). Deterministic per seed; multiprocess.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import multiprocessing as mp
 import os
@@ -33,52 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .collect import LogRows, install_expert, log_meta, make_env, on_road
-from .dagger import HISTORY_S, expert_future, train_seeds
-from .logs import DT, FRAME_EVERY, split_of
-
-HISTORY_STEPS = round(HISTORY_S / DT)
-
-
-def offset_log(env, route: list, target_speed: float, lateral: float, heading: float) -> dict | None:
-    """Copy the simulator; carry the ego 1 s along a line ``heading`` rad off its lane's direction
-    (left positive), ending ``lateral`` m off the lane's centre (left positive), at its present
-    speed; then the keep-lane expert drives 4 s. Returns the log's arrays (``logs.py``, the
-    carried steps ``perturbed``), or None where the line leaves the lane segment, the car collides
-    or leaves the road on it. The original simulator is left as it was."""
-    u = copy.deepcopy(env.unwrapped)
-    car = u.vehicle
-    try:
-        index = car.lane_index
-        lane = u.road.network.get_lane(index)
-        s0, _ = lane.local_coordinates(car.position)
-        speed = float(car.speed)
-        ds, dlat = speed * np.cos(heading) * DT, speed * np.sin(heading) * DT
-        if s0 + ds * HISTORY_STEPS > lane.length:
-            return None
-        lat0 = lateral - dlat * HISTORY_STEPS
-        rows = LogRows()
-        for k in range(HISTORY_STEPS + 1):
-            if k:
-                u.step(np.zeros(2, dtype=np.float32))  # the other cars drive on
-            s = s0 + k * ds
-            # highway-env: lateral positive to the right of the lane, heading clockwise
-            car.position = lane.position(s, -(lat0 + k * dlat))
-            car.heading, car.speed = lane.heading_at(s) - heading, speed
-            car.lane_index, car.lane = index, lane
-            if car.crashed or not on_road(u.road, car.position):
-                return None
-            rows.add_step(u)
-            if k % FRAME_EVERY == 0:
-                rows.add_frame(u)
-        car.target_lane_index = index
-        future = expert_future(u, route, target_speed, lane_change=False, in_place=True)  # drives the copy on
-    finally:
-        u.close()  # (closing twice is harmless: expert_future closes it too)
-    log = (rows + future).arrays()
-    perturbed = np.zeros(len(log["ego"]), dtype=bool)
-    perturbed[:HISTORY_STEPS] = True
-    return {**log, "perturbed": perturbed}
+from .logs import DT, split_of, split_seeds
+from .sim.env import SCENARIOS, make_env
+from .sim.expert import install_expert
+from .sim.forks import offset_log
+from .sim.record import log_meta
 
 
 def draw(seed: int, step: int, max_lateral: float, max_heading: float) -> tuple[float, float]:
@@ -92,8 +50,6 @@ def run_episode(
 ) -> list[tuple[int, float, float, dict]]:
     """The expert drives the episode; every ``every_s`` seconds from 2 s on, one offset log.
     Returns (step, lateral, heading, log) for each log made."""
-    from .collect import SCENARIOS
-
     env, config = make_env(scenario)
     env.reset(seed=seed)
     expert = install_expert(env, SCENARIOS[scenario].get("expert_speed"))
@@ -137,8 +93,6 @@ def _job(args: tuple[str, int, str, float, float, float, float]) -> tuple[str, i
 
 
 def main(argv: list[str] | None = None) -> None:
-    from .collect import SCENARIOS
-
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="data/offsets")
     ap.add_argument("--episodes", type=int, default=24, help="training seeds per scenario")
@@ -154,7 +108,7 @@ def main(argv: list[str] | None = None) -> None:
 
     jobs = [
         (sc, seed, args.out, args.seconds, args.every, args.max_lateral, args.max_heading)
-        for seed in train_seeds(args.first_seed, args.episodes)
+        for seed in split_seeds("train", args.episodes, args.first_seed)
         for sc in args.scenarios
     ]
     total = 0

@@ -10,30 +10,33 @@ from training.logs import RASTER, Episode, scene_at, to_ego
 
 highway_env = pytest.importorskip("highway_env")
 
-from training import collect, evaluate  # noqa: E402
+from training import collect  # noqa: E402
+from training.sim import driver as sim_driver  # noqa: E402
+from training.sim import env as sim_env  # noqa: E402
+from training.sim import expert as sim_expert  # noqa: E402
 
 
 def test_perturbations_are_deterministic_sparse_and_bounded():
-    yaw, acc = collect.perturbations(3, 400)
-    again = collect.perturbations(3, 400)
+    yaw, acc = sim_expert.perturbations(3, 400)
+    again = sim_expert.perturbations(3, 400)
     assert np.array_equal(yaw, again[0]) and np.array_equal(acc, again[1])
-    assert not np.array_equal(yaw, collect.perturbations(4, 400)[0])
+    assert not np.array_equal(yaw, sim_expert.perturbations(4, 400)[0])
     pushed = (yaw != 0) | (acc != 0)
     assert 0.05 < pushed.mean() < 0.35 and not pushed[:30].any()  # the first 3 s are clean
     assert np.all((np.abs(yaw[yaw != 0]) >= 0.1) & (np.abs(yaw[yaw != 0]) <= 0.3))
     assert np.all((np.abs(acc[acc != 0]) >= 1.5) & (np.abs(acc[acc != 0]) <= 3.0))
     assert not ((yaw != 0) & (acc != 0)).any()
-    gentle, _ = collect.perturbations(3, 400, scale=0.3)
+    gentle, _ = sim_expert.perturbations(3, 400, scale=0.3)
     assert np.allclose(gentle, 0.3 * yaw)
 
 
 def _drive(yaw_rate: float, acceleration: float, steps: int = 10):
-    env, _ = collect.make_env("highway-sparse")
+    env, _ = sim_env.make_env("highway-sparse")
     env.reset(seed=5)
-    expert = collect.install_expert(env)
+    expert = sim_expert.install_expert(env)
     start, heading, speed = expert.position.copy(), expert.heading, expert.speed
     for _ in range(steps):
-        collect.push(expert, yaw_rate, acceleration)
+        sim_expert.push(expert, yaw_rate, acceleration)
         env.step(np.zeros(2, dtype=np.float32))
     moved = to_ego(expert.position, start, heading)
     turned = -((expert.heading - heading + np.pi) % (2 * np.pi) - np.pi)  # ego frame, left positive
@@ -53,9 +56,9 @@ def test_a_push_turns_the_expert_left_and_speeds_it_up():
 
 
 def test_lead_brakes_are_deterministic_sparse_and_bounded():
-    brake = collect.lead_brakes(3, 400)
-    assert np.array_equal(brake, collect.lead_brakes(3, 400))
-    assert not np.array_equal(brake, collect.lead_brakes(4, 400))
+    brake = sim_expert.lead_brakes(3, 400)
+    assert np.array_equal(brake, sim_expert.lead_brakes(3, 400))
+    assert not np.array_equal(brake, sim_expert.lead_brakes(4, 400))
     on = brake != 0
     assert not on[:30].any() and 0.1 < on.mean() < 0.5  # the first 3 s are clean
     assert np.all((brake[on] >= 2.0) & (brake[on] <= 4.5))
@@ -69,22 +72,22 @@ def test_a_braked_lead_slows_at_that_rate_and_the_expert_brakes_behind_it():
     """A brake holds the car ahead at that deceleration against its own IDM, which would speed
     it back up; the expert, closer than it wants, brakes behind it; releasing hands the car back
     to its IDM."""
-    env, _ = collect.make_env("highway-dense")
+    env, _ = sim_env.make_env("highway-dense")
     env.reset(seed=602)
     u = env.unwrapped
-    expert = collect.install_expert(env)
+    expert = sim_expert.install_expert(env)
     expert.TIME_WANTED = 0.6
     for _ in range(50):  # close up to the short time gap
         env.step(np.zeros(2, dtype=np.float32))
-    lead = collect.car_ahead(u.road, expert)
+    lead = sim_expert.car_ahead(u.road, expert)
     assert lead is not None and np.linalg.norm(lead.position - expert.position) < 60.0
     lead_speed, expert_speed = lead.speed, expert.speed
     for _ in range(20):
-        collect.push(lead, 0.0, 0.0, 3.0)
+        sim_expert.push(lead, 0.0, 0.0, 3.0)
         env.step(np.zeros(2, dtype=np.float32))
     assert np.isclose(lead_speed - lead.speed, 6.0, atol=0.3)  # 2 s at 3 m/s^2
     assert expert_speed - expert.speed > 1.0 and not expert.crashed
-    collect.push(lead, 0.0, 0.0)
+    sim_expert.push(lead, 0.0, 0.0)
     slowest = lead.speed
     for _ in range(20):
         env.step(np.zeros(2, dtype=np.float32))
@@ -103,7 +106,7 @@ def test_a_lead_brake_log_records_its_events_headway_and_speed(tmp_path):
     ep = Episode.load(collect.episode_path(tmp_path, "highway-dense", 602))
     assert 0.6 <= ep.meta["headway_s"] <= 1.5 and ep.meta["headway_drawn"] and ep.meta["lead_brakes"]
     assert 17.0 <= ep.meta["drawn_speed"] <= 19.0 and np.isclose(ep.ego[0, 5], ep.meta["drawn_speed"])
-    brake = collect.lead_brakes(602, len(ep.ego))
+    brake = sim_expert.lead_brakes(602, len(ep.ego))
     for step, decel in ep.meta["lead_brakes"]:
         assert np.isclose(decel, brake[step], atol=0.01)
     assert not ep.perturbed.any()
@@ -149,7 +152,7 @@ def test_no_scene_has_a_push_in_its_future():
 def test_pure_pursuit_follows_a_circle_in_the_simulator():
     """The controller's steering (left positive, negated for highway-env's clockwise steering)
     keeps highway-env's bicycle on a 40 m circle to the left."""
-    env, _ = collect.make_env("highway-sparse")
+    env, _ = sim_env.make_env("highway-sparse")
     env.reset(seed=3)
     u = env.unwrapped
     car = u.vehicle
@@ -162,7 +165,7 @@ def test_pure_pursuit_follows_a_circle_in_the_simulator():
         ahead = np.stack([radius * np.sin(angles), radius - radius * np.cos(angles)], 1) - pos
         c, s = np.cos(yaw), np.sin(yaw)
         plan = np.stack([c * ahead[:, 0] + s * ahead[:, 1], -s * ahead[:, 0] + c * ahead[:, 1], np.zeros(40)], 1)
-        _, steer = evaluate.pure_pursuit(plan, car.speed, car.LENGTH)
+        _, steer = sim_driver.pure_pursuit(plan, car.speed, car.LENGTH)
         assert steer > 0
         env.step(np.array([0.0, -steer / (np.pi / 4)], dtype=np.float32))
     pos = to_ego(car.position, start, heading)
@@ -191,19 +194,19 @@ def test_ego_motion_from_positions():
 def test_closed_loop_command():
     """On a straight highway the command is straight; in the roundabout the route's lanes ahead
     turn."""
-    env, _ = collect.make_env("highway-sparse")
+    env, _ = sim_env.make_env("highway-sparse")
     env.reset(seed=1)
     u = env.unwrapped
-    assert evaluate._command(u.road, u.vehicle, []) == "straight"
+    assert sim_driver.navigation_command(u.road, u.vehicle, []) == "straight"
     env.close()
-    env, _ = collect.make_env("roundabout")
+    env, _ = sim_env.make_env("roundabout")
     env.reset(seed=0)
     u = env.unwrapped
-    expert = collect.install_expert(env)
+    expert = sim_expert.install_expert(env)
     route = list(expert.route or [])
     commands = set()
     for _ in range(120):
-        commands.add(evaluate._command(u.road, u.vehicle, route))
+        commands.add(sim_driver.navigation_command(u.road, u.vehicle, route))
         env.step(np.zeros(2, dtype=np.float32))
     env.close()
     assert commands & {"left", "right"}
@@ -228,14 +231,14 @@ def test_the_default_tokenizer_keeps_the_cars_offset_in_its_lane():
     from service.settings import DEFAULT_CHECKPOINT
 
     engine = load_checkpoint(DEFAULT_CHECKPOINT)
-    env, _ = collect.make_env("highway-sparse")
+    env, _ = sim_env.make_env("highway-sparse")
     env.reset(seed=5)
     car = env.unwrapped.vehicle
     y0 = car.position[1]
 
     def frame(offset: float) -> np.ndarray:
         car.position[1] = y0 + offset
-        return evaluate._resized(collect.ego_frame_image(env.render(), car.heading)[None], engine.cfg)
+        return sim_driver.resized(sim_env.ego_frame_image(env.render(), car.heading)[None], engine.cfg)
 
     def markings(img: np.ndarray) -> np.ndarray:  # brightness across the road, 19-48 m ahead
         p = img[0, :, 140:].astype(float).mean(axis=(1, 2))

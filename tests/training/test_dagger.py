@@ -10,7 +10,11 @@ from training.logs import Episode, scene_at, to_ego
 
 pytest.importorskip("highway_env")
 
-from training import collect, dagger, evaluate, train  # noqa: E402
+from training import dagger, train  # noqa: E402
+from training.sim import driver as sim_driver  # noqa: E402
+from training.sim import env as sim_env  # noqa: E402
+from training.sim import expert as sim_expert  # noqa: E402
+from training.sim import forks as sim_forks  # noqa: E402
 
 
 def _lane_offset(vehicle) -> tuple[float, float]:
@@ -24,7 +28,7 @@ def test_the_expert_fork_recovers_and_leaves_the_simulator_alone():
     """From a car 1.5 m off its lane centre and turned 0.1 rad away, the forked expert drives back
     to the lane's centre and direction within 4 s, at the target speed it is given; the simulator
     it was forked from has not moved."""
-    env, _ = collect.make_env("highway-sparse")
+    env, _ = sim_env.make_env("highway-sparse")
     env.reset(seed=4)
     u = env.unwrapped
     car = u.vehicle  # the action-steered ego
@@ -34,7 +38,7 @@ def test_the_expert_fork_recovers_and_leaves_the_simulator_alone():
     car.heading = lane.heading_at(s) + 0.1
     before = [(o.position.copy(), o.speed) for o in u.road.vehicles]
     t = u.time
-    rows = dagger.expert_future(env, [], target_speed=20.0)
+    rows = sim_expert.expert_future(env, [], target_speed=20.0)
     assert u.time == t and all(
         np.array_equal(o.position, p) and o.speed == v for o, (p, v) in zip(u.road.vehicles, before, strict=True)
     )
@@ -51,7 +55,7 @@ def test_a_keep_lane_fork_stays_in_its_lane_where_mobil_would_leave_it():
     """Behind a car 10 m/s slower, 30 m ahead in its lane, with the lane to its left free, the
     forked expert overtakes by MOBIL (more than 3 m sideways within 4 s); with ``lane_change``
     off it stays within 0.5 m of its lane's centre and brakes behind the slow car instead."""
-    env, _ = collect.make_env("highway-sparse")
+    env, _ = sim_env.make_env("highway-sparse")
     env.reset(seed=4)
     u = env.unwrapped
     car = u.vehicle
@@ -65,7 +69,7 @@ def test_a_keep_lane_fork_stays_in_its_lane_where_mobil_would_leave_it():
     u.road.vehicles = [car, slow]
     sideways = {}
     for lane_change in (True, False):
-        ego = np.array(dagger.expert_future(env, [], target_speed=25.0, frames=False, lane_change=lane_change).ego)
+        ego = np.array(sim_expert.expert_future(env, [], target_speed=25.0, frames=False, lane_change=lane_change).ego)
         sideways[lane_change] = np.abs(ego[:, 1] - car.position[1]).max()
         if not lane_change:
             assert ego[-1, 5] < 20.0  # braking behind the slow car
@@ -168,13 +172,13 @@ def test_sampling_shares_per_source(tmp_path):
 
 def test_route_ahead():
     route = [("a", "b", 0), ("b", "c", 0), ("c", "d", 0)]
-    assert evaluate.route_ahead(route, ("b", "c", 1)) == route[1:]
-    assert evaluate.route_ahead(route, ("x", "y", 0)) == route
+    assert sim_expert.route_ahead(route, ("b", "c", 1)) == route[1:]
+    assert sim_expert.route_ahead(route, ("x", "y", 0)) == route
 
 
 def test_forks_only_on_the_road_unless_asked():
     """At a due step, a car off the road is not forked (the default), and is with ``off_road``."""
-    env, _ = collect.make_env("highway-sparse")
+    env, _ = sim_env.make_env("highway-sparse")
     env.reset(seed=4)
     u = env.unwrapped
     car = u.vehicle
@@ -182,14 +186,14 @@ def test_forks_only_on_the_road_unless_asked():
     s, _ = lane.local_coordinates(car.position)
     out = {}
     for off_road in (False, True):
-        collect.install_expert(env)  # the expert's route and speed are the recorder's
-        rec = dagger.ForkRecorder(warmup=10, fork_every=10, off_road=off_road)
+        sim_expert.install_expert(env)  # the expert's route and speed are the recorder's
+        rec = sim_forks.ForkRecorder(warmup=10, fork_every=10, off_road=off_road)
         for step in range(21):
             if step == 10:
-                evaluate._take_over(env, car)
+                sim_driver.take_over(env, car)
             if step == 20:
                 car.position = lane.position(s, -12.0)  # beyond the leftmost lane's edge
-                assert not collect.on_road(u.road, car.position)
+                assert not sim_env.on_road(u.road, car.position)
             rec(env, step, np.zeros((128, 256, 3), np.uint8) if step % 5 == 0 else None)
         out[off_road] = len(rec.forks)
     env.close()
@@ -201,19 +205,19 @@ def test_the_controller_follows_the_experts_plans_round_the_racetrack():
     controller keeps the car on the racetrack through its curves for 15 s, steadily (following
     each plan from where the car really is; from where the plan said it would be, it swung
     +-2 m across the lane and left the track after 5.4 s)."""
-    env, _ = collect.make_env("racetrack")
+    env, _ = sim_env.make_env("racetrack")
     env.reset(seed=20)
     u = env.unwrapped
     car = u.vehicle
-    expert = collect.install_expert(env, 7.0)
+    expert = sim_expert.install_expert(env, 7.0)
     for _ in range(10):
         env.step(np.zeros(2, dtype=np.float32))
-    driver = evaluate.ExpertPlans(env, list(expert.route or []), expert.target_speed)
-    evaluate._take_over(env, car)
+    driver = sim_driver.ExpertPlans(env, list(expert.route or []), expert.target_speed)
+    sim_driver.take_over(env, car)
     offsets = []
     for step in range(150):
         env.step(driver.act(u.road, car, step, replan=step % 5 == 0))
-        assert collect.on_road(u.road, car.position) and not car.crashed, step
+        assert sim_env.on_road(u.road, car.position) and not car.crashed, step
         offsets.append(_lane_offset(car)[0])
     env.close()
     assert np.abs(np.diff(offsets)).mean() < 0.1  # no swinging from step to step
@@ -223,22 +227,22 @@ def test_on_road_is_on_any_lane():
     """Off-road means off every lane of the network: 2.1 m left of the roundabout entry's centre,
     where it meets the ring, the car is on the lane beside it, though highway-env's nearest-lane
     check says otherwise; 12 m left of the entry, before the ring, it is off the road."""
-    env, _ = collect.make_env("roundabout")
+    env, _ = sim_env.make_env("roundabout")
     env.reset(seed=30)
     net = env.unwrapped.road.network
     lane = net.get_lane(("ses", "se", 0))
     beside, out = lane.position(lane.length, -2.1), lane.position(5.0, -12.0)
     nearest = net.get_lane(net.get_closest_lane_index(beside, lane.heading_at(lane.length)))
     assert not nearest.on_lane(beside)
-    assert collect.on_road(env.unwrapped.road, beside) and not collect.on_road(env.unwrapped.road, out)
-    assert collect.on_road(env.unwrapped.road, lane.position(5.0, 0.0))
+    assert sim_env.on_road(env.unwrapped.road, beside) and not sim_env.on_road(env.unwrapped.road, out)
+    assert sim_env.on_road(env.unwrapped.road, lane.position(5.0, 0.0))
     env.close()
 
 
 def test_drive_with_the_experts_plans(engine):
     """The closed loop's ``expert_plans`` policy: the controller drives merge on the expert's own
     plans, on the road and without a collision; an unknown policy is refused."""
-    out = evaluate.drive(engine, "merge", 2, "expert_plans", seconds=4.0)
+    out = sim_driver.drive(engine, "merge", 2, "expert_plans", seconds=4.0)
     assert not out["collision"] and not out["offroad"] and out["seconds"] == 4.0 and out["mean_speed"] > 15
     with pytest.raises(ValueError, match="policy"):
-        evaluate.drive(engine, "merge", 2, "autopilot", seconds=1.0)
+        sim_driver.drive(engine, "merge", 2, "autopilot", seconds=1.0)

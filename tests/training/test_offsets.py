@@ -10,7 +10,11 @@ from training.logs import Episode, scene_at
 
 pytest.importorskip("highway_env")
 
-from training import collect, evaluate, offsets  # noqa: E402
+from training import evaluate, offsets  # noqa: E402
+from training.sim import env as sim_env  # noqa: E402
+from training.sim import expert as sim_expert  # noqa: E402
+from training.sim import forks as sim_forks  # noqa: E402
+from training.sim import record as sim_record  # noqa: E402
 
 
 def _lane_coordinates(u, row):
@@ -28,20 +32,20 @@ def test_an_offset_log_ends_its_carried_second_where_asked_and_the_expert_comes_
     left at the scene's step, moving straight ahead (no sideways motion, no yaw rate); the scene
     cut there has the keep-lane expert's way back as its label (within 0.4 m of the centre and
     0.02 rad of its direction at 4 s); the simulator copied from is left as it was."""
-    env, _ = collect.make_env("highway-sparse")
+    env, _ = sim_env.make_env("highway-sparse")
     env.reset(seed=4)
     u = env.unwrapped
-    expert = collect.install_expert(env)
+    expert = sim_expert.install_expert(env)
     for _ in range(20):
         env.step(np.zeros(2, dtype=np.float32))
     t, position = u.time, u.vehicle.position.copy()
-    log = offsets.offset_log(env, list(expert.route or []), 22.0, 1.2, 0.03)
+    log = sim_forks.offset_log(env, list(expert.route or []), 22.0, 1.2, 0.03)
     assert u.time == t and np.array_equal(u.vehicle.position, position)
     assert len(log["ego"]) == 51 and list(log["frame_steps"]) == list(range(0, 51, 5))
     assert log["perturbed"][:10].all() and not log["perturbed"][10:].any() and log["frames"].std() > 5
     lateral, heading = _lane_coordinates(u, log["ego"][10])
     assert abs(lateral - 1.2) < 0.02 and abs(heading - 0.03) < 1e-3
-    ep = Episode(Path("highway-sparse-00004"), collect.log_meta("highway-sparse", 4), **log)
+    ep = Episode(Path("highway-sparse-00004"), sim_record.log_meta("highway-sparse", 4), **log)
     assert [f for f in range(len(ep.frame_steps)) if scene_at(ep, f) is not None] == [2]
     rec = scene_at(ep, 2)
     assert abs(rec.velocity[1]) < 0.05 and abs(rec.yaw_rate) < 1e-3

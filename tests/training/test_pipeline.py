@@ -13,6 +13,7 @@ pytest.importorskip("highway_env")
 from model_core import PlanOptions, Scene, load_checkpoint  # noqa: E402
 from training import card, collect, dagger, dataset, evaluate, offsets, train, vq  # noqa: E402
 from training.logs import Episode, scene_at, split_of  # noqa: E402
+from training.sim import env as sim_env  # noqa: E402
 
 
 @pytest.mark.slow
@@ -87,6 +88,7 @@ def test_pipeline_end_to_end(tmp_path, engine, monkeypatch):
     # screened with one policy: every scenario driven once at that seed
     ev = tmp_path / "eval"
     skip = ["--skip", "schedulers", "world", "surprise", "lane_response", "--policies", "constant_velocity"]
+    skip += ["--closed-loop-seeds", "1"]
     evaluate.main(["--checkpoint", str(out), "--logs", str(logs), "--run", str(run), "--out", str(ev), *skip])
     report = json.loads((ev / "report.json").read_text())
     assert report["split"] == "test" and report["scenes"] > 0
@@ -111,5 +113,5 @@ def test_pipeline_end_to_end(tmp_path, engine, monkeypatch):
     assert np.isclose(exact["slope"], 1.0) and np.isclose(exact["correlation"], 1.0)
     assert exact["model_accel"] == pytest.approx(exact["log_accel"]) and exact["distance_error_4s_m"] < 1e-6
     closed = report["closed_loop"]["constant_velocity"]
-    assert closed["seeds"] == [0] and closed["episodes"] == len(collect.SCENARIOS)
+    assert closed["seeds"] == [0] and closed["episodes"] == len(sim_env.SCENARIOS)
     assert (ev / "loss_curves.png").stat().st_size > 0
