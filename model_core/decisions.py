@@ -56,7 +56,9 @@ class DecisionVocabulary:
     def meaning(self, index: int) -> DecisionMeaning:
         i, j = self.split(index)
         k, acc = float(self.curvatures[i]), float(self.longitudinal_accels[j])
-        lateral = "keep" if abs(k) < KEEP_CURVATURE else f"{'left' if k > 0 else 'right'}, radius {1 / abs(k):.0f} m"
+        side = "left" if k > 0 else "right"
+        # the two primitives nearest straight both keep the path; the side tells them apart
+        lateral = f"keep, drifting {side}" if abs(k) < KEEP_CURVATURE else f"{side}, radius {1 / abs(k):.0f} m"
         longitudinal = (
             "hold speed" if abs(acc) < 0.2 else f"{'accelerate' if acc > 0 else 'brake'} {abs(acc):.1f} m/s^2"
         )

@@ -23,14 +23,44 @@ def strict_with_example(example: dict) -> ConfigDict:
 
 EXAMPLE_SCENE = {"frame_tokens": [[0] * 128] * 3, "ego": {"velocity": [12.0, 0.0]}, "command": "straight"}
 
-Pair = Annotated[list[float], Field(min_length=2, max_length=2)]
+# Physical ranges (the request limits; one place). A road vehicle: speeds up to 70 m/s (252 km/h),
+# accelerations and yaw rates well past what tyres give; a 4 s trajectory at 70 m/s stays within
+# 300 m. Token ids are int32.
+SPEED_MAX_MPS = 70.0
+ACCEL_MAX_MPS2 = 15.0
+YAW_RATE_MAX_RADPS = 3.0
+EXTENT_MAX_M = 300.0
+HEADING_MAX_RAD = 6.3
+INT32_MAX = 2**31 - 1
+SEED_MAX = 2**53 - 1  # exact as a JSON number in every client
+
+
+def bounded_pair(bound: float, unit: str):
+    """Two numbers, each within [-bound, bound]."""
+    value = Annotated[float, Field(ge=-bound, le=bound, description=unit)]
+    return Annotated[list[value], Field(min_length=2, max_length=2)]
+
+
+Velocity = bounded_pair(SPEED_MAX_MPS, "m/s")
+Acceleration = bounded_pair(ACCEL_MAX_MPS2, "m/s^2")
+Coordinate = Annotated[float, Field(ge=-EXTENT_MAX_M, le=EXTENT_MAX_M)]
+Heading = Annotated[float, Field(ge=-HEADING_MAX_RAD, le=HEADING_MAX_RAD)]
+TokenId = Annotated[int, Field(ge=0, le=INT32_MAX)]
 
 
 class Ego(BaseModel):
     model_config = STRICT
-    velocity: Pair = Field(description="(vx, vy) in m/s, ego frame")
-    acceleration: Pair = Field(default_factory=lambda: [0.0, 0.0], description="(ax, ay) in m/s^2, ego frame")
-    yaw_rate: float = Field(0.0, description="rad/s, counter-clockwise positive")
+    velocity: Velocity = Field(description=f"(vx, vy) in m/s, ego frame; each within +-{SPEED_MAX_MPS:g}")
+    acceleration: Acceleration = Field(
+        default_factory=lambda: [0.0, 0.0],
+        description=f"(ax, ay) in m/s^2, ego frame; each within +-{ACCEL_MAX_MPS2:g}",
+    )
+    yaw_rate: float = Field(
+        0.0,
+        ge=-YAW_RATE_MAX_RADPS,
+        le=YAW_RATE_MAX_RADPS,
+        description="rad/s, counter-clockwise positive",
+    )
 
 
 class SceneIn(BaseModel):
@@ -39,7 +69,7 @@ class SceneIn(BaseModel):
 
     model_config = STRICT
     frames: list[Annotated[str, Field(max_length=12_000_000)]] | None = Field(None, max_length=16)
-    frame_tokens: list[Annotated[list[int], Field(max_length=4096)]] | None = Field(None, max_length=16)
+    frame_tokens: list[Annotated[list[TokenId], Field(max_length=4096)]] | None = Field(None, max_length=16)
     ego: Ego
     command: Literal["left", "straight", "right", "unknown"] = "unknown"
 
@@ -56,9 +86,11 @@ class ActionsIn(BaseModel):
     car's own frame), or action tokens (40 ids)."""
 
     model_config = STRICT
-    trajectory: list[Annotated[list[float], Field(min_length=2, max_length=3)]] | None = Field(None, max_length=40)
-    accelerations: list[Pair] | None = Field(None, max_length=40)
-    tokens: list[int] | None = Field(None, max_length=40)
+    trajectory: list[tuple[Coordinate, Coordinate] | tuple[Coordinate, Coordinate, Heading]] | None = Field(
+        None, max_length=40, description=f"(x, y[, heading]) in m and rad; x and y within +-{EXTENT_MAX_M:g} m"
+    )
+    accelerations: list[Acceleration] | None = Field(None, max_length=40)
+    tokens: list[TokenId] | None = Field(None, max_length=40)
 
     @model_validator(mode="after")
     def _one_kind(self) -> ActionsIn:
@@ -74,7 +106,7 @@ class EditIn(BaseModel):
     scheduler: str = DEFAULT_SCHEDULER
     scheduler_params: dict[str, float | int] = Field(default_factory=dict, max_length=8)
     rounds: int = Field(3, ge=1, le=MAX_ROUNDS)
-    seed: int = Field(0, ge=0, le=2**63 - 1)
+    seed: int = Field(0, ge=0, le=SEED_MAX)
 
     @field_validator("scheduler")
     @classmethod
@@ -98,10 +130,10 @@ class VisualEditIn(EditIn):
 
 
 class PlanOptionsIn(EditIn):
-    decision: Literal["argmax", "sample"] | Annotated[int, Field(ge=0)] = Field(
+    decision: Literal["argmax", "sample"] | TokenId = Field(
         "argmax", description="argmax, sample from the top-D, or a decision index (see GET /v1/model)"
     )
-    top_d: int | None = Field(None, ge=1)
+    top_d: int | None = Field(None, ge=1, le=INT32_MAX)
     n_samples: int = Field(1, ge=1, le=MAX_SAMPLES)
     decoding: Literal["expectation", "mode_aware"] = "expectation"
     temperature: float = Field(0.0, ge=0.0, le=10.0, description="0: argmax candidates; >0: sampled")

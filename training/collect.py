@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .logs import DT, FRAME_EVERY, split_of
+from .logs import DT, FRAME_EVERY, SPLITS, split_of
 from .sim.env import SCENARIOS, make_env
 from .sim.expert import car_ahead, install_expert, lead_brakes, perturbations, push
 from .sim.record import LogRows, log_meta
@@ -122,6 +122,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", default="data/logs")
     ap.add_argument("--episodes", type=int, default=40, help="episodes per scenario")
     ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--split", choices=SPLITS, default=None, help="only the seeds of this split among them")
     ap.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
     ap.add_argument("--perturb", action="store_true", help="push the expert off now and then (recovery data)")
     ap.add_argument("--push-scale", type=float, default=1.0, help="with --perturb: push magnitudes times this")
@@ -143,7 +144,8 @@ def main(argv: list[str] | None = None) -> None:
         "headway": args.headway,
         "speed_range": args.speed_range,
     }
-    jobs = [(sc, args.first_seed + k, args.out, options) for k in range(args.episodes) for sc in args.scenarios]
+    seeds = [s for s in range(args.first_seed, args.first_seed + args.episodes) if args.split in (None, split_of(s))]
+    jobs = [(sc, seed, args.out, options) for seed in seeds for sc in args.scenarios]
     steps = 0
     with mp.get_context("spawn").Pool(args.workers) as pool, tqdm(total=len(jobs), desc="episodes") as bar:
         for scenario, seed, n in pool.imap_unordered(_job, jobs):

@@ -21,7 +21,8 @@ tables printed, JSON and PNG plots written.
   (frames as they are), the plans' curvature against the one at its speed (1: the same path,
   slower; 2: the same sideways acceleration).
 Everything goes through the engine's public calls, pixels through the checkpoint's tokenizer.
-To screen checkpoints: ``--split val --skip schedulers world surprise --policies model``.
+To screen checkpoints closed loop: ``--split val --skip open_loop schedulers world surprise lane_response
+braking curve_speed --policies model --closed-loop-seeds 20``.
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ SCHEDULER_TABLE = [
     ("replace_js_freeze", 6),
 ]
 HORIZONS = (1, 2, 3, 4)
+SECTIONS = ("open_loop", "closed_loop", "schedulers", "world", "surprise", "lane_response", "braking", "curve_speed")
 OFFSETS = (-6.0, -4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0, 6.0)
 
 
@@ -457,7 +459,16 @@ def main(argv=None) -> None:
         "--skip",
         nargs="*",
         default=[],
-        choices=["closed_loop", "schedulers", "world", "surprise", "lane_response", "braking", "curve_speed"],
+        choices=[
+            "open_loop",
+            "closed_loop",
+            "schedulers",
+            "world",
+            "surprise",
+            "lane_response",
+            "braking",
+            "curve_speed",
+        ],
     )
     ap.add_argument(
         "--policies",
@@ -475,8 +486,9 @@ def main(argv=None) -> None:
     data = test_scenes(engine, args.logs, args.split, args.every, args.limit)
     report: dict = {"checkpoint": engine.checkpoint_id, "split": args.split, "scenes": len(data)}
     t = time.time()
-    report["open_loop"] = open_loop(engine, data)
-    _print_open_loop(report["open_loop"], args.split)
+    if "open_loop" not in args.skip:
+        report["open_loop"] = open_loop(engine, data)
+        _print_open_loop(report["open_loop"], args.split)
     if "schedulers" not in args.skip:
         spread = np.unique(np.linspace(0, len(data) - 1, min(len(data), 200)).round().astype(int))
         report["schedulers"] = scheduler_table(engine, [data[i] for i in spread])  # every scenario

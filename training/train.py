@@ -117,6 +117,23 @@ def corrupt_suffix(tokens: Tensor, vocab: int, gen: torch.Generator, full: float
     return torch.where(hit, torch.randint(0, vocab, (B, H), generator=gen), tokens)
 
 
+# ----------------------------------------------------------------------------- sequences
+TASK = {"policy": Special.TASK_POLICY, "world": Special.TASK_WORLD, "world_policy": Special.TASK_WORLD_POLICY}
+
+
+def context_payloads(mode: str, frames: Tensor, ego: Tensor, nav: Tensor) -> dict[str, Tensor]:
+    """The context segments' payloads of a task: frame tokens (B, F * N), ego states (B, 5) and
+    navigation token ids (B,)."""
+    task = torch.full((len(frames), 1), int(TASK[mode]), device=frames.device)
+    return {"task": task, "frames": frames, "ego": ego, "nav": nav[:, None]}
+
+
+def forward(model: DiscreteWAM, layout, payloads: dict) -> Tensor:
+    """Hidden states (B, T, d) of a whole training sequence of ``layout`` from its payloads."""
+    x = model.embed_segments(layout, payloads)
+    return model.hidden(x, layout.positions(), layout.mask())
+
+
 # ----------------------------------------------------------------------------- losses
 def soft_ce(logits: Tensor, target: Tensor) -> Tensor:
     return -(target * F.log_softmax(logits.float(), -1)).sum(-1).mean()
@@ -147,15 +164,11 @@ class Trainer:
         self.hard = torch.gather(data.ids, -1, data.weights.argmax(-1, keepdim=True)).squeeze(-1)  # (S, 40)
 
     def _context(self, mode: str, idx: Tensor) -> dict:
-        d, B = self.data, len(idx)
-        task = {"policy": Special.TASK_POLICY, "world": Special.TASK_WORLD, "world_policy": Special.TASK_WORLD_POLICY}
-        nav = (int(Special.NAV_LEFT) + d.command[idx])[:, None]
-        return {"task": torch.full((B, 1), int(task[mode])), "frames": d.ctx[idx], "ego": d.ego[idx], "nav": nav}
+        d = self.data
+        return context_payloads(mode, d.ctx[idx], d.ego[idx], int(Special.NAV_LEFT) + d.command[idx])
 
     def _forward(self, mode: str, payloads: dict) -> Tensor:
-        L = self.layouts[mode]
-        x = self.model.embed_segments(L, payloads)
-        return self.model.hidden(x, L.positions(), L.mask())
+        return forward(self.model, self.layouts[mode], payloads)
 
     def policy(self, idx: Tensor, losses: str) -> dict[str, Tensor]:
         d, m, L, cfg = self.data, self.model, self.layouts["policy"], self.cfg

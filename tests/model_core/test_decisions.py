@@ -38,7 +38,10 @@ def test_path_primitives_span_lane_changes_to_tight_turns(vocab):
     k = vocab.curvatures
     assert np.allclose(k, -k[::-1]) and np.all(np.diff(k) > 0)
     assert abs(k).min() < 1e-3 and np.isclose(abs(k).max(), 1 / 15)
-    assert vocab.meaning(10 * 20 + 5).lateral == "keep"
+    assert vocab.meaning(10 * 20 + 5).lateral == "keep, drifting left"
+    assert vocab.meaning(9 * 20 + 5).lateral == "keep, drifting right"
+    meanings = {(m.lateral, m.longitudinal) for m in map(vocab.meaning, range(vocab.size))}
+    assert len(meanings) == vocab.size  # each decision reads differently
     assert vocab.meaning(19 * 20).lateral == "left, radius 15 m"
 
 

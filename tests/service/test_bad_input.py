@@ -58,7 +58,34 @@ CASES = [
     ("token id out of range", {"scene": _scene(frame_tokens=[[64] * 8] * 3)}, "body.scene.frame_tokens"),
     ("decision index", {"scene": _scene(), "options": {"decision": 400}}, "body.options.decision"),
     ("velocity length", {"scene": {**_scene(), "ego": {"velocity": [1.0]}}}, "body.scene.ego.velocity"),
+    # numbers that used to reach the model: a 500 (int64 overflow, or an answer JSON cannot hold)
+    # or nonsense physics answered 200
+    ("token id past int64", {"scene": _scene(frame_tokens=[[2**63] + [0] * 7] * 3)}, "body.scene.frame_tokens"),
+    ("speed 1e39", {"scene": {**_scene(), "ego": {"velocity": [1e39, 0.0]}}}, "body.scene.ego.velocity"),
+    ("speed -1e9", {"scene": {**_scene(), "ego": {"velocity": [-1e9, 0.0]}}}, "body.scene.ego.velocity"),
+    ("speed 71 m/s", {"scene": {**_scene(), "ego": {"velocity": [71.0, 0.0]}}}, "body.scene.ego.velocity"),
+    (
+        "acceleration 1e39",
+        {"scene": {**_scene(), "ego": {"velocity": [1.0, 0.0], "acceleration": [0.0, 1e39]}}},
+        "body.scene.ego.acceleration",
+    ),
+    ("yaw rate 10", {"scene": {**_scene(), "ego": {"velocity": [1.0, 0.0], "yaw_rate": 10.0}}}, "body.scene.ego"),
+    ("seed past 2^53", {"scene": _scene(), "options": {"seed": 2**53}}, "body.options.seed"),
 ]
+
+IMAGINE_CASES = [
+    ("accelerations 1e30", {"accelerations": [[1e30, 0.0]] * 40}, "body.actions.accelerations"),
+    ("trajectory 1 km out", {"trajectory": [[1000.0, 0.0]] * 40}, "body.actions.trajectory"),
+    ("token past int32", {"tokens": [2**31] * 40}, "body.actions.tokens"),
+]
+
+
+@pytest.mark.parametrize("name, actions, field", IMAGINE_CASES, ids=[c[0] for c in IMAGINE_CASES])
+def test_bad_imagine_actions(client, name, actions, field):
+    """Actions outside the physical ranges: 422 naming the field."""
+    r = _post(client, "/v1/imagine", {"scene": _scene(), "actions": actions})
+    assert r.status_code == 422, r.text
+    assert any(f.startswith(field) for f in _fields(r)), (field, r.text)
 
 
 @pytest.mark.parametrize("name, body, field", CASES, ids=[c[0] for c in CASES])

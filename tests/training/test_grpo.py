@@ -1,0 +1,157 @@
+"""GRPO post-training: advantages, clipping, the log-probability estimator, a toy reward, resuming."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from model_core import ModelConfig, PlanOptions, Scene, WorldActionModel, build_model, save_checkpoint
+from model_core.checkpoint import load_model
+from model_core.engine import generator
+from model_core.layouts import policy_layout
+from training import grpo
+from training.common import load_state
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    path = tmp_path_factory.mktemp("grpo") / "init"
+    save_checkpoint(build_model(ModelConfig.from_name("test"), seed=3), path)
+    return path
+
+
+def toy_states(cfg, n: int = 4) -> list[grpo.State]:
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(n):
+        v = np.array([8.0 + i, 0.0])
+        tokens = rng.integers(0, cfg.codebook_size, (cfg.n_context_frames, cfg.tokens_per_frame))
+        out.append(grpo.State(f"toy{i}", Scene(velocity=tuple(v), command="straight", frame_tokens=tokens), None, v))
+    return out
+
+
+def test_group_advantages_are_centred_within_each_group():
+    """A_i = R_i - the group's mean; normalised by the group's std, zero where a group agrees."""
+    r = torch.tensor([1.0, 0.0, 0.5, 0.5, 0.2, 0.2])
+    g = torch.tensor([0, 0, 0, 0, 1, 1])
+    assert torch.allclose(grpo.group_advantages(r, g), torch.tensor([0.5, -0.5, 0.0, 0.0, 0.0, 0.0]))
+    s = math.sqrt(2) / 2 * 0.5 * 2  # population std of (0.5, -0.5, 0, 0) is 0.3536
+    norm = grpo.group_advantages(r, g, normalise=True)
+    assert torch.allclose(norm, torch.tensor([0.5 / (s / 2), -0.5 / (s / 2), 0.0, 0.0, 0.0, 0.0]), atol=1e-5)
+
+
+def test_clipped_surrogate_takes_the_pessimistic_term():
+    """min(rho A, clip(rho) A) with eps 0.2, for ratios 1.5 and 0.5 and both signs of A."""
+    logp = torch.log(torch.tensor([1.5, 1.5, 0.5, 0.5]))
+    adv = torch.tensor([1.0, -1.0, 1.0, -1.0])
+    sur, clipped = grpo.clipped_surrogate(logp, torch.zeros(4), adv, 0.2)
+    assert torch.allclose(sur, torch.tensor([1.2, -1.5, 0.5, -0.8]))
+    assert clipped.tolist() == [True, False, False, True]
+
+
+def test_k3_kl_is_zero_at_the_reference_and_positive_elsewhere():
+    logp = torch.tensor([-1.0, -2.0, -0.5])
+    assert torch.equal(grpo.k3_kl(logp, logp), torch.zeros(3))
+    d = torch.tensor([0.3, -0.7, 1.2])
+    assert torch.allclose(grpo.k3_kl(logp, logp + d), torch.exp(d) - d - 1) and (grpo.k3_kl(logp, logp + d) > 0).all()
+
+
+def test_estimator_equals_the_engines_first_round(checkpoint):
+    """With every action position corrupted, the training forward's log-probabilities of given
+    tokens equal the log of the engine's round-1 distributions from the same noise (its cached
+    inference path), and the decision's those of the engine's decision head."""
+    cfg = ModelConfig.from_name("test")
+    model, _ = load_model(checkpoint, dtype=torch.float32)
+    engine = WorldActionModel(model)
+    (state,) = toy_states(cfg, 1)
+    decision, seed = 37, 5
+    (res,) = engine.plan([state.scene], PlanOptions(rounds=1, decision=decision, seed=seed, return_probabilities=True))
+    sample = res.samples[0]
+    noise = torch.randint(0, cfg.action_vocab, (cfg.n_action_tokens,), generator=generator(seed, "plan-noise", 0))
+    tokens = torch.as_tensor(np.random.default_rng(1).integers(0, cfg.action_vocab, cfg.n_action_tokens))
+    frames, ego, nav = grpo.scene_tensors([state.scene], cfg)
+    b = grpo.Batch(frames, ego, nav, torch.tensor([decision]), tokens[None].long())
+    with torch.no_grad():
+        per_token, logp_d = grpo.policy_logprobs(model, policy_layout(cfg), b, noise[None])
+    direct = np.log(sample.probabilities[np.arange(cfg.n_action_tokens), tokens.numpy()])
+    assert np.allclose(per_token[0].numpy(), direct, atol=1e-4)
+    assert abs(float(logp_d[0]) - math.log(sample.decision_probability)) < 1e-4
+
+
+def test_estimator_corrupts_a_causal_suffix():
+    tokens = torch.arange(40).repeat(50, 1)
+    inputs, mask = grpo.estimator_inputs(tokens, 3600, torch.Generator().manual_seed(0))
+    keep = (~mask).sum(-1)
+    assert torch.equal(inputs[~mask], tokens[~mask])  # the prefix is the sampled tokens
+    assert all(bool(mask[i, k:].all()) and not bool(mask[i, :k].any()) for i, k in enumerate(keep.tolist()))
+    assert keep.min() == 0 and keep.max() < 40 and mask.any(-1).all()
+
+
+def _final_lateral(trainer, states, seed=0):
+    """The sampled plans' mean lateral position at 4 s (m, left positive)."""
+    _, _, poses = grpo.plan_groups(trainer.engine, states, [False] * len(states), trainer.c, seed)
+    return float(poses[:, :, -1, 1].mean())
+
+
+def test_a_toy_reward_moves_the_sampled_plans(checkpoint):
+    """reward = -(lateral position at 4 s): a few GRPO steps move the sampled plans to the right."""
+    cfg = ModelConfig.from_name("test")
+    c = grpo.GRPOConfig(steps=20, follow=0.0, follow_steps=0, rounds=1, lr=1e-2, warmup=1, normalise=True, kl=0.0)
+    trainer = grpo.PostTrainer(checkpoint, c, reward=lambda s, p: -torch.tensor(p[:, :, -1, 1]).float())
+    states = toy_states(cfg)
+    before = np.mean([_final_lateral(trainer, states, k) for k in range(3)])
+    for _ in range(c.steps):
+        log = trainer.train_step(states)
+    after = np.mean([_final_lateral(trainer, states, k) for k in range(3)])
+    assert after < before - 2.0, (before, after)
+    assert log["reward"] > -before and 0.0 <= log["clip_frac"] <= 1.0
+
+
+def test_the_follow_term_makes_forced_decisions_steer(checkpoint):
+    """The decision-following term alone: plans under forced decisions (hard right braking to hard
+    left accelerating) move toward those decisions' coarse trajectories."""
+    cfg = ModelConfig.from_name("test")
+    c = grpo.GRPOConfig(steps=40, follow_steps=40, top_d=4, follow_decisions=4, lr=1e-2, warmup=1)
+    trainer = grpo.PostTrainer(checkpoint, c)
+    decisions = [0, 199, 200, 399]
+    fixed = torch.zeros(cfg.n_decisions)
+    fixed[decisions] = torch.tensor([0.4, 0.3, 0.2, 0.1])
+    trainer._decision_probs = lambda frames, ego, nav: fixed.expand(len(frames), -1)  # these are the top-D
+    states = toy_states(cfg)
+
+    def distance() -> float:
+        errs = []
+        for s in states:
+            res = trainer.engine.plan([s.scene] * 4, [PlanOptions(rounds=2, decision=d) for d in decisions])
+            coarse = trainer.engine.decisions.trajectories(float(np.hypot(*s.velocity)))
+            ends = [(r.samples[0].poses[-1, :2], coarse[d][-1, :2]) for r, d in zip(res, decisions, strict=True)]
+            errs += [np.linalg.norm(a - b) for a, b in ends]
+        return float(np.mean(errs))
+
+    before = distance()
+    for _ in range(c.steps):
+        trainer.train_step(states)
+    assert distance() < 0.85 * before
+
+
+def test_resuming_continues_the_same_run(checkpoint, tmp_path):
+    """Four steps in one go equal two, a save, a fresh trainer loading it, and two more."""
+    cfg = ModelConfig.from_name("test")
+    c = grpo.GRPOConfig(steps=4, follow_steps=1, group=4, rounds=1, states_per_step=2, follow_decisions=2)
+    states = toy_states(cfg, 2)
+    reward = lambda s, p: -torch.tensor(np.abs(p[:, :, -1, 1])).float()  # noqa: E731
+    a = grpo.PostTrainer(checkpoint, c, reward)
+    for _ in range(4):
+        a.train_step(states)
+    b = grpo.PostTrainer(checkpoint, c, reward)
+    for _ in range(2):
+        b.train_step(states)
+    b.save(tmp_path / "state.pt", {})
+    resumed = grpo.PostTrainer(checkpoint, c, reward)
+    resumed.load(load_state(tmp_path / "state.pt"))
+    for _ in range(2):
+        resumed.train_step(states)
+    assert resumed.step == a.step == 4
+    for k, v in a.trainable_state().items():
+        assert torch.allclose(v, resumed.trainable_state()[k], atol=1e-6), k

@@ -1,0 +1,591 @@
+"""Reward-guided post-training (paper section 3.2, "Post Training"): GRPO over the engine's own
+token-edit plans, rewarded by the scorer's PDMS, with decisions that steer the plans.
+
+    python -m training.grpo --init checkpoints/default --states data/grpo/states0 --run runs/grpo \\
+        --out runs/grpo/checkpoint
+
+States. Closed-loop states: the current model drives training seeds in highway-env and every
+second the simulator is forked (``dagger``'s fork logs: the model's last second, then the expert
+driving the copy 4 s on, the other cars driving on as they do); a state is the scene at the fork
+(context frames, ego motion, command) with what the scorer needs of the next 4 s (the other cars'
+boxes, the drivable raster, and the expert's path, against which progress is measured). Logged
+scenes (``--logs``) can be mixed in. With ``--refresh-every`` the current policy drives new
+training seeds every so often and its forks replace the oldest states (on-policy).
+
+Sampling. Per state a group of G plans from the engine's own token-edit planner, candidates drawn
+at ``--temperature``, in both of the paper's ways (a share ``--argmax-share`` of the states each
+step): G plans under the most probable decision, or G plans whose decisions are drawn from the
+top-D (decision-level groups). The plan scored is the one its final action tokens integrate to.
+
+Reward. PDMS of each plan against its state's future (``scoring.score``: NC, DAC, TTC, EP,
+comfort), minus ``--penalty`` for each of a collision and leaving the drivable area.
+
+Objective (the paper's equation). Advantages A_i = R_i - mean_j R_j within the state's group
+(divided by the group's standard deviation with ``--normalise``). For k in (actions, decision):
+mean_i min(rho_i^k A_i, clip(rho_i^k, 1 - eps, 1 + eps) A_i) - beta KL(pi^k || pi^k_ref), with
+rho^k = exp(log pi^k_theta - log pi^k_old) against the policy that sampled the group (the paper's
+equation writes pi_ref in the ratio; we clip against the sampling policy, as GRPO does, and keep the
+reference in the KL term). The action log-probability is the one-step reconstruction estimator
+(d1, Zhao et al.): the sampled tokens with a seeded causal suffix replaced by uniform noise, scored
+in one forward pass, log pi^A = mean over the corrupted positions h of log p(A_h | A_<h, noise, D, C);
+the same corruption serves theta, old and ref within an update. log pi^D = log p(D | C) at the
+decision query. KL: the k3 estimator per action token and for the decision. Reference: the frozen
+initial (stage-3) model.
+
+Decisions that steer. The stage-3 model ignores its decision token: its decision labels (the best
+coarse trajectory by PDMS) follow from the context, and the actions' target is the log whatever
+the decision, so nothing in training asks the actions to read it (forced decisions move the plans'
+4 s end points by about 1 m where their coarse trajectories spread 11 m). Here each state's
+decisions also get a decision-following term (``--follow``): the actions under a forced decision
+from the top-D, from a corrupted input as in training, against that decision's coarse trajectory
+(its path primitive driven at its speed profile, ``DecisionVocabulary.trajectories``). The first
+``--follow-steps`` steps train this term alone, so that decision-level groups differ from the start.
+
+LoRA (rank 16, the heads trainable) on the initial weights, bf16 autocast, AdamW, seeded and
+resumable (``<run>/grpo_state.pt``). Curves in ``<run>/grpo.jsonl`` (reward, advantage spread, KL,
+clip fraction, follow loss; every ``--eval-every`` steps the mean reward of the argmax plans on
+held-out states), plotted to ``<run>/grpo.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from model_core import PlanOptions, Scene, WorldActionModel, save_checkpoint
+from model_core.checkpoint import load_model
+from model_core.layouts import Special, nav_token, policy_layout
+
+from . import dagger
+from .common import RunLog, cosine_lr, load_state, save_state, seed_everything
+from .logs import Episode, SceneRecord, episodes, scene_at, split_seeds
+from .scoring import ScoringScene, score
+from .sim.driver import resized
+from .sim.env import SCENARIOS
+from .sim.record import log_meta
+from .train import LORA_ALPHA, LORA_RANK, LORA_TARGETS, add_lora, context_payloads, corrupt_suffix, forward, remove_lora
+
+
+@dataclass
+class GRPOConfig:
+    steps: int = 200
+    states_per_step: int = 6
+    group: int = 8  # G plans per state
+    argmax_share: float = 0.5  # states grouped under the argmax decision; the others decision-level
+    top_d: int = 16
+    temperature: float = 1.0
+    rounds: int = 3
+    clip: float = 0.2  # epsilon
+    kl: float = 0.04  # beta
+    penalty: float = 0.0  # subtracted per collision and per leaving the drivable area
+    normalise: bool = False  # advantages over the group's standard deviation
+    inner: int = 2  # updates per sampled batch
+    follow: float = 1.0  # weight of the decision-following term
+    follow_decisions: int = 4  # forced decisions per state in that term
+    follow_steps: int = 40  # steps of the decision-following term alone, first
+    lr: float = 2e-4
+    warmup: int = 10
+    seed: int = 0
+    eval_every: int = 20
+    refresh_every: int = 0  # 0: the given states only
+    refresh_episodes: int = 1  # per scenario
+
+
+# ----------------------------------------------------------------------------- states
+@dataclass
+class State:
+    """A scene to plan from, with the scorer's view of its next 4 s."""
+
+    name: str
+    scene: Scene  # frame tokens
+    scoring: ScoringScene
+    velocity: np.ndarray  # (2,) m/s, ego frame
+
+
+def state_from_record(engine: WorldActionModel, ep: Episode, rec: SceneRecord) -> State:
+    """Frames tokenised one at a time, as the closed loop does (``sim.driver.ModelDriver``)."""
+    frames = resized(ep.frames[rec.context_frames], engine.cfg)
+    tokens = np.concatenate([engine.encode_frames(f[None]) for f in frames])
+    scene = Scene(
+        velocity=tuple(rec.velocity),
+        acceleration=tuple(rec.acceleration),
+        yaw_rate=rec.yaw_rate,
+        command=rec.command,
+        frame_tokens=tokens,
+    )
+    return State(f"{rec.episode}@{rec.frame}", scene, ScoringScene.from_record(rec), np.asarray(rec.velocity))
+
+
+def fork_states(engine: WorldActionModel, root: str | Path) -> list[State]:
+    """One state per fork log under ``root`` (``dagger``'s layout): the scene where the expert takes over."""
+    out = []
+    for path in sorted(Path(root).glob("*/*.npz")):
+        if (rec := _first_record(ep := Episode.load(path), engine.cfg)) is not None:
+            out.append(state_from_record(engine, ep, rec))
+    return out
+
+
+def log_states(engine: WorldActionModel, root: str | Path, split: str = "train", every: int = 4) -> list[State]:
+    """Every ``every``-th scene of the clean logs of a split."""
+    out = []
+    for path in episodes(root, split):
+        ep = Episode.load(path)
+        if ep.meta.get("perturbed"):
+            continue
+        for f in range(0, len(ep.frame_steps), every):
+            if (rec := _record(ep, f, engine.cfg)) is not None:
+                out.append(state_from_record(engine, ep, rec))
+    return out
+
+
+def _record(ep: Episode, f: int, cfg) -> SceneRecord | None:
+    every = round(cfg.future_frame_interval_s / 0.5)
+    return scene_at(ep, f, cfg.n_context_frames, every, cfg.n_future_frames, cfg.n_action_tokens)
+
+
+def _first_record(ep: Episode, cfg) -> SceneRecord | None:
+    """A fork's scene: its first with a history and a future of the expert's."""
+    return next((r for f in range(len(ep.frame_steps)) if (r := _record(ep, f, cfg)) is not None), None)
+
+
+# ----------------------------------------------------------------------------- the objective
+def group_advantages(rewards: Tensor, groups: Tensor, normalise: bool = False, eps: float = 1e-6) -> Tensor:
+    """A_i = R_i - mean of R over i's group (``groups``: a group id per sample); with ``normalise``
+    divided by the group's standard deviation (population), zero where the group's rewards agree."""
+    n = int(groups.max()) + 1
+    count = torch.zeros(n, dtype=rewards.dtype).index_add_(0, groups, torch.ones_like(rewards))
+    mean = torch.zeros(n, dtype=rewards.dtype).index_add_(0, groups, rewards) / count
+    adv = rewards - mean[groups]
+    if normalise:
+        var = torch.zeros(n, dtype=rewards.dtype).index_add_(0, groups, adv**2) / count
+        std = var.sqrt()[groups]
+        adv = torch.where(std > eps, adv / std.clamp_min(eps), torch.zeros_like(adv))
+    return adv
+
+
+def clipped_surrogate(logp: Tensor, logp_old: Tensor, adv: Tensor, eps: float) -> tuple[Tensor, Tensor]:
+    """Per sample min(rho A, clip(rho, 1 - eps, 1 + eps) A), rho = exp(logp - logp_old); and
+    whether the clip was the smaller term (the clip fraction's numerator)."""
+    rho = torch.exp(logp - logp_old)
+    unclipped, clipped = rho * adv, rho.clamp(1 - eps, 1 + eps) * adv
+    return torch.minimum(unclipped, clipped), clipped < unclipped
+
+
+def k3_kl(logp: Tensor, logp_ref: Tensor) -> Tensor:
+    """The k3 estimator of KL(pi || pi_ref) at samples from pi: exp(d) - d - 1, d = logp_ref - logp (>= 0)."""
+    d = logp_ref - logp
+    return torch.exp(d) - d - 1
+
+
+@dataclass
+class Batch:
+    """Rows of policy sequences: one per sampled plan (or forced decision)."""
+
+    frames: Tensor  # (R, F * N) long
+    ego: Tensor  # (R, 5)
+    nav: Tensor  # (R,) token ids
+    decision: Tensor  # (R,)
+    tokens: Tensor  # (R, 40) the sampled action tokens
+
+    def rows(self, idx: Tensor) -> Batch:
+        return Batch(*(getattr(self, k)[idx] for k in ("frames", "ego", "nav", "decision", "tokens")))
+
+
+def scene_tensors(scenes: list[Scene], cfg) -> tuple[Tensor, Tensor, Tensor]:
+    """Frame tokens (B, F * N), ego states (B, ego_state_dim), navigation token ids (B,), as the engine's."""
+    frames = torch.stack([torch.as_tensor(np.asarray(s.frame_tokens)).long().reshape(-1) for s in scenes])
+    ego = torch.tensor([[*s.velocity, *s.acceleration, s.yaw_rate] for s in scenes], dtype=torch.float32)
+    nav = torch.tensor([nav_token(s.command) for s in scenes])
+    return frames, ego[:, : cfg.ego_state_dim], nav
+
+
+def estimator_inputs(tokens: Tensor, vocab: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
+    """The one-step reconstruction estimator's input: per row a causal suffix from a uniform
+    position k in [0, H) replaced by uniform noise; returns (input tokens, corrupted mask)."""
+    R, H = tokens.shape
+    keep = torch.randint(0, H, (R, 1), generator=gen)
+    hit = torch.arange(H)[None] >= keep
+    noise = torch.randint(0, vocab, (R, H), generator=gen)
+    return torch.where(hit, noise, tokens), hit
+
+
+def policy_logprobs(model, layout, b: Batch, inputs: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-token log p(A_h = tokens_h | inputs, D, C) (R, 40) and log p(D | C) (R,), fp32, one
+    forward pass of the policy sequence."""
+    p = context_payloads("policy", b.frames, b.ego, b.nav)
+    p["decision_query"] = torch.full((len(inputs), 1), int(Special.DECISION_QUERY))
+    p["decision"] = b.decision[:, None]
+    p["actions"] = inputs
+    h = forward(model, layout, p)
+    logp_a = F.log_softmax(model.logits(model.action_head, h[:, layout.span("actions")]), -1)
+    logp_d = F.log_softmax(model.logits(model.decision_head, h[:, layout.starts["decision_query"]]), -1)
+    return logp_a.gather(-1, b.tokens[..., None]).squeeze(-1), logp_d.gather(-1, b.decision[:, None]).squeeze(-1)
+
+
+def sequence_logprob(per_token: Tensor, mask: Tensor) -> Tensor:
+    """The mean over each row's corrupted positions: log pi^A (R,)."""
+    return (per_token * mask).sum(-1) / mask.sum(-1).clamp_min(1)
+
+
+def grpo_loss(
+    logp: tuple[Tensor, Tensor],
+    old: tuple[Tensor, Tensor],
+    ref: tuple[Tensor, Tensor],
+    mask: Tensor,
+    adv: Tensor,
+    clip: float,
+    beta: float,
+) -> tuple[Tensor, dict[str, float]]:
+    """The negative objective over samples (mean) for actions and decision, and its parts."""
+    (tok, dec), (tok_old, dec_old), (tok_ref, dec_ref) = logp, old, ref
+    sur_a, clipped_a = clipped_surrogate(sequence_logprob(tok, mask), sequence_logprob(tok_old, mask), adv, clip)
+    sur_d, clipped_d = clipped_surrogate(dec, dec_old, adv, clip)
+    kl_a = sequence_logprob(k3_kl(tok, tok_ref), mask)
+    kl_d = k3_kl(dec, dec_ref)
+    objective = sur_a + sur_d - beta * (kl_a + kl_d)
+    parts = {
+        "kl_actions": kl_a.mean().item(),
+        "kl_decision": kl_d.mean().item(),
+        "clip_frac": float(torch.cat([clipped_a, clipped_d]).float().mean()),
+    }
+    return -objective.mean(), parts
+
+
+# ----------------------------------------------------------------------------- decision following
+def follow_targets(engine: WorldActionModel, velocity: np.ndarray, decisions: list[int]) -> Tensor:
+    """The coarse trajectories of ``decisions`` at this speed as dense action-token targets (n, 40, V)."""
+    coarse = engine.decisions.trajectories(float(np.hypot(*velocity)))
+    acc = np.stack([engine.tokenizer.trajectory_to_accelerations(coarse[d], velocity) for d in decisions])
+    return engine.tokenizer.dense_labels(torch.from_numpy(acc)).float()
+
+
+def follow_loss(model, layout, b: Batch, targets: Tensor, gen: torch.Generator) -> Tensor:
+    """Soft cross-entropy of the actions under forced decisions against their coarse trajectories,
+    from the training corruption (a causal suffix, half of the rows fully corrupted)."""
+    hard = targets.argmax(-1)
+    inputs = corrupt_suffix(hard, targets.shape[-1], gen, full=0.5)
+    p = context_payloads("policy", b.frames, b.ego, b.nav)
+    p["decision_query"] = torch.full((len(hard), 1), int(Special.DECISION_QUERY))
+    p["decision"] = b.decision[:, None]
+    p["actions"] = inputs
+    h = forward(model, layout, p)
+    logits = model.logits(model.action_head, h[:, layout.span("actions")])
+    return -(targets * F.log_softmax(logits, -1)).sum(-1).mean()
+
+
+# ----------------------------------------------------------------------------- sampling and reward
+def plan_groups(engine: WorldActionModel, states: list[State], decision_level: list[bool], c: GRPOConfig, seed: int):
+    """G plans per state from the engine's planner; returns (decisions (S, G), tokens (S, G, 40),
+    poses (S, G, 40, 3)) where poses integrate the final tokens from the state's velocity."""
+    opts = [
+        PlanOptions(
+            rounds=c.rounds,
+            decision="sample" if dl else "argmax",
+            top_d=c.top_d,
+            n_samples=c.group,
+            temperature=c.temperature,
+            seed=seed * 1000 + i,
+        )
+        for i, dl in enumerate(decision_level)
+    ]
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        results = engine.plan([s.scene for s in states], opts)
+    decisions = torch.tensor([[x.decision_index for x in r.samples] for r in results])
+    tokens = torch.tensor(np.stack([[x.action_tokens for x in r.samples] for r in results])).long()
+    return decisions, tokens, token_poses(engine, tokens, states)
+
+
+def token_poses(engine: WorldActionModel, tokens: Tensor, states: list[State]) -> np.ndarray:
+    """(S, G, 40) action tokens -> (S, G, 40, 3) poses integrated from each state's velocity."""
+    S, G, H = tokens.shape
+    tok = engine.tokenizer
+    vel = torch.tensor(np.stack([s.velocity for s in states]), dtype=torch.float64).repeat_interleave(G, 0)
+    return tok.integrate(tok.prototypes[tokens.reshape(-1, H)], vel).reshape(S, G, H, 3).numpy()
+
+
+def rewards(states: list[State], poses: np.ndarray, penalty: float = 0.0) -> Tensor:
+    """PDMS of each plan (S, G) against its state, minus ``penalty`` per collision and per leaving the road."""
+    out = []
+    for s, p in zip(states, poses, strict=True):
+        sub = score(p, s.scoring)
+        out.append(sub["pdms"] - penalty * ((1 - sub["nc"]) + (1 - sub["dac"])))
+    return torch.tensor(np.stack(out), dtype=torch.float32)
+
+
+# ----------------------------------------------------------------------------- the run
+class PostTrainer:
+    """Holds the policy (LoRA on the initial weights), the frozen reference and the optimiser."""
+
+    def __init__(self, init: str | Path, c: GRPOConfig, reward: Callable | None = None) -> None:
+        """``reward(states, poses (S, G, 40, 3)) -> (S, G)``; default: ``rewards`` with ``c.penalty``."""
+        self.c = c
+        self.reward = reward or partial(rewards, penalty=c.penalty)
+        seed_everything(c.seed)
+        self.model, self.raw = load_model(init, dtype=torch.float32)
+        self.ref, _ = load_model(init, dtype=torch.float32)
+        self.ref.requires_grad_(False)
+        self.cfg = self.model.cfg
+        self.wrapped = add_lora(self.model, c.seed)
+        # the decision's own embedding learns too: the stage-3 actions never read it, and LoRA
+        # alone has to find one key among the context's hundreds
+        self.model.decision_embed.weight.requires_grad_(True)
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        self.opt = torch.optim.AdamW(self.params, lr=c.lr, betas=(0.9, 0.95), weight_decay=0.0)
+        self.layout = policy_layout(self.cfg)
+        self.engine = WorldActionModel(self.model)  # samples with the current weights
+        self.gen = torch.Generator().manual_seed(c.seed)
+        self.step = 0
+
+    # -- state
+    def trainable_state(self) -> dict[str, Tensor]:
+        return {k: v.detach().clone() for k, v in self.model.named_parameters() if v.requires_grad}
+
+    def save(self, path: Path, extra: dict) -> None:
+        save_state(
+            path,
+            model=self.trainable_state(),
+            opt=self.opt.state_dict(),
+            step=self.step,
+            gen=self.gen.get_state(),
+            **extra,
+        )
+
+    def load(self, st: dict) -> None:
+        missing = self.model.load_state_dict(st["model"], strict=False)
+        assert not missing.unexpected_keys, missing.unexpected_keys
+        self.opt.load_state_dict(st["opt"])
+        self.gen.set_state(st["gen"])
+        self.step = st["step"]
+
+    # -- one step
+    def train_step(self, states: list[State]) -> dict[str, float]:
+        """One update from these states: the decision-following term alone for the first
+        ``follow_steps`` steps, then groups sampled, rewarded and ``inner`` GRPO updates."""
+        c, n = self.c, len(states)
+        lr = cosine_lr(self.step, c.steps, c.lr, c.warmup)
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        frames, ego, nav = scene_tensors([s.scene for s in states], self.cfg)
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+            dprobs = self._decision_probs(frames, ego, nav)
+        pairs, follow_t = self._follow_rows(states, dprobs)
+        fb = Batch(frames[pairs[:, 0]], ego[pairs[:, 0]], nav[pairs[:, 0]], pairs[:, 1], pairs[:, 1:])  # no tokens
+        log: dict[str, float] = {"lr": lr}
+        if self.step < c.follow_steps:
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                fl = follow_loss(self.model, self.layout, fb, follow_t, self.gen)
+            self._update(c.follow * fl)
+            self.step += 1
+            return {**log, "follow": fl.item()}
+        decision_level = [bool(x >= c.argmax_share) for x in torch.rand(n, generator=self.gen)]
+        decisions, tokens, poses = plan_groups(self.engine, states, decision_level, c, self.step + c.seed * 7919)
+        R = self.reward(states, poses)  # (S, G)
+        rows = torch.arange(n).repeat_interleave(tokens.shape[1])  # a group per state
+        adv = group_advantages(R.flatten(), rows, c.normalise)
+        b = Batch(frames[rows], ego[rows], nav[rows], decisions.flatten(), tokens.flatten(0, 1))
+        inputs, mask = estimator_inputs(b.tokens, self.cfg.action_vocab, self.gen)
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+            old = policy_logprobs(self.model, self.layout, b, inputs)
+            ref = policy_logprobs(self.ref, self.layout, b, inputs)
+        old, ref = tuple(x.clone() for x in old), tuple(x.clone() for x in ref)  # out of inference mode
+        for _ in range(c.inner):
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                cur = policy_logprobs(self.model, self.layout, b, inputs)
+                loss, parts = grpo_loss(cur, old, ref, mask, adv, c.clip, c.kl)
+                if c.follow > 0:
+                    fl = follow_loss(self.model, self.layout, fb, follow_t, self.gen)
+                    loss = loss + c.follow * fl
+                    parts["follow"] = fl.item()
+            self._update(loss)
+        argmax_groups = R[[not d for d in decision_level]]
+        log.update(
+            parts,
+            reward=float(R.mean()),
+            reward_best=float(R.max(1).values.mean()),
+            reward_argmax_groups=float(argmax_groups.mean()) if len(argmax_groups) else math.nan,
+            adv_abs=float(adv.abs().mean()),
+            live=float((adv.abs() > 0).float().mean()),  # groups whose rewards all agree teach only the KL
+        )
+        self.step += 1
+        return log
+
+    def _update(self, loss: Tensor) -> None:
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.params, 1.0)
+        self.opt.step()
+
+    def _decision_probs(self, frames: Tensor, ego: Tensor, nav: Tensor) -> Tensor:
+        """p(D | C) (S, n_decisions) of the current policy."""
+        L = self.layout
+        p = context_payloads("policy", frames, ego, nav)
+        p["decision_query"] = torch.full((len(frames), 1), int(Special.DECISION_QUERY))
+        x = self.model.embed_segments(L, p, "task", "decision_query")
+        end = L.end_of("decision_query")
+        h = self.model.hidden(x, L.positions()[:, :end], L.mask()[:end, :end])
+        return torch.softmax(self.model.logits(self.model.decision_head, h[:, -1]), -1).float()
+
+    def _follow_rows(self, states: list[State], dprobs: Tensor) -> tuple[Tensor, Tensor]:
+        """(state, decision) rows for the decision-following term: ``follow_decisions`` decisions
+        per state drawn from its top-D without replacement, and their targets."""
+        c = self.c
+        rows, targets = [], []
+        for i, s in enumerate(states):
+            top = torch.topk(dprobs[i], c.top_d).indices
+            pick = top[torch.randperm(c.top_d, generator=self.gen)[: c.follow_decisions]].tolist()
+            rows += [(i, d) for d in pick]
+            targets.append(follow_targets(self.engine, s.velocity, pick))
+        return torch.tensor(rows), torch.cat(targets)
+
+    # -- evaluation and export
+    def held_out_reward(self, states: list[State]) -> float:
+        """Mean PDMS of the argmax plans (temperature 0), decoded as served, on these states."""
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+            results = self.engine.plan([s.scene for s in states], PlanOptions(rounds=self.c.rounds))
+        poses = np.stack([r.samples[0].poses for r in results])[:, None]
+        return float(rewards(states, poses).mean())
+
+    def export(self, out: Path, card: dict) -> Path:
+        """The post-trained checkpoint: the initial weights and the LoRA adapter (merged at load), bf16."""
+        adapter = remove_lora(self.model, self.wrapped)
+        try:
+            return save_checkpoint(
+                self.model,
+                out,
+                dtype=torch.bfloat16,
+                card=card,
+                adapter=adapter,
+                adapter_config={"rank": LORA_RANK, "alpha": LORA_ALPHA, "targets": list(LORA_TARGETS)},
+            )
+        finally:
+            self.wrapped = add_lora_back(self.model, self.wrapped)
+
+
+def add_lora_back(model, wrapped: dict) -> dict:
+    """Re-install adapters removed by ``remove_lora`` (after an export mid-run)."""
+    for name, lora in wrapped.items():
+        parent = model.get_submodule(name.rsplit(".", 2)[0])
+        setattr(parent, name.rsplit(".", 2)[1], lora)
+    return wrapped
+
+
+def refresh_states(engine: WorldActionModel, round_: int, episodes_per_scenario: int) -> list[State]:
+    """The current policy drives new training seeds in every scenario (``dagger.run_episode``,
+    a fork every second); its forks as states."""
+    out = []
+    seeds = split_seeds("train", episodes_per_scenario, 5000 + 100 * round_)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        for sc in SCENARIOS:
+            for seed in seeds:
+                forks, _ = dagger.run_episode(engine, sc, seed, 20.0, 1.0)
+                for fork in forks:
+                    fork.pop("step")
+                    ep = Episode(Path(f"{sc}-{seed:05d}"), log_meta(sc, seed), **fork)
+                    if (rec := _first_record(ep, engine.cfg)) is not None:
+                        out.append(state_from_record(engine, ep, rec))
+    return out
+
+
+def plot(run: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in (run / "grpo.jsonl").read_text().splitlines()]
+    keys = [("reward", "reward_best", "held_out_reward"), ("kl_actions", "kl_decision"), ("follow",), ("clip_frac",)]
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.5 * len(keys), 3.2))
+    for ax, ks in zip(axes, keys, strict=True):
+        for k in ks:
+            pts = [(r["step"], r[k]) for r in rows if k in r and r[k] == r[k]]
+            if pts:
+                ax.plot(*zip(*pts, strict=True), label=k, marker="." if k == "held_out_reward" else None)
+        ax.legend(fontsize=7)
+        ax.set_xlabel("step")
+    fig.tight_layout()
+    fig.savefig(run / "grpo.png", dpi=90)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--init", default="checkpoints/default", help="the stage-3 checkpoint: start and reference")
+    ap.add_argument("--states", nargs="*", default=[], help="fork-log directories (dagger's --out)")
+    ap.add_argument("--logs", default=None, help="also logged scenes of this log directory's training split")
+    ap.add_argument("--run", default="runs/grpo")
+    ap.add_argument("--out", default=None, help="write the post-trained checkpoint here")
+    ap.add_argument("--held-out", type=float, default=0.05, help="share of the states held out for the reward curve")
+    for f, v in asdict(GRPOConfig()).items():
+        flag = "--" + f.replace("_", "-")
+        if isinstance(v, bool):
+            ap.add_argument(flag, action="store_true", default=v)
+        else:
+            ap.add_argument(flag, type=type(v), default=v)
+    args = ap.parse_args(argv)
+    c = GRPOConfig(**{f: getattr(args, f) for f in asdict(GRPOConfig())})
+    run = Path(args.run)
+    run.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    trainer = PostTrainer(args.init, c)
+    states: list[State] = []
+    for root in args.states:
+        states += fork_states(trainer.engine, root)
+    if args.logs:
+        states += log_states(trainer.engine, args.logs)
+    if not states:
+        raise SystemExit("no states: give --states (fork logs) and/or --logs")
+    rng = np.random.default_rng(c.seed)
+    order = rng.permutation(len(states))
+    n_held = max(1, round(args.held_out * len(states)))
+    held = [states[i] for i in order[:n_held]]
+    pool = [states[i] for i in order[n_held:]]
+    print(f"{len(pool)} training states, {len(held)} held out")
+    state_path = run / "grpo_state.pt"
+    if (st := load_state(state_path)) is not None:
+        trainer.load(st)
+        print(f"resuming at step {trainer.step}")
+    log = RunLog(run, "grpo", c.steps)
+    (run / "grpo_config.json").write_text(json.dumps({**asdict(c), "init": args.init, "states": args.states}, indent=1))
+    if trainer.step == 0:
+        log.write(0, held_out_reward=trainer.held_out_reward(held))
+    while trainer.step < c.steps:
+        if (
+            c.refresh_every
+            and trainer.step >= c.follow_steps
+            and (trainer.step - c.follow_steps) % c.refresh_every == 0
+        ):
+            new = refresh_states(trainer.engine, (trainer.step - c.follow_steps) // c.refresh_every, c.refresh_episodes)
+            pool = pool[len(new) :] + new
+            print(f"refreshed {len(new)} states from the current policy")
+        pick = np.random.default_rng([c.seed, trainer.step]).choice(len(pool), c.states_per_step, replace=False)
+        t = time.time()
+        values = trainer.train_step([pool[i] for i in pick])
+        values["step_s"] = time.time() - t
+        if trainer.step % c.eval_every == 0 or trainer.step == c.steps:
+            values["held_out_reward"] = trainer.held_out_reward(held)
+            trainer.save(state_path, {})
+        log.write(trainer.step, **values)
+    plot(run)
+    if args.out:
+        card = {
+            "name": f"discrete-wam-{trainer.cfg.name}",
+            "trained": True,
+            "training": trainer.raw.get("card", {}).get("training", {}),
+            "post_training": {**asdict(c), "init": args.init, "states": args.states, "method": "grpo"},
+        }
+        trainer.export(Path(args.out), card)
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
