@@ -7,7 +7,7 @@ TORCH ?= torch==2.13.0
 TORCH_FLAGS ?=
 CHECKPOINT ?= checkpoints/default
 
-.PHONY: setup setup-train test serve checkpoint bench bench-paper bench-service data train dagger evaluate lint clean
+.PHONY: setup setup-train test serve checkpoint bench bench-paper bench-service data train dagger grpo evaluate lint clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -77,6 +77,15 @@ dagger: setup-train
 	mkdir -p $(DRUN) && cp $(RUN)/vq.safetensors $(RUN)/vq_eval.json $(RUN)/stage2.safetensors $(DRUN)/
 	$(PY) -m training.dataset --logs data/logs data/offsets data/leadbrake data/speeds data/dagger/1 --run $(DRUN) --splits train
 	$(PY) -m training.train --run $(DRUN) --stage 3 --steps 300 3000 1500 --mix 0.4 0.2 0.1 0.1 0.2 --full-noise 0.5 --out $(DRUN)/checkpoint
+# post-training (paper 3.2): the stage-3 model drives 10 training seeds per scenario, forked every
+# second (the GRPO states), then GRPO from it with the decision-following term (training/grpo.py)
+GRPO_INIT ?= $(RUN)/checkpoint
+GRPO_RUN ?= runs/grpo
+grpo: setup-train
+	$(PY) -m training.dagger --checkpoint $(GRPO_INIT) --out data/grpo/states0 --episodes 10 --first-seed 1000 \
+		--seconds 20 --fork-every 1.0
+	$(PY) -m training.grpo --init $(GRPO_INIT) --states data/grpo/states0 --run $(GRPO_RUN) --out $(GRPO_RUN)/checkpoint \
+		--steps 140 --follow-steps 40 --normalise --refresh-every 50 --refresh-episodes 1 --eval-every 20
 EVAL ?= $(RUN)
 evaluate: setup-train
 	$(PY) -m training.evaluate --checkpoint $(EVAL)/checkpoint --logs data/logs --run $(EVAL) --out $(EVAL)/eval
