@@ -30,7 +30,6 @@ SPEED_MAX_MPS = 70.0
 ACCEL_MAX_MPS2 = 15.0
 YAW_RATE_MAX_RADPS = 3.0
 EXTENT_MAX_M = 300.0
-HEADING_MAX_RAD = 6.3
 INT32_MAX = 2**31 - 1
 SEED_MAX = 2**53 - 1  # exact as a JSON number in every client
 
@@ -44,7 +43,6 @@ def bounded_pair(bound: float, unit: str):
 Velocity = bounded_pair(SPEED_MAX_MPS, "m/s")
 Acceleration = bounded_pair(ACCEL_MAX_MPS2, "m/s^2")
 Coordinate = Annotated[float, Field(ge=-EXTENT_MAX_M, le=EXTENT_MAX_M)]
-Heading = Annotated[float, Field(ge=-HEADING_MAX_RAD, le=HEADING_MAX_RAD)]
 TokenId = Annotated[int, Field(ge=0, le=INT32_MAX)]
 
 
@@ -86,7 +84,7 @@ class ActionsIn(BaseModel):
     car's own frame), or action tokens (40 ids)."""
 
     model_config = STRICT
-    trajectory: list[tuple[Coordinate, Coordinate] | tuple[Coordinate, Coordinate, Heading]] | None = Field(
+    trajectory: list[Annotated[list[Coordinate], Field(min_length=2, max_length=3)]] | None = Field(
         None, max_length=40, description=f"(x, y[, heading]) in m and rad; x and y within +-{EXTENT_MAX_M:g} m"
     )
     accelerations: list[Acceleration] | None = Field(None, max_length=40)
