@@ -17,6 +17,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from model_core import InputError, WorldActionModel
 
+from .auth import DOCS_PATHS, key_accepted, path_needs_key
 from .batcher import Batcher, DeadlineExceeded, QueueFull
 from .convert import FieldError
 from .metrics import Metrics
@@ -26,7 +27,7 @@ from .settings import Settings
 log = logging.getLogger("dwam.service")
 
 PROBES = ("/healthz", "/readyz", "/metrics")
-OPEN_PATHS = PROBES + ("/docs", "/redoc", "/openapi.json", "/docs/oauth2-redirect")
+OPEN_PATHS = PROBES + DOCS_PATHS  # answered while loading and draining
 REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
 
 
@@ -209,6 +210,11 @@ class ServiceMiddleware:
 
         m.in_flight.inc()
         try:
+            if path_needs_key(st.settings, path) and not key_accepted(st.settings, headers):
+                m.rejections.labels("unauthorized").inc()
+                body = error_body("unauthorized", "missing or wrong API key")
+                await _send_json(send_wrapper, 401, body, {"WWW-Authenticate": "Bearer"})
+                return
             if path not in OPEN_PATHS and (not st.ready or st.draining):
                 reason = "draining" if st.draining else "not_ready"
                 m.rejections.labels(reason).inc()

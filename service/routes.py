@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import secrets
 import time
 from typing import Annotated, Any
 
@@ -18,6 +17,7 @@ from schedulers import DEFAULT_SCHEDULER, REGISTRY
 
 from . import convert
 from .app import ServiceState
+from .auth import key_accepted
 from .batcher import DeadlineExceeded
 from .runner import KINDS, WorkItem
 from .schemas import (
@@ -38,16 +38,16 @@ State = Annotated[ServiceState, Depends(svc)]
 
 
 def require_api_key(request: Request, state: State) -> None:
-    key = state.settings.api_key
-    if key is None:
-        return
-    given = request.headers.get("x-api-key")
-    auth = request.headers.get("authorization", "")
-    if given is None and auth.lower().startswith("bearer "):
-        given = auth[7:]
-    if given is None or not secrets.compare_digest(given.encode(), key.get_secret_value().encode()):
+    headers = {k.lower(): v for k, v in request.headers.items()}
+    if not key_accepted(state.settings, headers):
         state.metrics.rejections.labels("unauthorized").inc()
         raise HTTPException(401, "missing or wrong API key", headers={"WWW-Authenticate": "Bearer"})
+
+
+def require_api_key_for_metrics(request: Request, state: State) -> None:
+    """``/metrics`` needs the key too, unless ``open_metrics``."""
+    if not state.settings.open_metrics:
+        require_api_key(request, state)
 
 
 probes = APIRouter(tags=["probes"])
@@ -212,7 +212,7 @@ async def readyz(state: State) -> Any:
     return {"status": "ready", "checkpoint": state.engine.checkpoint_id}
 
 
-@probes.get("/metrics")
+@probes.get("/metrics", dependencies=[Depends(require_api_key_for_metrics)])
 async def metrics(state: State) -> Response:
     """Prometheus exposition."""
     if state.batcher is not None:

@@ -35,6 +35,8 @@ class Settings(BaseSettings):
     drain_grace_s: float = Field(10.0, ge=0)
     api_key: SecretStr | None = None
     allow_remote_without_key: bool = False
+    open_metrics: bool = False  # with an API key set: /metrics answers without it
+    open_docs: bool = False  # with an API key set: /docs, /redoc and /openapi.json answer without it
     warmup: bool = True
 
     @model_validator(mode="after")

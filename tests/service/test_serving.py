@@ -113,7 +113,7 @@ def test_internal_error_is_a_500_without_details(checkpoint):
 
 
 def test_api_key_guards_model_routes_not_probes(checkpoint):
-    """With an API key every route but the probes needs it (Bearer or X-API-Key)."""
+    """With an API key every route but the liveness and readiness probes needs it (Bearer or X-API-Key)."""
     key = "k" * 24
     srv = start_server(checkpoint, api_key=key)
     try:
@@ -125,8 +125,23 @@ def test_api_key_guards_model_routes_not_probes(checkpoint):
         )
         assert ok.status_code == 200
         assert httpx.get(srv.url + "/v1/model", headers={"X-API-Key": key}).status_code == 200
-        for probe in ("/healthz", "/readyz", "/metrics"):
+        for probe in ("/healthz", "/readyz"):
             assert httpx.get(srv.url + probe).status_code == 200
+        for guarded in ("/metrics", "/openapi.json", "/docs", "/redoc", "/docs/oauth2-redirect"):
+            r = httpx.get(srv.url + guarded)
+            assert r.status_code == 401 and r.json()["error"]["message"] == "missing or wrong API key", guarded
+            assert httpx.get(srv.url + guarded, headers={"X-API-Key": key}).status_code == 200, guarded
+    finally:
+        srv.stop()
+
+
+def test_metrics_and_docs_open_by_setting(checkpoint):
+    """open_metrics and open_docs leave /metrics and the docs open with a key set; the model routes stay guarded."""
+    srv = start_server(checkpoint, api_key="k" * 24, open_metrics=True, open_docs=True)
+    try:
+        for path in ("/metrics", "/openapi.json", "/docs"):
+            assert httpx.get(srv.url + path).status_code == 200, path
+        assert _plan(srv.url).status_code == 401
     finally:
         srv.stop()
 
