@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model_core import WorldActionModel, load_checkpoint
+
 BRAKE_MPS2 = 0.5  # a scene brakes where its future's mean longitudinal acceleration is below minus this
 
 
@@ -18,6 +20,13 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
+
+
+def load_worker_engine(checkpoint: str, threads: int) -> WorldActionModel:
+    """A pool worker's engine: this many torch threads (the cores shared among the workers), seed 0."""
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    return load_checkpoint(checkpoint)
 
 
 def cosine_lr(step: int, total: int, peak: float, warmup: int) -> float:

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .common import load_worker_engine
 from .logs import DT, split_of, split_seeds
 from .sim.driver import drive, warmup_steps
 from .sim.env import SCENARIOS
@@ -47,14 +48,8 @@ _engine = None
 
 
 def _init_worker(checkpoint: str, threads: int) -> None:
-    import torch
-
-    from model_core import load_checkpoint
-
     global _engine
-    torch.set_num_threads(threads)
-    torch.manual_seed(0)
-    _engine = load_checkpoint(checkpoint)
+    _engine = load_worker_engine(checkpoint, threads)
 
 
 def run_episode(

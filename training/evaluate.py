@@ -42,7 +42,7 @@ from scipy.stats import spearmanr
 
 from model_core import Actions, EditOptions, LateralShift, PlanOptions, Scene, load_checkpoint
 
-from .common import BRAKE_MPS2
+from .common import BRAKE_MPS2, load_worker_engine
 from .logs import Episode, episodes, scene_at, split_seeds
 from .scoring import ScoringScene, arc_length, score
 from .sim.driver import POLICIES, drive, resized
@@ -210,9 +210,7 @@ _worker_engine = None
 
 def _init_worker(checkpoint: str, threads: int) -> None:
     global _worker_engine
-    torch.set_num_threads(threads)
-    torch.manual_seed(0)
-    _worker_engine = load_checkpoint(checkpoint)
+    _worker_engine = load_worker_engine(checkpoint, threads)
 
 
 def _drive_job(job: tuple[str, str, int]) -> dict:

@@ -11,6 +11,7 @@ from model_core.checkpoint import load_model
 from model_core.engine import generator
 from model_core.layouts import policy_layout
 from training import grpo
+from training import grpo_objective as objective
 from training.common import load_state
 
 
@@ -35,9 +36,9 @@ def test_group_advantages_are_centred_within_each_group():
     """A_i = R_i - the group's mean; normalised by the group's std, zero where a group agrees."""
     r = torch.tensor([1.0, 0.0, 0.5, 0.5, 0.2, 0.2])
     g = torch.tensor([0, 0, 0, 0, 1, 1])
-    assert torch.allclose(grpo.group_advantages(r, g), torch.tensor([0.5, -0.5, 0.0, 0.0, 0.0, 0.0]))
+    assert torch.allclose(objective.group_advantages(r, g), torch.tensor([0.5, -0.5, 0.0, 0.0, 0.0, 0.0]))
     s = math.sqrt(2) / 2 * 0.5 * 2  # population std of (0.5, -0.5, 0, 0) is 0.3536
-    norm = grpo.group_advantages(r, g, normalise=True)
+    norm = objective.group_advantages(r, g, normalise=True)
     assert torch.allclose(norm, torch.tensor([0.5 / (s / 2), -0.5 / (s / 2), 0.0, 0.0, 0.0, 0.0]), atol=1e-5)
 
 
@@ -45,16 +46,19 @@ def test_clipped_surrogate_takes_the_pessimistic_term():
     """min(rho A, clip(rho) A) with eps 0.2, for ratios 1.5 and 0.5 and both signs of A."""
     logp = torch.log(torch.tensor([1.5, 1.5, 0.5, 0.5]))
     adv = torch.tensor([1.0, -1.0, 1.0, -1.0])
-    sur, clipped = grpo.clipped_surrogate(logp, torch.zeros(4), adv, 0.2)
+    sur, clipped = objective.clipped_surrogate(logp, torch.zeros(4), adv, 0.2)
     assert torch.allclose(sur, torch.tensor([1.2, -1.5, 0.5, -0.8]))
     assert clipped.tolist() == [True, False, False, True]
 
 
 def test_k3_kl_is_zero_at_the_reference_and_positive_elsewhere():
     logp = torch.tensor([-1.0, -2.0, -0.5])
-    assert torch.equal(grpo.k3_kl(logp, logp), torch.zeros(3))
+    assert torch.equal(objective.k3_kl(logp, logp), torch.zeros(3))
     d = torch.tensor([0.3, -0.7, 1.2])
-    assert torch.allclose(grpo.k3_kl(logp, logp + d), torch.exp(d) - d - 1) and (grpo.k3_kl(logp, logp + d) > 0).all()
+    assert (
+        torch.allclose(objective.k3_kl(logp, logp + d), torch.exp(d) - d - 1)
+        and (objective.k3_kl(logp, logp + d) > 0).all()
+    )
 
 
 def test_estimator_equals_the_engines_first_round(checkpoint):
@@ -70,10 +74,10 @@ def test_estimator_equals_the_engines_first_round(checkpoint):
     sample = res.samples[0]
     noise = torch.randint(0, cfg.action_vocab, (cfg.n_action_tokens,), generator=generator(seed, "plan-noise", 0))
     tokens = torch.as_tensor(np.random.default_rng(1).integers(0, cfg.action_vocab, cfg.n_action_tokens))
-    frames, ego, nav = grpo.scene_tensors([state.scene], cfg)
-    b = grpo.Batch(frames, ego, nav, torch.tensor([decision]), tokens[None].long())
+    frames, ego, nav = objective.scene_tensors([state.scene], cfg)
+    b = objective.Batch(frames, ego, nav, torch.tensor([decision]), tokens[None].long())
     with torch.no_grad():
-        per_token, logp_d = grpo.policy_logprobs(model, policy_layout(cfg), b, noise[None])
+        per_token, logp_d = objective.policy_logprobs(model, policy_layout(cfg), b, noise[None])
     direct = np.log(sample.probabilities[np.arange(cfg.n_action_tokens), tokens.numpy()])
     assert np.allclose(per_token[0].numpy(), direct, atol=1e-4)
     assert abs(float(logp_d[0]) - math.log(sample.decision_probability)) < 1e-4
@@ -81,7 +85,7 @@ def test_estimator_equals_the_engines_first_round(checkpoint):
 
 def test_estimator_corrupts_a_causal_suffix():
     tokens = torch.arange(40).repeat(50, 1)
-    inputs, mask = grpo.estimator_inputs(tokens, 3600, torch.Generator().manual_seed(0))
+    inputs, mask = objective.estimator_inputs(tokens, 3600, torch.Generator().manual_seed(0))
     keep = (~mask).sum(-1)
     assert torch.equal(inputs[~mask], tokens[~mask])  # the prefix is the sampled tokens
     assert all(bool(mask[i, k:].all()) and not bool(mask[i, :k].any()) for i, k in enumerate(keep.tolist()))
