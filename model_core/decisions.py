@@ -75,6 +75,16 @@ class DecisionVocabulary:
         x, y = chord * np.cos(half), chord * np.sin(half)
         return np.stack([x, y, k * arc], axis=-1).reshape(self.size, self.n_steps, 3)
 
+    def accelerations(self, speed: float) -> np.ndarray:
+        """The controls of every decision's coarse trajectory at this speed: (size, n_steps, 2)
+        a_x (its speed profile's acceleration while the speed stays above zero) and a_y (speed^2
+        times its path's curvature), m/s^2 in the car's own frame, unclipped."""
+        t = self.dt * np.arange(self.n_steps)
+        v = np.maximum(0.0, speed + self.longitudinal_accels[:, None] * t[None])  # (n_lon, n_steps)
+        ax = np.where(v > 0, self.longitudinal_accels[:, None], 0.0)
+        ay = self.curvatures[:, None, None] * v[None] ** 2  # (n_lat, n_lon, n_steps)
+        return np.stack([np.broadcast_to(ax, ay.shape), ay], axis=-1).reshape(self.size, self.n_steps, 2)
+
     def label(self, scorer: Callable[[np.ndarray], np.ndarray], speed: float) -> tuple[int, np.ndarray]:
         """Winner-take-all: score every decision's coarse trajectory, return (argmax, scores)."""
         scores = np.asarray(scorer(self.trajectories(speed)), dtype=np.float64)

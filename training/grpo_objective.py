@@ -127,9 +127,9 @@ def grpo_loss(
 
 
 def follow_targets(engine: WorldActionModel, velocity: np.ndarray, decisions: list[int]) -> Tensor:
-    """The coarse trajectories of ``decisions`` at this speed as dense action-token targets (n, 40, V)."""
-    coarse = engine.decisions.trajectories(float(np.hypot(*velocity)))
-    acc = np.stack([engine.tokenizer.trajectory_to_accelerations(coarse[d], velocity) for d in decisions])
+    """The controls of ``decisions``' coarse trajectories at this speed (``DecisionVocabulary.
+    accelerations``, clipped to the action grid) as dense action-token targets (n, 40, V)."""
+    acc = engine.decisions.accelerations(float(np.hypot(*velocity)))[decisions]
     return engine.tokenizer.dense_labels(torch.from_numpy(acc)).float()
 
 

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
+import torch
 
-from model_core import DecisionVocabulary, ModelConfig
+from model_core import ActionTokenizer, DecisionVocabulary, ModelConfig
 
 
 @pytest.fixture(scope="module")
@@ -60,3 +61,16 @@ def test_top_d(vocab):
         vocab.top_d(scores, 0)
     with pytest.raises(ValueError, match="decision index"):
         vocab.meaning(400)
+
+
+def test_accelerations_integrate_to_the_coarse_trajectories(vocab):
+    """A decision's controls, integrated by the action tokenizer from the speed, drive its coarse
+    trajectory where they stay inside the action grid (within 1 m at 4 s: the integrator's 0.1 s
+    steps against the exact arc)."""
+    tok = ActionTokenizer(ModelConfig.from_name("test"))
+    acc = vocab.accelerations(10.0)
+    inside = np.flatnonzero((np.abs(acc) <= 4.0).all(axis=(1, 2)))
+    assert len(inside) > 100
+    poses = tok.integrate(torch.from_numpy(acc[inside]), torch.tensor([[10.0, 0.0]] * len(inside))).numpy()
+    err = np.linalg.norm(poses[..., :2] - vocab.trajectories(10.0)[inside][..., :2], axis=-1)
+    assert err.max() < 1.0 and err.mean() < 0.3, (err.max(), err.mean())
