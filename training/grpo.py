@@ -257,7 +257,7 @@ class PostTrainer:
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
             dprobs = self._decision_probs(frames, ego, nav)
         pairs, follow_t = self._follow_rows(states, dprobs)
-        fb = Batch(frames[pairs[:, 0]], ego[pairs[:, 0]], nav[pairs[:, 0]], pairs[:, 1], pairs[:, 1:])  # no tokens
+        fb = Batch(frames[pairs[:, 0]], ego[pairs[:, 0]], nav[pairs[:, 0]], pairs[:, 1], follow_t.argmax(-1))
         log: dict[str, float] = {"lr": lr}
         if self.step < c.follow_steps:
             with torch.autocast("cpu", dtype=torch.bfloat16):

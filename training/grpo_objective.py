@@ -84,14 +84,19 @@ def estimator_inputs(tokens: Tensor, vocab: int, gen: torch.Generator) -> tuple[
     return torch.where(hit, noise, tokens), hit
 
 
-def policy_logprobs(model, layout, b: Batch, inputs: Tensor) -> tuple[Tensor, Tensor]:
-    """Per-token log p(A_h = tokens_h | inputs, D, C) (R, 40) and log p(D | C) (R,), fp32, one
-    forward pass of the policy sequence."""
+def policy_hidden(model, layout, b: Batch, inputs: Tensor) -> Tensor:
+    """Hidden states (R, T, d) of the policy sequences of these rows with ``inputs`` as the action block."""
     p = context_payloads("policy", b.frames, b.ego, b.nav)
     p["decision_query"] = torch.full((len(inputs), 1), int(Special.DECISION_QUERY))
     p["decision"] = b.decision[:, None]
     p["actions"] = inputs
-    h = forward(model, layout, p)
+    return forward(model, layout, p)
+
+
+def policy_logprobs(model, layout, b: Batch, inputs: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-token log p(A_h = tokens_h | inputs, D, C) (R, 40) and log p(D | C) (R,), fp32, one
+    forward pass of the policy sequence."""
+    h = policy_hidden(model, layout, b, inputs)
     logp_a = F.log_softmax(model.logits(model.action_head, h[:, layout.span("actions")]), -1)
     logp_d = F.log_softmax(model.logits(model.decision_head, h[:, layout.starts["decision_query"]]), -1)
     return logp_a.gather(-1, b.tokens[..., None]).squeeze(-1), logp_d.gather(-1, b.decision[:, None]).squeeze(-1)
@@ -134,14 +139,10 @@ def follow_targets(engine: WorldActionModel, velocity: np.ndarray, decisions: li
 
 
 def follow_loss(model, layout, b: Batch, targets: Tensor, gen: torch.Generator) -> Tensor:
-    """Soft cross-entropy of the actions under forced decisions against their coarse trajectories,
-    from the training corruption (a causal suffix, half of the rows fully corrupted)."""
-    hard = targets.argmax(-1)
-    inputs = corrupt_suffix(hard, targets.shape[-1], gen, full=0.5)
-    p = context_payloads("policy", b.frames, b.ego, b.nav)
-    p["decision_query"] = torch.full((len(hard), 1), int(Special.DECISION_QUERY))
-    p["decision"] = b.decision[:, None]
-    p["actions"] = inputs
-    h = forward(model, layout, p)
+    """Soft cross-entropy of the actions under forced decisions (``b.tokens``: the targets' most
+    probable tokens) against their coarse trajectories' controls ``targets`` (R, 40, V), from the
+    training corruption (a causal suffix, half of the rows fully corrupted)."""
+    inputs = corrupt_suffix(b.tokens, targets.shape[-1], gen, full=0.5)
+    h = policy_hidden(model, layout, b, inputs)
     logits = model.logits(model.action_head, h[:, layout.span("actions")])
     return -(targets * F.log_softmax(logits, -1)).sum(-1).mean()
