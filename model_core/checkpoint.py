@@ -124,13 +124,22 @@ def read_config(path: str | Path) -> tuple[ModelConfig, dict]:
         raw = json.loads(cfile.read_text())
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{cfile}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    if not isinstance(raw, dict):
+        raise CheckpointError(f"{cfile}: must be a JSON object")
+    version = raw.get("format_version")
+    if version != CONFIG_VERSION or isinstance(version, bool):
+        raise CheckpointError(f"{cfile}: format_version: {version!r} is not a known version (this build reads {CONFIG_VERSION})")
     preset = raw.get("preset")
     if preset is not None and preset not in PRESETS:
-        raise CheckpointError(f"{cfile}: unknown preset {preset!r}; known presets: {sorted(PRESETS)}")
+        raise CheckpointError(f"{cfile}: preset: unknown {preset!r}; known presets: {sorted(PRESETS)}")
+    if not isinstance(raw.get("card", {}), dict):
+        raise CheckpointError(f"{cfile}: card: must be an object")
+    if "model" not in raw:
+        raise CheckpointError(f"{cfile}: model: missing")
     try:
         cfg = ModelConfig.from_dict(raw["model"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{cfile}: invalid model config: {e}") from None
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{cfile}: model: {e}") from None
     return cfg, raw
 
 
@@ -246,7 +255,11 @@ def load_model(
             state[key] = t
     missing = sorted(set(expected) - set(state))
     if missing:
-        raise CheckpointError(f"{path}: weights missing for {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+        files = ", ".join(str(path / f) for f in _weight_files(path, listed))
+        raise CheckpointError(
+            f"{files}: no weights for {missing[:5]}{' ...' if len(missing) > 5 else ''}, "
+            f"which {path / CONFIG_FILE} asks for"
+        )
     if (path / ADAPTER_WEIGHTS).is_file():
         if ADAPTER_WEIGHTS not in listed:
             raise CheckpointError(f"{path / ADAPTER_WEIGHTS}: adapter is not in the manifest")

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
+import typing
 from dataclasses import dataclass
 from typing import Any
 
@@ -143,10 +145,21 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> ModelConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
+        """A config from its ``to_dict`` form: every field present and of its type, none unknown;
+        ValueError names the field."""
+        if not isinstance(values, dict):
+            raise ValueError("must be an object of config fields")
+        hints = typing.get_type_hints(cls)
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(values) - set(names))
         if unknown:
             raise ValueError(f"unknown model config fields: {unknown}")
+        missing = [n for n in names if n not in values]
+        if missing:
+            raise ValueError(f"missing model config fields: {missing}")
+        for n in names:
+            if not _of_type(values[n], hints[n]):
+                raise ValueError(f"{n}: must be {_type_name(hints[n])}, got {values[n]!r}")
         return cls(**values)
 
     @classmethod
@@ -154,6 +167,41 @@ class ModelConfig:
         if name not in PRESETS:
             raise ValueError(f"unknown model preset {name!r}; known presets: {sorted(PRESETS)}")
         return cls(name=name, **PRESETS[name])
+
+
+def _of_type(value: Any, hint: Any) -> bool:
+    """Whether a JSON value fits a config field's annotation (int, float, str, optional, tuples)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_of_type(value, a) for a in args)
+    if hint is type(None):
+        return value is None
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_of_type(v, args[0]) for v in value)
+        return len(value) == len(args) and all(_of_type(v, a) for v, a in zip(value, args, strict=True))
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    return isinstance(value, hint)
+
+
+def _type_name(hint: Any) -> str:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in args)
+    if hint is type(None):
+        return "null"
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_type_name(args[0])}"
+        return f"a list of {len(args)} ({', '.join(_type_name(a) for a in args)})"
+    return {int: "an integer", float: "a number", str: "a string", bool: "true or false"}.get(hint, str(hint))
 
 
 PRESETS: dict[str, dict[str, Any]] = {

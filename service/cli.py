@@ -289,6 +289,9 @@ def main(argv: list[str] | None = None) -> int:
     from .loadtest import add_arguments
 
     add_arguments(lt)
+    ap.add_argument("--debug", action="store_true", help="full tracebacks instead of one-line errors")
+    for p in sub.choices.values():  # after the command too: dwam serve --debug
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     handlers = {
@@ -300,7 +303,16 @@ def main(argv: list[str] | None = None) -> int:
         "example-scene": example_scene,
         "loadtest": loadtest,
     }
-    return handlers[args.command](args)
+    try:
+        return handlers[args.command](args)
+    except Exception as e:  # noqa: BLE001 - one line for the user; --debug for the traceback
+        if args.debug:
+            raise
+        from model_core import CheckpointError
+
+        what = str(e) if isinstance(e, CheckpointError) else f"{type(e).__name__}: {e}"
+        print(f"dwam {args.command}: {what} (--debug for the traceback)", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

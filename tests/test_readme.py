@@ -40,3 +40,29 @@ def test_cli_example_from_the_readme(tmp_path):
     bad.write_text(json.dumps({"scene": {"frame_tokens": [[0] * 8] * 3, "ego": {"velocity": [1.0]}}}))
     r = subprocess.run([*run, "plan", str(bad), "--checkpoint", str(ck)], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 2 and "velocity" in r.stderr
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    """A bad checkpoint is one line naming the file and the field; --debug gives the traceback."""
+    ck = tmp_path / "ck"
+    save_checkpoint(build_model(ModelConfig.from_name("test")), ck)
+    raw = json.loads((ck / "config.json").read_text())
+    raw["model"]["n_layers"] = "six"
+    (ck / "config.json").write_text(json.dumps(raw))
+    run = [sys.executable, "-m", "service.cli"]
+    r = subprocess.run(
+        [*run, "example-scene", "--checkpoint", str(ck), "--out", str(tmp_path / "s.json")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "config.json: model: n_layers: must be an integer" in lines[0]
+    r = subprocess.run(
+        [*run, "example-scene", "--checkpoint", str(ck), "--out", str(tmp_path / "s.json"), "--debug"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode != 0 and "Traceback" in r.stderr

@@ -254,11 +254,13 @@ class PostTrainer:
         for g in self.opt.param_groups:
             g["lr"] = lr
         frames, ego, nav = scene_tensors([s.scene for s in states], self.cfg)
-        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-            dprobs = self._decision_probs(frames, ego, nav)
-        pairs, follow_t = self._follow_rows(states, dprobs)
-        fb = Batch(frames[pairs[:, 0]], ego[pairs[:, 0]], nav[pairs[:, 0]], pairs[:, 1], follow_t.argmax(-1))
         log: dict[str, float] = {"lr": lr}
+        following = c.follow > 0 or self.step < c.follow_steps
+        if following:
+            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+                dprobs = self._decision_probs(frames, ego, nav)
+            pairs, follow_t = self._follow_rows(states, dprobs)
+            fb = Batch(frames[pairs[:, 0]], ego[pairs[:, 0]], nav[pairs[:, 0]], pairs[:, 1], follow_t.argmax(-1))
         if self.step < c.follow_steps:
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 fl = follow_loss(self.model, self.layout, fb, follow_t, self.gen)

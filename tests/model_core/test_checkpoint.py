@@ -93,7 +93,46 @@ def test_unknown_preset_is_named(tmp_path, model):
     raw["preset"] = "paper-7b"
     (d / "config.json").write_text(json.dumps(raw))
     _rewrite_manifest(d)
-    with pytest.raises(CheckpointError, match="config.json: unknown preset 'paper-7b'"):
+    with pytest.raises(CheckpointError, match="config.json: preset: unknown 'paper-7b'"):
+        load_model(d)
+
+
+def _edit_config(d, edit):
+    raw = json.loads((d / "config.json").read_text())
+    edit(raw)
+    (d / "config.json").write_text(json.dumps(raw))
+    _rewrite_manifest(d)
+
+
+CONFIG_CASES = [
+    ("unknown version", lambda r: r.update(format_version=99), r"config.json: format_version: 99 is not a known"),
+    ("no version", lambda r: r.pop("format_version"), r"config.json: format_version: None is not a known"),
+    ("field missing", lambda r: r["model"].pop("d_model"), r"config.json: model: missing .*\['d_model'\]"),
+    ("wrong type", lambda r: r["model"].update(n_layers="six"), r"config.json: model: n_layers: must be an integer"),
+    ("bool for int", lambda r: r["model"].update(n_heads=True), r"config.json: model: n_heads: must be an integer"),
+    ("tuple length", lambda r: r["model"].update(mrope_section=[4, 2]), r"model: mrope_section: must be a list of 3"),
+    ("no model", lambda r: r.pop("model"), r"config.json: model: missing"),
+    ("model not an object", lambda r: r.update(model=[1]), r"config.json: model: must be an object"),
+]
+
+
+@pytest.mark.parametrize("edit,match", [c[1:] for c in CONFIG_CASES], ids=[c[0] for c in CONFIG_CASES])
+def test_config_is_validated(tmp_path, model, edit, match):
+    """config.json is checked field by field (known format version, every field present and of its
+    type) before any weight is read; the error names the file and the field."""
+    d = tmp_path / "ck"
+    save_checkpoint(model, d)
+    _edit_config(d, edit)
+    with pytest.raises(CheckpointError, match=match):
+        load_model(d)
+
+
+def test_config_wider_than_weights_names_the_file(tmp_path, model):
+    """A config asking for more layers than the weights hold names the weight file and config.json."""
+    d = tmp_path / "ck"
+    save_checkpoint(model, d)
+    _edit_config(d, lambda r: r["model"].update(n_layers=r["model"]["n_layers"] + 1))
+    with pytest.raises(CheckpointError, match=r"model.safetensors: no weights for .* which .*config.json asks for"):
         load_model(d)
 
 
