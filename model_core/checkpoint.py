@@ -128,7 +128,9 @@ def read_config(path: str | Path) -> tuple[ModelConfig, dict]:
         raise CheckpointError(f"{cfile}: must be a JSON object")
     version = raw.get("format_version")
     if version != CONFIG_VERSION or isinstance(version, bool):
-        raise CheckpointError(f"{cfile}: format_version: {version!r} is not a known version (this build reads {CONFIG_VERSION})")
+        raise CheckpointError(
+            f"{cfile}: format_version: {version!r} is not a known version (this build reads {CONFIG_VERSION})"
+        )
     preset = raw.get("preset")
     if preset is not None and preset not in PRESETS:
         raise CheckpointError(f"{cfile}: preset: unknown {preset!r}; known presets: {sorted(PRESETS)}")

@@ -3,49 +3,37 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import re
 import time
 import uuid
 from contextlib import asynccontextmanager
-from dataclasses import dataclass, field
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from model_core import InputError, WorldActionModel
+from model_core import InputError
+from model_core.checkpoint import read_config
 
-from .auth import DOCS_PATHS, key_accepted, path_needs_key
+from .auth import DOCS_ASSETS, DOCS_PATHS, key_accepted, path_needs_key
 from .batcher import Batcher, DeadlineExceeded, QueueFull
 from .convert import FieldError
 from .metrics import Metrics
+from .openapi import install_openapi
+from .routes import router
 from .runner import KINDS, ModelRunner
 from .settings import Settings
+from .state import ServiceState
 
 log = logging.getLogger("dwam.service")
 
 PROBES = ("/healthz", "/readyz", "/metrics")
 OPEN_PATHS = PROBES + DOCS_PATHS  # answered while loading and draining
 REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
-
-
-@dataclass
-class ServiceState:
-    settings: Settings
-    runner: ModelRunner
-    metrics: Metrics
-    batcher: Batcher | None = None
-    ready: bool = False
-    draining: bool = False
-    load_error: str | None = None
-    tasks: list = field(default_factory=list)
-
-    @property
-    def engine(self) -> WorldActionModel:
-        assert self.runner.engine is not None
-        return self.runner.engine
 
 
 def create_app(settings: Settings | None = None, runner: ModelRunner | None = None) -> FastAPI:
@@ -71,17 +59,18 @@ def create_app(settings: Settings | None = None, runner: ModelRunner | None = No
             state.draining = True
             await batcher.stop()
 
-    app = FastAPI(
+    app: FastAPI = FastAPIOffline(  # Swagger UI and ReDoc from the package's own assets, not a CDN
         title="discrete-wam",
         version="0.1.0",
         summary="Discrete-WAM world-policy model: plans, imagined futures and counterfactual surprise",
         lifespan=lifespan,
+        static_url=DOCS_ASSETS.rstrip("/"),
     )
     app.state.svc = state
     _register_errors(app)
-    from .routes import router
-
     app.include_router(router)
+    cfg, _ = read_config(runner.checkpoint)
+    install_openapi(app, cfg, settings)
     app.add_middleware(ServiceMiddleware, state=state)  # type: ignore[arg-type]
     return app
 
@@ -161,17 +150,21 @@ def _register_errors(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException):
-        kinds = {401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 413: "payload_too_large"}
         return JSONResponse(
-            error_body(kinds.get(exc.status_code, "http_error"), str(exc.detail)),
+            error_body(HTTP_KINDS.get(exc.status_code, "http_error"), str(exc.detail)),
             status_code=exc.status_code,
             headers=getattr(exc, "headers", None),
         )
 
-    @app.exception_handler(Exception)
-    async def _internal(request: Request, exc: Exception):
-        log.exception("internal error on %s", request.url.path)
-        return JSONResponse(error_body("internal", "internal error"), status_code=500)
+
+HTTP_KINDS = {
+    400: "invalid_request",
+    401: "unauthorized",
+    404: "not_found",
+    405: "method_not_allowed",
+    408: "request_timeout",
+    413: "payload_too_large",
+}
 
 
 # ----------------------------------------------------------------------------- middleware
@@ -180,8 +173,14 @@ class BodyTooLarge(StarletteHTTPException):
         super().__init__(413, f"request body is over the limit of {limit} bytes")
 
 
+class BodyTooSlow(StarletteHTTPException):
+    def __init__(self, timeout_s: float) -> None:
+        super().__init__(408, f"the request body stalled for over {timeout_s:g} s", headers={"Connection": "close"})
+
+
 class ServiceMiddleware:
-    """Request ids, Server-Timing, body-size limit, readiness gate and metrics, as plain ASGI."""
+    """Request ids, Server-Timing, header and body limits, the readiness gate, metrics, and a JSON
+    500 (with the request id, the connection kept) for anything unhandled, as plain ASGI."""
 
     def __init__(self, app, state: ServiceState) -> None:
         self.app, self.state = app, state
@@ -196,7 +195,7 @@ class ServiceMiddleware:
         rid = rid if REQUEST_ID.match(rid) else uuid.uuid4().hex
         scope.setdefault("state", {})["request_id"] = rid
         path = scope.get("path", "")
-        status_holder = {"status": 500}
+        status_holder: dict = {"status": None}
 
         async def send_wrapper(message):
             if message["type"] == "http.response.start":
@@ -210,12 +209,18 @@ class ServiceMiddleware:
 
         m.in_flight.inc()
         try:
+            header_bytes = sum(len(k) + len(v) + 4 for k, v in scope.get("headers", []))
+            if header_bytes > st.settings.max_header_bytes:
+                m.rejections.labels("headers_too_large").inc()
+                msg = f"the headers are over the limit of {st.settings.max_header_bytes} bytes"
+                await _send_json(send_wrapper, 431, error_body("http_error", msg), {"Connection": "close"})
+                return
             if path_needs_key(st.settings, path) and not key_accepted(st.settings, headers):
                 m.rejections.labels("unauthorized").inc()
                 body = error_body("unauthorized", "missing or wrong API key")
                 await _send_json(send_wrapper, 401, body, {"WWW-Authenticate": "Bearer"})
                 return
-            if path not in OPEN_PATHS and (not st.ready or st.draining):
+            if path not in OPEN_PATHS and not path.startswith(DOCS_ASSETS) and (not st.ready or st.draining):
                 reason = "draining" if st.draining else "not_ready"
                 m.rejections.labels(reason).inc()
                 msg = "the server is shutting down" if st.draining else "the model is still loading"
@@ -231,30 +236,41 @@ class ServiceMiddleware:
                     error_body("payload_too_large", f"request body is over the limit of {limit} bytes"),
                 )
                 return
-            received = 0
+            received, body_done, timeout_s = 0, False, st.settings.body_timeout_s
 
             async def receive_limited():
-                nonlocal received
-                message = await receive()
+                nonlocal received, body_done
+                if body_done:  # the body is in: what follows is a disconnect, however late
+                    return await receive()
+                try:
+                    message = await asyncio.wait_for(receive(), timeout_s)
+                except TimeoutError:
+                    m.rejections.labels("body_timeout").inc()
+                    raise BodyTooSlow(timeout_s) from None
                 if message["type"] == "http.request":
                     received += len(message.get("body", b""))
+                    body_done = not message.get("more_body", False)
                     if received > limit:
                         m.rejections.labels("body_too_large").inc()
                         raise BodyTooLarge(limit)
                 return message
 
-            await self.app(scope, receive_limited, send_wrapper)
+            try:
+                await self.app(scope, receive_limited, send_wrapper)
+            except Exception:
+                log.exception("internal error on %s (request %s)", path, rid)
+                if status_holder["status"] is not None:
+                    raise  # the answer has started: nothing to do but drop the connection
+                await _send_json(send_wrapper, 500, error_body("internal", "internal error"))
         finally:
             m.in_flight.dec()
             route = scope.get("route")
             template = getattr(route, "path", None) or "unmatched"
-            m.requests.labels(template, scope.get("method", ""), str(status_holder["status"])).inc()
+            m.requests.labels(template, scope.get("method", ""), str(status_holder["status"] or 500)).inc()
             m.request_seconds.labels(template).observe(time.perf_counter() - start)
 
 
 async def _send_json(send, status: int, body: dict, headers: dict | None = None) -> None:
-    import json
-
     data = json.dumps(body).encode()
     hdrs = [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode())]
     hdrs += [(k.lower().encode(), v.encode()) for k, v in (headers or {}).items()]

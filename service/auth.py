@@ -8,6 +8,7 @@ import secrets
 from .settings import Settings
 
 DOCS_PATHS = ("/docs", "/redoc", "/openapi.json", "/docs/oauth2-redirect")
+DOCS_ASSETS = "/docs/assets/"  # the docs pages' scripts and styles: public, never need the key
 
 
 def key_accepted(settings: Settings, headers: dict[str, str]) -> bool:

@@ -47,12 +47,12 @@ def _settings(args):
 
 
 def serve(args) -> int:
-    import uvicorn
     from pydantic import ValidationError
 
     from model_core.checkpoint import CheckpointError, read_config, verify_manifest
 
     from .app import create_app
+    from .server import DrainingServer, uvicorn_config
 
     try:
         settings = _settings(args)
@@ -67,23 +67,7 @@ def serve(args) -> int:
         print(f"dwam serve: {e}{hint}", file=sys.stderr)
         return 2
     app = create_app(settings)
-    config = uvicorn.Config(
-        app,
-        host=settings.host,
-        port=settings.port,
-        log_level=args.log_level,
-        timeout_graceful_shutdown=int(settings.drain_grace_s) or None,
-        access_log=False,
-    )
-
-    class DrainingServer(uvicorn.Server):
-        def handle_exit(self, sig, frame) -> None:
-            app.state.svc.draining = True  # readiness goes 503 and new requests are refused at once
-            super().handle_exit(sig, frame)
-            # a drained shutdown is a clean exit (0), not a death by the signal uvicorn would re-raise
-            self._captured_signals.clear()
-
-    DrainingServer(config).run()
+    DrainingServer(uvicorn_config(app, settings, log_level=args.log_level), app.state.svc).run()
     return 0
 
 

@@ -16,18 +16,52 @@ from model_core.engine import MAX_ROUNDS
 from schedulers import DEFAULT_SCHEDULER, REGISTRY
 
 from . import convert
-from .app import ServiceState
 from .auth import key_accepted
 from .batcher import DeadlineExceeded
 from .runner import KINDS, WorkItem
 from .schemas import (
+    ErrorResponse,
+    HealthResponse,
     ImagineRequest,
     ImagineResponse,
+    ModelInfoResponse,
     PlanRequest,
     PlanResponse,
+    ReadyResponse,
     SurpriseRequest,
     SurpriseResponse,
 )
+from .state import ServiceState
+
+# every status a route can answer besides 200, and when (the OpenAPI's "responses")
+ERRORS = {
+    400: "the body could not be read (not UTF-8)",
+    401: "the API key is missing or wrong (only with DWAM_API_KEY set)",
+    408: "the request's body did not arrive in time (body_timeout_s)",
+    413: "the body is over max_body_bytes",
+    422: "the request is invalid; error.fields names each bad field",
+    429: "the queue is full; retry after Retry-After seconds",
+    431: "the headers are over max_header_bytes",
+    500: "an internal error (logged with the request id)",
+    503: "the model is loading or the server is shutting down; retry after Retry-After seconds",
+    504: "the deadline passed before the answer started",
+}
+RETRY_AFTER = {"Retry-After": {"description": "seconds to wait before retrying", "schema": {"type": "integer"}}}
+
+
+class PrometheusText(Response):
+    media_type = CONTENT_TYPE_LATEST
+
+
+def errors(*codes: int) -> dict:
+    return {
+        c: {"model": ErrorResponse, "description": ERRORS[c], **({"headers": RETRY_AFTER} if c in (429, 503) else {})}
+        for c in codes
+    }
+
+
+MODEL_ERRORS = errors(400, 401, 408, 413, 422, 429, 431, 500, 503, 504)
+INFO_ERRORS = errors(401, 431, 500, 503)
 
 
 def svc(request: Request) -> ServiceState:
@@ -69,11 +103,11 @@ async def _run_items(request: Request, state: State, items: list[WorkItem], dead
         if gathered in done:
             results = gathered.result()
         elif watcher in done:
-            gathered.cancel()
+            _abandon(gathered)
             state.metrics.rejections.labels("client_gone").inc()
             raise HTTPException(499, "client closed the request")
         else:
-            gathered.cancel()
+            _abandon(gathered)
             raise DeadlineExceeded()
     finally:
         watcher.cancel()
@@ -81,6 +115,12 @@ async def _run_items(request: Request, state: State, items: list[WorkItem], dead
     compute_ms = max(r[2] for r in results) * 1e3
     request.state.server_timing = {"queue": queue_ms, "compute": compute_ms}
     return [(r[0], {"queue_ms": round(queue_ms, 3), "compute_ms": round(compute_ms, 3)}) for r in results]
+
+
+def _abandon(fut: asyncio.Future) -> None:
+    """Cancel work nobody waits for any more, and retrieve its outcome (no "never retrieved" noise)."""
+    fut.cancel()
+    fut.add_done_callback(lambda f: f.cancelled() or f.exception())
 
 
 async def _wait_disconnect(request: Request) -> None:
@@ -101,7 +141,7 @@ async def _scenes(state: ServiceState, scenes: list, fields: list[str]) -> list:
 
 
 # ----------------------------------------------------------------------------- routes
-@v1.post("/plan", response_model=PlanResponse)
+@v1.post("/plan", response_model=PlanResponse, responses=MODEL_ERRORS)
 async def plan(body: PlanRequest, request: Request, state: State) -> Any:
     """Plan a 4 s ego trajectory for each scene: a decision token, then 40 action tokens edited
     in parallel for up to ``options.rounds`` rounds. Poses are ego-frame (x forward, y left,
@@ -129,7 +169,7 @@ async def plan(body: PlanRequest, request: Request, state: State) -> Any:
     return JSONResponse({"model": _model_id(state), "results": out, "timings": results[0][1]})
 
 
-@v1.post("/imagine", response_model=ImagineResponse)
+@v1.post("/imagine", response_model=ImagineResponse, responses=MODEL_ERRORS)
 async def imagine(body: ImagineRequest, request: Request, state: State) -> Any:
     """Imagine the future camera frames (``n_future_frames``, at ``frame_times_s``) that the
     given actions would lead to, or the model's own plan when ``actions`` is omitted."""
@@ -142,16 +182,15 @@ async def imagine(body: ImagineRequest, request: Request, state: State) -> Any:
     return JSONResponse({"model": _model_id(state), **out, "timings": timings})
 
 
-@v1.post("/surprise", response_model=SurpriseResponse)
+@v1.post("/surprise", response_model=SurpriseResponse, responses=MODEL_ERRORS)
 async def surprise(body: SurpriseRequest, request: Request, state: State) -> Any:
     """Surprise S = KL(p(V_future | A, C) || p(V_future | A~, C)) of each counterfactual action
     sequence (and each lateral offset of the factual trajectory), in nats, per future frame and
     overall; riskiest first."""
-    n = len(body.counterfactuals) + len(body.lateral_offsets)
-    if n > state.settings.max_counterfactuals:
-        raise convert.FieldError(
-            "body.counterfactuals", f"at most {state.settings.max_counterfactuals} counterfactuals and offsets together"
-        )
+    limit = state.settings.max_counterfactuals
+    for name in ("counterfactuals", "lateral_offsets"):
+        if len(getattr(body, name)) > limit:
+            raise convert.FieldError(f"body.{name}", f"at most {limit}")
     (scene,) = await _scenes(state, [body.scene], ["body.scene"])
     eng = state.engine
     cfs = convert.counterfactual_list(body.counterfactuals, body.lateral_offsets, "body.counterfactuals", eng, scene)
@@ -162,7 +201,7 @@ async def surprise(body: SurpriseRequest, request: Request, state: State) -> Any
     return JSONResponse({"model": _model_id(state), **out, "timings": timings})
 
 
-@v1.get("/model")
+@v1.get("/model", response_model=ModelInfoResponse, responses=INFO_ERRORS)
 async def model_info(state: State) -> Any:
     """The loaded model: config, presets, schedulers with their parameter schemas, limits."""
     eng, s = state.engine, state.settings
@@ -193,13 +232,17 @@ async def model_info(state: State) -> Any:
     }
 
 
-@probes.get("/healthz")
+@probes.get("/healthz", response_model=HealthResponse)
 async def healthz() -> dict:
     """The process is alive."""
     return {"status": "ok"}
 
 
-@probes.get("/readyz")
+@probes.get(
+    "/readyz",
+    response_model=ReadyResponse,
+    responses={503: {"model": ReadyResponse, "description": "loading, failed or draining"}},
+)
 async def readyz(state: State) -> Any:
     """200 once the weights are loaded and warmed up; 503 while loading, after a failed load
     and while draining."""
@@ -212,13 +255,21 @@ async def readyz(state: State) -> Any:
     return {"status": "ready", "checkpoint": state.engine.checkpoint_id}
 
 
-@probes.get("/metrics", dependencies=[Depends(require_api_key_for_metrics)])
+@probes.get(
+    "/metrics",
+    dependencies=[Depends(require_api_key_for_metrics)],
+    response_class=PrometheusText,
+    responses={
+        200: {"content": {CONTENT_TYPE_LATEST: {"schema": {"type": "string"}}}, "description": "Prometheus text"},
+        **errors(401, 431, 500),
+    },
+)
 async def metrics(state: State) -> Response:
     """Prometheus exposition."""
     if state.batcher is not None:
         for kind in KINDS:
             state.metrics.queue_depth.labels(kind).set(state.batcher.depth(kind))
-    return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+    return PrometheusText(generate_latest(state.metrics.registry))
 
 
 router = APIRouter()

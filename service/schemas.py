@@ -6,19 +6,53 @@ seconds, radians, m/s, m/s^2. Poses are at 0.1 .. 4.0 s (10 Hz) and, for NAVSIM,
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from model_core.engine import MAX_ROUNDS, MAX_SAMPLES
 from schedulers import DEFAULT_SCHEDULER, REGISTRY, make_scheduler
 
 STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+CLOSED = ConfigDict(extra="forbid")  # answers: exactly the documented fields
 
 
-def strict_with_example(example: dict) -> ConfigDict:
-    """The strict config, with a request example for the OpenAPI document."""
-    return ConfigDict(**STRICT, json_schema_extra={"examples": [example]})
+def contract(*, example: dict | None = None, exactly_one: tuple[str, ...] = (), nonempty_one: tuple[str, ...] = ()):
+    """The strict config, with the rules a validator enforces written into the JSON schema so that
+    clients and fuzzers see them: ``exactly_one`` fields (give one, never null: ``oneOf`` of
+    ``required``), ``nonempty_one`` lists (at least one of them non-empty: ``anyOf``)."""
+
+    def extra(schema: dict, cls) -> None:
+        for name in exactly_one + nonempty_one:
+            prop = schema["properties"][name]
+            alts = [a for a in prop.pop("anyOf", []) if a.get("type") != "null"]
+            if len(alts) == 1:
+                prop.update(alts[0])
+            elif alts:
+                prop["anyOf"] = alts
+            if prop.get("default", 0) is None:
+                del prop["default"]
+        if exactly_one:
+            schema["oneOf"] = [{"required": [n]} for n in exactly_one]
+        if nonempty_one:
+            schema["anyOf"] = [{"required": [n], "properties": {n: {"minItems": 1}}} for n in nonempty_one]
+        if example is not None:
+            schema["examples"] = [example]
+
+    return ConfigDict(**STRICT, json_schema_extra=extra)
+
+
+def refuse_null(v):
+    """For ``exactly_one`` fields: an explicit null is refused (the schema has no null there)."""
+    if v is None:
+        raise ValueError("must not be null; omit the field instead")
+    return v
+
+
+def check_exactly_one(model: BaseModel, names: tuple[str, ...]) -> None:
+    if sum(n in model.model_fields_set for n in names) != 1:
+        raise ValueError(f"give exactly one of {', '.join(names)}")
 
 
 EXAMPLE_SCENE = {"frame_tokens": [[0] * 128] * 3, "ego": {"velocity": [12.0, 0.0]}, "command": "straight"}
@@ -34,6 +68,17 @@ INT32_MAX = 2**31 - 1
 SEED_MAX = 2**53 - 1  # exact as a JSON number in every client
 
 
+def integral(v):
+    """JSON has one number type: 3.0 is the integer 3 (as JSON Schema's "integer" says); 3.5, "3"
+    and true are not integers."""
+    if isinstance(v, float) and v.is_integer():
+        return int(v)
+    return v
+
+
+Int = Annotated[int, BeforeValidator(integral)]
+
+
 def bounded_pair(bound: float, unit: str):
     """Two numbers, each within [-bound, bound]."""
     value = Annotated[float, Field(ge=-bound, le=bound, description=unit)]
@@ -42,11 +87,21 @@ def bounded_pair(bound: float, unit: str):
 
 Velocity = bounded_pair(SPEED_MAX_MPS, "m/s")
 Acceleration = bounded_pair(ACCEL_MAX_MPS2, "m/s^2")
-Coordinate = Annotated[float, Field(ge=-EXTENT_MAX_M, le=EXTENT_MAX_M)]
-TokenId = Annotated[int, Field(ge=0, le=INT32_MAX)]
+Coordinate = Annotated[float, Field(ge=-EXTENT_MAX_M, le=EXTENT_MAX_M, description="m (or rad for a heading)")]
+TokenId = Annotated[int, Field(ge=0, le=INT32_MAX, description="token id"), BeforeValidator(integral)]
+DEADLINE = Field(
+    None,
+    gt=0,
+    le=600_000,
+    description="ms from arrival by which the answer must have started; otherwise 504 (default: the "
+    "server's default_deadline_ms)",
+)
+LATERAL_OFFSET_MAX_M = 15.0
 
 
 class Ego(BaseModel):
+    """The ego's motion now, in its own frame (x forward, y left)."""
+
     model_config = STRICT
     velocity: Velocity = Field(description=f"(vx, vy) in m/s, ego frame; each within +-{SPEED_MAX_MPS:g}")
     acceleration: Acceleration = Field(
@@ -57,7 +112,7 @@ class Ego(BaseModel):
         0.0,
         ge=-YAW_RATE_MAX_RADPS,
         le=YAW_RATE_MAX_RADPS,
-        description="rad/s, counter-clockwise positive",
+        description=f"rad/s, counter-clockwise positive; within +-{YAW_RATE_MAX_RADPS:g}",
     )
 
 
@@ -65,16 +120,23 @@ class SceneIn(BaseModel):
     """A scene: the camera history (oldest first, the current frame last) as base64 PNG/JPEG,
     or the VQ tokens of those frames; the ego state; a navigation command (NAVSIM order)."""
 
-    model_config = STRICT
-    frames: list[Annotated[str, Field(max_length=12_000_000)]] | None = Field(None, max_length=16)
-    frame_tokens: list[Annotated[list[TokenId], Field(max_length=4096)]] | None = Field(None, max_length=16)
-    ego: Ego
-    command: Literal["left", "straight", "right", "unknown"] = "unknown"
+    model_config = contract(exactly_one=("frames", "frame_tokens"))
+    frames: list[Annotated[str, Field(max_length=12_000_000, description="base64 PNG or JPEG")]] | None = Field(
+        None, max_length=16, description="the context frames, oldest first, as base64 PNG or JPEG (RGB)"
+    )
+    frame_tokens: list[Annotated[list[TokenId], Field(max_length=4096)]] | None = Field(
+        None, max_length=16, description="the context frames' VQ token ids, oldest first, one row per frame"
+    )
+    ego: Ego = Field(description="the ego's motion now")
+    command: Literal["left", "straight", "right", "unknown"] = Field(
+        "unknown", description="the navigation command (NAVSIM's driving command)"
+    )
+
+    refuse_null_ = field_validator("frames", "frame_tokens", mode="before")(refuse_null)
 
     @model_validator(mode="after")
     def _one_source(self) -> SceneIn:
-        if (self.frames is None) == (self.frame_tokens is None):
-            raise ValueError("give exactly one of frames or frame_tokens")
+        check_exactly_one(self, ("frames", "frame_tokens"))
         return self
 
 
@@ -83,28 +145,62 @@ class ActionsIn(BaseModel):
     0.5 s; rows (x, y) or (x, y, heading)), accelerations (40 rows of a_x, a_y in m/s^2, the
     car's own frame), or action tokens (40 ids)."""
 
-    model_config = STRICT
+    model_config = contract(exactly_one=("trajectory", "accelerations", "tokens"))
     trajectory: list[Annotated[list[Coordinate], Field(min_length=2, max_length=3)]] | None = Field(
-        None, max_length=40, description=f"(x, y[, heading]) in m and rad; x and y within +-{EXTENT_MAX_M:g} m"
+        None,
+        max_length=40,
+        description=f"40 poses at 0.1 .. 4.0 s or 8 at 0.5 .. 4.0 s, rows (x, y[, heading]) in m and rad, "
+        f"ego frame; x and y within +-{EXTENT_MAX_M:g} m",
     )
-    accelerations: list[Acceleration] | None = Field(None, max_length=40)
-    tokens: list[TokenId] | None = Field(None, max_length=40)
+    accelerations: list[Acceleration] | None = Field(
+        None, max_length=40, description="40 rows (a_x, a_y) in m/s^2, the car's own frame, at 10 Hz"
+    )
+    tokens: list[TokenId] | None = Field(None, max_length=40, description="40 action token ids (see GET /v1/model)")
+
+    refuse_null_ = field_validator("trajectory", "accelerations", "tokens", mode="before")(refuse_null)
 
     @model_validator(mode="after")
     def _one_kind(self) -> ActionsIn:
-        if sum(x is not None for x in (self.trajectory, self.accelerations, self.tokens)) != 1:
-            raise ValueError("give exactly one of trajectory, accelerations or tokens")
+        check_exactly_one(self, ("trajectory", "accelerations", "tokens"))
         return self
+
+
+def scheduler_variants(schema: dict, cls) -> None:
+    """Each scheduler's own parameters (names, types, bounds) as an ``anyOf`` of variants, so the
+    schema says which ``scheduler_params`` go with which ``scheduler``."""
+    default = cls.model_fields["scheduler"].default
+    variants = []
+    for name, sched in sorted(REGISTRY.items()):
+        params = {}
+        for p, spec in sched.parameters().items():
+            params[p] = {"type": spec["type"], "description": f"default {spec['default']}"}
+            if spec["minimum"] is not None and math.isfinite(spec["minimum"]):
+                params[p]["minimum"] = spec["minimum"]
+            if spec["maximum"] is not None and math.isfinite(spec["maximum"]):
+                params[p]["maximum"] = spec["maximum"]
+        variant: dict = {
+            "properties": {
+                "scheduler": {"const": name},
+                "scheduler_params": {"type": "object", "properties": params, "additionalProperties": False},
+            }
+        }
+        if name != default:
+            variant["required"] = ["scheduler"]
+        variants.append(variant)
+    schema["anyOf"] = variants
+    schema["properties"]["scheduler"]["enum"] = sorted(REGISTRY)
 
 
 class EditIn(BaseModel):
     """Editing options: a scheduler from ``GET /v1/model`` with its parameters, rounds, seed."""
 
-    model_config = STRICT
-    scheduler: str = DEFAULT_SCHEDULER
-    scheduler_params: dict[str, float | int] = Field(default_factory=dict, max_length=8)
-    rounds: int = Field(3, ge=1, le=MAX_ROUNDS)
-    seed: int = Field(0, ge=0, le=SEED_MAX)
+    model_config = ConfigDict(**STRICT, json_schema_extra=scheduler_variants)
+    scheduler: str = Field(DEFAULT_SCHEDULER, description="which tokens each editing round replaces")
+    scheduler_params: dict[str, float | int] = Field(
+        default_factory=dict, max_length=8, description="the scheduler's parameters (GET /v1/model lists them)"
+    )
+    rounds: Int = Field(3, ge=1, le=MAX_ROUNDS, description="editing rounds at most (a scheduler may stop earlier)")
+    seed: Int = Field(0, ge=0, le=SEED_MAX, description="seed of the initial noise and of any sampling")
 
     @field_validator("scheduler")
     @classmethod
@@ -123,44 +219,58 @@ class EditIn(BaseModel):
 
 
 class VisualEditIn(EditIn):
-    scheduler: str = "full_replace"
-    rounds: int = Field(1, ge=1, le=MAX_ROUNDS)
+    """Editing options of the future frames' visual tokens."""
+
+    scheduler: str = Field("full_replace", description="which tokens each editing round replaces")
+    rounds: Int = Field(1, ge=1, le=MAX_ROUNDS, description="editing rounds at most")
 
 
 class PlanOptionsIn(EditIn):
-    decision: Literal["argmax", "sample"] | TokenId = Field(
-        "argmax", description="argmax, sample from the top-D, or a decision index (see GET /v1/model)"
+    """Planning options: the editing options, and how the decision and the candidates are chosen."""
+
+    decision: (
+        Literal["argmax", "sample"]
+        | Annotated[int, Field(ge=0, le=INT32_MAX, description="decision index"), BeforeValidator(integral)]
+    ) = Field("argmax", description="argmax, sample from the top-D, or a decision index (see GET /v1/model)")
+    top_d: Annotated[int, Field(ge=1, le=INT32_MAX), BeforeValidator(integral)] | None = Field(
+        None, description="decisions kept for sampling and for decision_topk (default: the model's)"
     )
-    top_d: int | None = Field(None, ge=1, le=INT32_MAX)
-    n_samples: int = Field(1, ge=1, le=MAX_SAMPLES)
-    decoding: Literal["expectation", "mode_aware"] = "expectation"
+    n_samples: Int = Field(1, ge=1, le=MAX_SAMPLES, description="trajectories per scene")
+    decoding: Literal["expectation", "mode_aware"] = Field(
+        "expectation", description="how a token's distribution becomes a control: its mean, or its main mode's"
+    )
     temperature: float = Field(0.0, ge=0.0, le=10.0, description="0: argmax candidates; >0: sampled")
 
 
 class PlanInclude(BaseModel):
+    """Optional parts of a plan's answer."""
+
     model_config = STRICT
-    tokens: bool = False
-    round_stats: bool = True
+    tokens: bool = Field(False, description="the 40 action token ids")
+    round_stats: bool = Field(True, description="per editing round: accept ratio, confidences, entropy")
     probabilities: bool = Field(False, description="per token, the 8 most probable action tokens")
 
 
 class PlanRequest(BaseModel):
-    model_config = strict_with_example(
-        {
-            "scene": EXAMPLE_SCENE,
-            "options": {"scheduler": "replace_confidence", "rounds": 3, "seed": 7},
-        }
+    """One scene (``scene``) or several (``scenes``) to plan from."""
+
+    model_config = contract(
+        example={"scene": EXAMPLE_SCENE, "options": {"scheduler": "replace_confidence", "rounds": 3, "seed": 7}},
+        exactly_one=("scene", "scenes"),
     )
-    scene: SceneIn | None = None
-    scenes: list[SceneIn] | None = Field(None, min_length=1, max_length=1024)
-    options: PlanOptionsIn = Field(default_factory=PlanOptionsIn)
-    include: PlanInclude = Field(default_factory=PlanInclude)
-    deadline_ms: float | None = Field(None, gt=0, le=600_000)
+    scene: SceneIn | None = Field(None, description="one scene")
+    scenes: list[SceneIn] | None = Field(
+        None, min_length=1, max_length=1024, description="several scenes, answered in order (at most max_scenes)"
+    )
+    options: PlanOptionsIn = Field(default_factory=PlanOptionsIn, description="planning options")
+    include: PlanInclude = Field(default_factory=PlanInclude, description="optional parts of the answer")
+    deadline_ms: float | None = DEADLINE
+
+    refuse_null_ = field_validator("scene", "scenes", mode="before")(refuse_null)
 
     @model_validator(mode="after")
     def _scene_or_scenes(self) -> PlanRequest:
-        if (self.scene is None) == (self.scenes is None):
-            raise ValueError("give exactly one of scene or scenes")
+        check_exactly_one(self, ("scene", "scenes"))
         return self
 
     def all_scenes(self) -> list[SceneIn]:
@@ -168,36 +278,41 @@ class PlanRequest(BaseModel):
 
 
 class ImagineRequest(BaseModel):
-    model_config = strict_with_example(
-        {
-            "scene": EXAMPLE_SCENE,
-            "actions": {"accelerations": [[0.0, 0.0]] * 40},
-        }
-    )
-    scene: SceneIn
+    """A scene and the actions whose future frames to imagine."""
+
+    model_config = contract(example={"scene": EXAMPLE_SCENE, "actions": {"accelerations": [[0.0, 0.0]] * 40}})
+    scene: SceneIn = Field(description="the scene")
     actions: ActionsIn | None = Field(None, description="omit to imagine the model's own plan")
-    options: VisualEditIn = Field(default_factory=VisualEditIn)
-    return_frames: bool = True
-    return_tokens: bool = False
-    deadline_ms: float | None = Field(None, gt=0, le=600_000)
+    options: VisualEditIn = Field(default_factory=VisualEditIn, description="editing of the visual tokens")
+    return_frames: bool = Field(True, description="decode the imagined frames to PNG")
+    return_tokens: bool = Field(False, description="return the imagined frames' visual token ids")
+    deadline_ms: float | None = DEADLINE
 
 
 class SurpriseRequest(BaseModel):
-    model_config = strict_with_example(
-        {
-            "scene": EXAMPLE_SCENE,
-            "lateral_offsets": [-3.0, -1.5, 1.5, 3.0],
-        }
+    """A scene, its factual actions and counterfactual ones (and/or lateral offsets of the factual
+    trajectory) to score by how much they change the imagined future."""
+
+    model_config = contract(
+        example={"scene": EXAMPLE_SCENE, "lateral_offsets": [-3.0, -1.5, 1.5, 3.0]},
+        nonempty_one=("counterfactuals", "lateral_offsets"),
     )
-    scene: SceneIn
+    scene: SceneIn = Field(description="the scene")
     factual: ActionsIn | None = Field(None, description="omit to use the model's own plan")
-    counterfactuals: list[ActionsIn] = Field(default_factory=list, max_length=1024)
-    lateral_offsets: list[Annotated[float, Field(ge=-15.0, le=15.0)]] = Field(
-        default_factory=list, max_length=1024, description="metres left (+) / right (-) of the factual trajectory"
+    counterfactuals: list[ActionsIn] = Field(
+        default_factory=list, max_length=1024, description="alternative action sequences (at most max_counterfactuals)"
     )
-    options: VisualEditIn = Field(default_factory=VisualEditIn)
-    pixel_l1: bool = False
-    deadline_ms: float | None = Field(None, gt=0, le=600_000)
+    lateral_offsets: list[
+        Annotated[float, Field(ge=-LATERAL_OFFSET_MAX_M, le=LATERAL_OFFSET_MAX_M, description="m")]
+    ] = Field(
+        default_factory=list,
+        max_length=1024,
+        description=f"metres left (+) / right (-) of the factual trajectory, each within +-{LATERAL_OFFSET_MAX_M:g} "
+        "(at most max_counterfactuals)",
+    )
+    options: VisualEditIn = Field(default_factory=VisualEditIn, description="editing of the visual tokens")
+    pixel_l1: bool = Field(False, description="also the mean absolute pixel difference of the decoded futures")
+    deadline_ms: float | None = DEADLINE
 
     @model_validator(mode="after")
     def _something_to_compare(self) -> SurpriseRequest:
@@ -208,82 +323,217 @@ class SurpriseRequest(BaseModel):
 
 # ----------------------------------------------------------------------------- responses
 class DecisionOut(BaseModel):
-    index: int
-    probability: float
-    lateral: str
-    longitudinal: str
-    curvature_per_m: float
-    longitudinal_accel_mps2: float
+    """A decision token: a lateral path primitive and a longitudinal speed profile."""
+
+    model_config = CLOSED
+    index: int = Field(description="the decision's index (GET /v1/model)")
+    probability: float = Field(description="p(decision | scene)")
+    lateral: str = Field(description="the path primitive, in words")
+    longitudinal: str = Field(description="the speed profile, in words")
+    curvature_per_m: float = Field(description="the path's curvature, 1/m, left positive")
+    longitudinal_accel_mps2: float = Field(description="the profile's acceleration, m/s^2")
 
 
 class RoundStatsOut(BaseModel):
-    round_index: int
-    accept_ratio: float
-    accepted_confidence: float | None
-    rejected_confidence: float | None
-    mean_normalized_entropy: float
+    """One editing round."""
+
+    model_config = CLOSED
+    round_index: int = Field(description="1 for the first round")
+    accept_ratio: float = Field(description="share of the tokens replaced this round")
+    accepted_confidence: float | None = Field(description="mean probability of the replaced tokens' candidates")
+    rejected_confidence: float | None = Field(description="mean probability of the kept tokens' candidates")
+    mean_normalized_entropy: float = Field(description="mean normalised entropy of the predictions, in [0, 1]")
 
 
 class TokenTopK(BaseModel):
-    tokens: list[int]
-    probabilities: list[float]
+    """The most probable action tokens at one position."""
+
+    model_config = CLOSED
+    tokens: list[int] = Field(description="token ids, most probable first")
+    probabilities: list[float] = Field(description="their probabilities")
 
 
 class PlanSampleOut(BaseModel):
-    poses: list[list[float]] = Field(description="40 x (x, y, heading) at 0.1 .. 4.0 s")
+    """One planned trajectory."""
+
+    model_config = CLOSED
+    poses: list[list[float]] = Field(description="40 x (x, y, heading) at 0.1 .. 4.0 s; m and rad, ego frame")
     navsim_poses: list[list[float]] = Field(description="8 x (x, y, heading) at 0.5 .. 4.0 s")
     accelerations: list[list[float]] = Field(description="40 x (a_x, a_y), m/s^2, the car's own frame")
-    decision: DecisionOut
-    confidence: list[float]
+    decision: DecisionOut = Field(description="the decision the actions were planned under")
+    confidence: list[float] = Field(description="probability of each final action token")
     entropy: list[float] = Field(description="normalised entropy of each token's distribution, in [0, 1]")
-    rounds_used: int
-    round_stats: list[RoundStatsOut] | None = None
-    action_tokens: list[int] | None = None
-    probabilities: list[TokenTopK] | None = None
+    rounds_used: int = Field(description="editing rounds run")
+    round_stats: list[RoundStatsOut] | None = Field(None, description="per round (include.round_stats)")
+    action_tokens: list[int] | None = Field(None, description="the 40 action token ids (include.tokens)")
+    probabilities: list[TokenTopK] | None = Field(None, description="per token (include.probabilities)")
 
 
 class PlanResultOut(BaseModel):
-    samples: list[PlanSampleOut]
-    decision_topk: list[DecisionOut]
+    """A scene's plans."""
+
+    model_config = CLOSED
+    samples: list[PlanSampleOut] = Field(description="n_samples trajectories")
+    decision_topk: list[DecisionOut] = Field(description="the top-D decisions, most probable first")
 
 
 class Timings(BaseModel):
-    queue_ms: float
-    compute_ms: float
+    """Where the time went, ms."""
+
+    model_config = CLOSED
+    queue_ms: float = Field(description="waiting for a batch")
+    compute_ms: float = Field(description="the batch on the model")
 
 
 class ModelId(BaseModel):
-    name: str
-    checkpoint: str
+    """Which model answered."""
+
+    model_config = CLOSED
+    name: str = Field(description="the checkpoint's name")
+    checkpoint: str = Field(description="the checkpoint's hash (sha256 of its manifest, 16 hex digits)")
 
 
 class PlanResponse(BaseModel):
-    model: ModelId
-    results: list[PlanResultOut]
-    timings: Timings
+    """Plans, one result per scene, in the request's order."""
+
+    model_config = CLOSED
+    model: ModelId = Field(description="which model answered")
+    results: list[PlanResultOut] = Field(description="one per scene")
+    timings: Timings = Field(description="where the time went")
 
 
 class ImagineResponse(BaseModel):
-    model: ModelId
-    frames_png: list[str] | None = Field(None, description="base64 PNG per future frame")
-    frame_times_s: list[float]
-    visual_tokens: list[list[int]] | None = None
-    action_tokens: list[int]
-    round_stats: list[RoundStatsOut]
-    timings: Timings
+    """The imagined future."""
+
+    model_config = CLOSED
+    model: ModelId = Field(description="which model answered")
+    frames_png: list[str] | None = Field(None, description="base64 PNG per future frame (return_frames)")
+    frame_times_s: list[float] = Field(description="each future frame's time, s from now")
+    visual_tokens: list[list[int]] | None = Field(None, description="token ids per future frame (return_tokens)")
+    action_tokens: list[int] = Field(description="the action tokens imagined under")
+    round_stats: list[RoundStatsOut] = Field(description="per editing round of the visual tokens")
+    timings: Timings = Field(description="where the time went")
 
 
 class SurpriseItem(BaseModel):
+    """One counterfactual's surprise."""
+
+    model_config = CLOSED
     index: int = Field(description="position in the request: counterfactuals first, then lateral_offsets")
-    kind: Literal["counterfactual", "lateral_offset"]
-    lateral_offset_m: float | None = None
+    kind: Literal["counterfactual", "lateral_offset"] = Field(description="which list it came from")
+    lateral_offset_m: float | None = Field(None, description="the offset, for a lateral_offset")
     surprise: float = Field(description="mean over future frames of the per-token KL, nats")
-    per_frame: list[float]
-    pixel_l1: float | None = None
+    per_frame: list[float] = Field(description="per future frame, nats")
+    pixel_l1: float | None = Field(None, description="mean absolute pixel difference (pixel_l1)")
 
 
 class SurpriseResponse(BaseModel):
-    model: ModelId
+    """Counterfactuals, riskiest first."""
+
+    model_config = CLOSED
+    model: ModelId = Field(description="which model answered")
     items: list[SurpriseItem] = Field(description="riskiest (highest surprise) first")
-    frame_times_s: list[float]
-    timings: Timings
+    frame_times_s: list[float] = Field(description="each future frame's time, s from now")
+    timings: Timings = Field(description="where the time went")
+
+
+class SchedulerOut(BaseModel):
+    """A scheduler."""
+
+    model_config = CLOSED
+    description: str = Field(description="what it does")
+    parameters: dict[str, dict] = Field(description="name -> {type, default, minimum, maximum}")
+
+
+class DecisionsInfo(BaseModel):
+    """The decision vocabulary's size."""
+
+    model_config = CLOSED
+    count: int = Field(description="decisions in all: lateral x longitudinal")
+    lateral: int = Field(description="path primitives")
+    longitudinal: int = Field(description="speed profiles")
+    top_d: int = Field(description="decisions kept by default")
+
+
+class Limits(BaseModel):
+    """The server's request limits."""
+
+    model_config = CLOSED
+    max_scenes: int = Field(description="scenes per plan request")
+    max_counterfactuals: int = Field(description="counterfactuals, and lateral offsets, per surprise request")
+    max_samples: int = Field(description="n_samples")
+    max_rounds: int = Field(description="rounds")
+    max_body_bytes: int = Field(description="request body size")
+    max_image_pixels: int = Field(description="pixels per frame")
+    max_batch_size: int = Field(description="scenes per model batch")
+    queue_size: int = Field(description="scenes waiting, per kind, before 429")
+
+
+class ModelInfoResponse(BaseModel):
+    """The loaded model and the server's limits."""
+
+    model_config = CLOSED
+    name: str = Field(description="the checkpoint's name")
+    checkpoint: str = Field(description="the checkpoint's hash")
+    device: str = Field(description="where the model runs")
+    dtype: str = Field(description="the model's compute dtype")
+    config: dict = Field(description="the model config (config.json's model)")
+    card: dict = Field(description="the checkpoint's card")
+    presets: list[str] = Field(description="the model presets this build knows")
+    schedulers: dict[str, SchedulerOut] = Field(description="by name")
+    default_scheduler: str = Field(description="the plan's default scheduler")
+    decisions: DecisionsInfo = Field(description="the decision vocabulary")
+    future_frame_times_s: list[float] = Field(description="each future frame's time, s from now")
+    limits: Limits = Field(description="request limits")
+
+
+class HealthResponse(BaseModel):
+    """Liveness."""
+
+    model_config = CLOSED
+    status: Literal["ok"] = Field(description="always ok")
+
+
+class ReadyResponse(BaseModel):
+    """Readiness."""
+
+    model_config = CLOSED
+    status: Literal["ready", "loading", "failed", "draining"] = Field(description="ready only with a 200")
+    checkpoint: str | None = Field(None, description="the checkpoint's hash, once ready")
+    reason: str | None = Field(None, description="why loading failed")
+
+
+class FieldProblem(BaseModel):
+    """One bad field."""
+
+    model_config = CLOSED
+    field: str = Field(description="dotted path, such as body.scene.ego.velocity")
+    message: str = Field(description="what is wrong with it")
+
+
+class ErrorDetail(BaseModel):
+    """What went wrong."""
+
+    model_config = CLOSED
+    type: Literal[
+        "invalid_request",
+        "unauthorized",
+        "not_found",
+        "method_not_allowed",
+        "payload_too_large",
+        "request_timeout",
+        "overloaded",
+        "unavailable",
+        "deadline_exceeded",
+        "internal",
+        "http_error",
+    ] = Field(description="machine-readable kind")
+    message: str = Field(description="for people; never echoes the request")
+    fields: list[FieldProblem] | None = Field(None, description="the bad fields (422)")
+
+
+class ErrorResponse(BaseModel):
+    """Every error answer."""
+
+    model_config = CLOSED
+    error: ErrorDetail = Field(description="what went wrong")

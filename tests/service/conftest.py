@@ -13,6 +13,7 @@ from model_core import ModelConfig, build_model, save_checkpoint
 from service.app import create_app
 from service.client import Client
 from service.runner import ModelRunner
+from service.server import uvicorn_config
 from service.settings import Settings
 
 
@@ -26,13 +27,14 @@ def checkpoint(tmp_path_factory):
 class LiveServer:
     """A real uvicorn server on 127.0.0.1 in a thread."""
 
-    def __init__(self, app) -> None:
+    def __init__(self, app, settings: Settings) -> None:
         self.app = app
         sock = socket.socket()
         sock.bind(("127.0.0.1", 0))
         self.port = sock.getsockname()[1]
         sock.close()
-        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
+        config = uvicorn_config(app, settings, host="127.0.0.1", port=self.port, log_level="warning")
+        self.server = uvicorn.Server(config)
         self.server.install_signal_handlers = lambda: None
         self.thread = threading.Thread(target=self.server.run, daemon=True)
         self.url = f"http://127.0.0.1:{self.port}"
@@ -60,7 +62,7 @@ class LiveServer:
 def start_server(checkpoint, runner_cls=ModelRunner, wait_ready=True, **settings):
     s = Settings(checkpoint=checkpoint, dtype="fp32", **settings)
     runner = runner_cls(str(checkpoint), "cpu", "fp32")
-    return LiveServer(create_app(s, runner)).start(wait_ready)
+    return LiveServer(create_app(s, runner), s).start(wait_ready)
 
 
 @pytest.fixture(scope="module")

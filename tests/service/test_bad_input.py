@@ -182,11 +182,13 @@ def test_body_over_the_limit(client):
 
 
 def test_too_many_counterfactuals(client):
-    """More counterfactuals than the limit are refused naming the field."""
+    """More counterfactuals (or lateral offsets) than the limit, per list, are refused naming the list."""
     acc = [[0.0, 0.0]] * 40
-    body = {"scene": _scene(), "counterfactuals": [{"accelerations": acc}] * 4, "lateral_offsets": [1.0, 2.0, 3.0]}
+    body = {"scene": _scene(), "counterfactuals": [{"accelerations": acc}] * 7, "lateral_offsets": [1.0, 2.0, 3.0]}
     r = _post(client, "/v1/surprise", body)
     assert r.status_code == 422 and "body.counterfactuals" in _fields(r)
+    r = _post(client, "/v1/surprise", {"scene": _scene(), "lateral_offsets": [1.0] * 7})
+    assert r.status_code == 422 and "body.lateral_offsets" in _fields(r)
 
 
 @pytest.mark.parametrize(

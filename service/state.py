@@ -1,0 +1,29 @@
+"""What the routes and the middleware share: settings, the runner, metrics, the batcher, readiness."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from model_core import WorldActionModel
+
+from .batcher import Batcher
+from .metrics import Metrics
+from .runner import ModelRunner
+from .settings import Settings
+
+
+@dataclass
+class ServiceState:
+    settings: Settings
+    runner: ModelRunner
+    metrics: Metrics
+    batcher: Batcher | None = None
+    ready: bool = False
+    draining: bool = False
+    load_error: str | None = None
+    tasks: list = field(default_factory=list)
+
+    @property
+    def engine(self) -> WorldActionModel:
+        assert self.runner.engine is not None
+        return self.runner.engine
