@@ -221,6 +221,11 @@ class WorldActionModel:
         """Validate an action sequence for a scene; raises InputError naming the field."""
         self._actions(where, actions, torch.tensor(_pair(scene.velocity, "scene.velocity"), dtype=torch.float64))
 
+    def check_plan_options(self, o: PlanOptions, where: str = "options") -> None:
+        """Validate planning options for this model; raises InputError naming the field."""
+        self._check_edit(where, o.scheduler, o.scheduler_params, o.rounds)
+        _check_plan_options(where, o, self.cfg)
+
     def _scene_state(self, where: str, s: Scene) -> tuple[list[float], int]:
         values = [
             *_pair(s.velocity, f"{where}.velocity"),
@@ -452,8 +457,7 @@ class WorldActionModel:
         ctx = self._context(scenes)
         cfg, L = self.cfg, self.policy
         for i, o in enumerate(opts):
-            self._check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
-            _check_plan_options(i, o, cfg)
+            self.check_plan_options(o, f"options[{i}]")
         with torch.inference_mode():
             x_ctx = torch.cat([self._segment_embeds(L, ctx), self._special(len(scenes), Special.DECISION_QUERY)], dim=1)
             if use_cache:
@@ -857,8 +861,7 @@ def _pair(v, where: str) -> tuple[float, float]:
     return _finite(a, where), _finite(b, where)
 
 
-def _check_plan_options(i: int, o: PlanOptions, cfg: ModelConfig) -> None:
-    where = f"options[{i}]"
+def _check_plan_options(where: str, o: PlanOptions, cfg: ModelConfig) -> None:
     if isinstance(o.n_samples, bool) or not isinstance(o.n_samples, int) or not 1 <= o.n_samples <= MAX_SAMPLES:
         raise InputError(f"{where}.n_samples", f"must be an integer in [1, {MAX_SAMPLES}]")
     if isinstance(o.decision, bool) or not (o.decision in ("argmax", "sample") or isinstance(o.decision, int)):

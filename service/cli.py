@@ -143,7 +143,7 @@ def one_shot(args) -> int:
         if args.command == "plan":
             body = _read_body(args.scene, PlanRequest)
             scenes = [convert.to_scene(s, f"scenes[{i}]", engine, max_px) for i, s in enumerate(body.all_scenes())]
-            res = engine.plan(scenes, convert.plan_options(body.options, body.include))
+            res = engine.plan(scenes, convert.checked_plan_options(body.options, body.include, "options", engine))
             _write(
                 args,
                 {

@@ -94,6 +94,17 @@ def _rect(rows: list[list[float]]) -> np.ndarray:
     return np.asarray([r[:width] for r in rows], dtype=np.float64).reshape(len(rows), width)
 
 
+def checked_plan_options(o: PlanOptionsIn, include: PlanInclude, field: str, engine: WorldActionModel) -> PlanOptions:
+    """``plan_options`` plus the engine's checks against its model (decision index, top-D), errors
+    naming the request's field."""
+    opts = plan_options(o, include)
+    try:
+        engine.check_plan_options(opts)
+    except InputError as e:
+        raise rebase(e, "options", field) from None
+    return opts
+
+
 def plan_options(o: PlanOptionsIn, include: PlanInclude) -> PlanOptions:
     return PlanOptions(
         scheduler=o.scheduler,

@@ -152,13 +152,8 @@ async def plan(body: PlanRequest, request: Request, state: State) -> Any:
         raise convert.FieldError("body.scenes", f"at most {state.settings.max_scenes} scenes per request")
     if body.options.n_samples > state.settings.max_samples:
         raise convert.FieldError("body.options.n_samples", f"at most {state.settings.max_samples}")
-    cfg = state.engine.cfg
-    if isinstance(body.options.decision, int) and body.options.decision >= cfg.n_decisions:
-        raise convert.FieldError("body.options.decision", f"decision index must lie in [0, {cfg.n_decisions})")
-    if body.options.top_d is not None and body.options.top_d > cfg.n_decisions:
-        raise convert.FieldError("body.options.top_d", f"must lie in [1, {cfg.n_decisions}]")
+    opts = convert.checked_plan_options(body.options, body.include, "body.options", state.engine)
     scenes = await _scenes(state, scenes_in, fields)
-    opts = convert.plan_options(body.options, body.include)
     items = [WorkItem("plan", (s, opts)) for s in scenes]
     results = await _run_items(request, state, items, body.deadline_ms)
     out = []
