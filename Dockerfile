@@ -8,7 +8,10 @@ WORKDIR /app
 COPY --chown=dwam:dwam . /app
 USER dwam
 RUN make setup checkpoint PYTHON=python3 TORCH_FLAGS="--index-url https://download.pytorch.org/whl/cpu"
-ENV DWAM_HOST=0.0.0.0 DWAM_PORT=8000
+# --build-arg EXTRAS=ray: the image for Ray Serve and KubeRay (deploy/ray/rayservice.yaml)
+ARG EXTRAS=""
+RUN if [ -n "$EXTRAS" ]; then .venv/bin/pip install -q -e ".[$EXTRAS]"; fi
+ENV DWAM_HOST=0.0.0.0 DWAM_PORT=8000 PATH=/app/.venv/bin:$PATH
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
     CMD curl -fsS http://127.0.0.1:8000/readyz || exit 1

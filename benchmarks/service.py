@@ -39,7 +39,7 @@ def free_port() -> int:
 
 
 class Server:
-    def __init__(self, checkpoint: str, *flags: str) -> None:
+    def __init__(self, checkpoint: str, *flags: str, ready_timeout: float = 120.0) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         cmd = [
@@ -56,7 +56,7 @@ class Server:
             *flags,
         ]
         self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.time() + 120
+        deadline = time.time() + ready_timeout
         while time.time() < deadline:
             try:
                 if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:

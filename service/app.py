@@ -8,7 +8,9 @@ import logging
 import re
 import time
 import uuid
+from collections.abc import Callable
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -36,20 +38,38 @@ OPEN_PATHS = PROBES + DOCS_PATHS  # answered while loading and draining
 REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
 
 
-def create_app(settings: Settings | None = None, runner: ModelRunner | None = None) -> FastAPI:
+def local_batcher(state: ServiceState) -> Batcher:
+    """The model in this process: batches collected on the loop, run on one model thread."""
+    s = state.settings
+    return Batcher(
+        state.runner,
+        max_batch_size=s.max_batch_size if s.batching else 1,
+        max_wait_ms=s.max_wait_ms if s.batching else 0.0,
+        queue_size=s.queue_size,
+        on_batch=state.metrics.observe_batch,
+    )
+
+
+def create_app(
+    settings: Settings | None = None,
+    runner: ModelRunner | None = None,
+    batcher: Callable[[ServiceState], Any] = local_batcher,
+    proxy_sets_request_id: bool = False,
+) -> FastAPI:
+    """The service. ``batcher(state)`` makes what runs the model's work (``submit``, ``depth``,
+    ``start``, ``stop``, ``executor``): by default ``local_batcher``; ``service.ray`` passes one
+    that sends the work to Ray Serve replicas. The runner loads this process's engine (used to
+    check inputs and encode answers; with the local batcher it also runs the model). Behind a
+    proxy that answers with ``X-Request-Id`` itself (Ray Serve's, which hands the app the client's
+    id or its own) ``proxy_sets_request_id`` leaves that header to the proxy."""
     settings = settings or Settings()
     runner = runner or ModelRunner(str(settings.checkpoint), settings.device, settings.dtype)
     state = ServiceState(settings, runner, Metrics())
+    make_batcher = batcher
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        batcher = Batcher(
-            runner,
-            max_batch_size=settings.max_batch_size if settings.batching else 1,
-            max_wait_ms=settings.max_wait_ms if settings.batching else 0.0,
-            queue_size=settings.queue_size,
-            on_batch=state.metrics.observe_batch,
-        )
+        batcher = make_batcher(state)
         batcher.start()
         state.batcher = batcher
         state.tasks.append(asyncio.create_task(_load(state)))
@@ -71,7 +91,7 @@ def create_app(settings: Settings | None = None, runner: ModelRunner | None = No
     app.include_router(router)
     cfg, _ = read_config(runner.checkpoint)
     install_openapi(app, cfg, settings)
-    app.add_middleware(ServiceMiddleware, state=state)  # type: ignore[arg-type]
+    app.add_middleware(ServiceMiddleware, state=state, echo_request_id=not proxy_sets_request_id)  # type: ignore[arg-type]
     return app
 
 
@@ -182,8 +202,8 @@ class ServiceMiddleware:
     """Request ids, Server-Timing, header and body limits, the readiness gate, metrics, and a JSON
     500 (with the request id, the connection kept) for anything unhandled, as plain ASGI."""
 
-    def __init__(self, app, state: ServiceState) -> None:
-        self.app, self.state = app, state
+    def __init__(self, app, state: ServiceState, echo_request_id: bool = True) -> None:
+        self.app, self.state, self.echo_request_id = app, state, echo_request_id
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -203,7 +223,9 @@ class ServiceMiddleware:
                 timing = scope["state"].get("server_timing", {})
                 parts = [f"{k};dur={v:.2f}" for k, v in timing.items()]
                 parts.append(f"total;dur={(time.perf_counter() - start) * 1e3:.2f}")
-                extra = [(b"x-request-id", rid.encode()), (b"server-timing", ", ".join(parts).encode())]
+                extra = [(b"server-timing", ", ".join(parts).encode())]
+                if self.echo_request_id:
+                    extra.append((b"x-request-id", rid.encode()))
                 message = {**message, "headers": list(message.get("headers", [])) + extra}
             await send(message)
 

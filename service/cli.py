@@ -66,6 +66,13 @@ def serve(args) -> int:
         hint = " (run `make checkpoint` to generate the default)" if "default" in str(settings.checkpoint) else ""
         print(f"dwam serve: {e}{hint}", file=sys.stderr)
         return 2
+    if args.ray:
+        try:
+            from .ray.launch import serve_on_ray
+        except ImportError:
+            print("dwam serve --ray: Ray Serve is not installed (pip install -e '.[ray]')", file=sys.stderr)
+            return 2
+        return serve_on_ray(settings, args.replicas, args.threads_per_replica)
     app = create_app(settings)
     DrainingServer(uvicorn_config(app, settings, log_level=args.log_level), app.state.svc).run()
     return 0
@@ -255,6 +262,9 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--no-batching", action="store_true")
     s.add_argument("--api-key", default=None, help="require this key (or set DWAM_API_KEY)")
     s.add_argument("--log-level", default="info")
+    s.add_argument("--ray", action="store_true", help="serve on a local Ray Serve instance (the ray extra)")
+    s.add_argument("--replicas", type=int, default=1, help="with --ray: model replicas")
+    s.add_argument("--threads-per-replica", type=int, default=None, help="with --ray: torch threads per replica")
     for name in ("plan", "imagine", "surprise"):
         p = sub.add_parser(name, help=f"one-shot {name} on a request file, without a server")
         model_flags(p)

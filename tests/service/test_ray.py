@@ -1,0 +1,109 @@
+"""The Ray Serve app against a real local Ray instance (127.0.0.1): the same answers, errors and
+metrics as the single-process service, and a killed replica loses no request."""
+
+import concurrent.futures
+import re
+import socket
+import time
+
+import httpx
+import pytest
+
+launch = pytest.importorskip("service.ray.launch")  # before ray itself: Ray then binds 127.0.0.1
+
+import ray  # noqa: E402
+
+from model_core import ModelConfig  # noqa: E402
+from service.settings import Settings  # noqa: E402
+
+from .conftest import scene_body  # noqa: E402
+
+CFG = ModelConfig.from_name("test")
+pytestmark = pytest.mark.ray
+
+
+def _free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+@pytest.fixture(scope="module")
+def ray_url(checkpoint):
+    port = _free_port()
+    settings = Settings(checkpoint=checkpoint, dtype="fp32", port=port, warmup=False, max_batch_size=8, max_wait_ms=5)
+    launch.start_local(settings, replicas=2, threads_per_replica=1)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        try:
+            if httpx.get(url + "/readyz").status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    yield url
+    launch.stop_local()
+
+
+def _plan(url: str, k: int, **kw) -> httpx.Response:
+    body = {"scene": scene_body(CFG, k), "options": {"seed": k, "rounds": 3}, "include": {"tokens": True}, **kw}
+    return httpx.post(url + "/v1/plan", json=body, timeout=120)
+
+
+def test_same_answers_as_the_single_process_service(ray_url, server):
+    """fp32 action tokens and poses equal those of `dwam serve` for the same requests and seeds;
+    the request id is echoed once."""
+    for k in range(4):
+        a, b = _plan(ray_url, k, include={"tokens": True}), _plan(server.url, k, include={"tokens": True})
+        assert a.status_code == b.status_code == 200, a.text
+        sa, sb = a.json()["results"][0]["samples"][0], b.json()["results"][0]["samples"][0]
+        assert sa["action_tokens"] == sb["action_tokens"] and sa["poses"] == sb["poses"]
+    r = httpx.get(ray_url + "/healthz", headers={"X-Request-Id": "ray-req-1"})
+    assert r.headers.get_list("x-request-id") == ["ray-req-1"]
+    assert "total;dur=" in r.headers["server-timing"]
+
+
+BAD = [
+    {"scene": {**scene_body(CFG), "ego": {"velocity": [1e9, 0.0]}}},
+    {"scene": {**scene_body(CFG), "colour": "red"}},
+    {"scene": scene_body(CFG), "options": {"decision": 400}},
+    {"scene": {**scene_body(CFG), "frame_tokens": [[0] * 8] * 2}},
+]
+
+
+@pytest.mark.parametrize("body", BAD)
+def test_same_errors(ray_url, server, body):
+    """Bad input gets the same status and names the same fields."""
+    a, b = httpx.post(ray_url + "/v1/plan", json=body), httpx.post(server.url + "/v1/plan", json=body)
+    assert a.status_code == b.status_code == 422
+    assert a.json() == b.json()
+
+
+def _metric_names(text: str) -> set[str]:
+    return set(re.findall(r"^# TYPE (\S+)", text, re.M))
+
+
+def test_same_metric_names(ray_url, server):
+    assert _plan(ray_url, 0).status_code == 200
+    a, b = httpx.get(ray_url + "/metrics"), httpx.get(server.url + "/metrics")
+    assert a.headers["content-type"] == b.headers["content-type"]
+    assert _metric_names(a.text) == _metric_names(b.text) and "dwam_batch_size" in _metric_names(a.text)
+    assert re.search(r'^dwam_batch_size_count\{kind="plan"\} [1-9]', a.text, re.M)
+
+
+def test_a_killed_replica_loses_nothing(ray_url):
+    """One of the two model replicas killed while 24 plans are in flight: every one is answered
+    200, and the app answers again at once."""
+    replicas = [a for a in ray.util.list_named_actors(all_namespaces=True) if "#Model#" in a["name"]]
+    assert len(replicas) == 2, replicas
+    with concurrent.futures.ThreadPoolExecutor(24) as pool:
+        futures = [pool.submit(_plan, ray_url, k) for k in range(24)]
+        time.sleep(0.3)
+        ray.kill(ray.get_actor(replicas[0]["name"], namespace=replicas[0]["namespace"]), no_restart=True)
+        codes = [f.result().status_code for f in futures]
+    assert codes == [200] * 24, codes
+    t = time.time()
+    assert _plan(ray_url, 99).status_code == 200 and time.time() - t < 10
