@@ -38,8 +38,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from model_core import ModelConfig, PlanOptions, Scene, WorldActionModel, build_model  # noqa: E402
-from model_core.engine import resolve_dtype  # noqa: E402
 from model_core.layouts import policy_layout  # noqa: E402
+from model_core.runtime import resolve_dtype  # noqa: E402
 
 
 def median_time(fn, repeats: int, warmup: int = 1) -> float:

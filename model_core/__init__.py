@@ -1,19 +1,18 @@
 """The Discrete-WAM model core: configuration, tokenizers, backbone, layouts, checkpoints, engine."""
 
 from .action_tokens import ActionTokenizer
-from .checkpoint import CheckpointError, save_checkpoint
-from .config import PRESETS, ModelConfig
-from .decisions import DecisionVocabulary
-from .engine import (
+from .calls import (
     Actions,
     EditOptions,
     InputError,
     LateralShift,
     PlanOptions,
     Scene,
-    WorldActionModel,
-    load_checkpoint,
 )
+from .checkpoint import CheckpointError, save_checkpoint
+from .config import PRESETS, ModelConfig
+from .decisions import DecisionVocabulary
+from .engine import WorldActionModel, load_checkpoint
 from .model import DiscreteWAM, build_model, count_parameters
 from .vision import VQVAE
 

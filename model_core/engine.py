@@ -16,160 +16,44 @@ m/s and m/s^2.
 
 from __future__ import annotations
 
-import hashlib
 import os
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from schedulers import DEFAULT_SCHEDULER, RoundInput, RoundStats, make_scheduler
-from schedulers import decode_autoregressive as _decode_ar
 from schedulers.base import normalized_entropy
 
 from .action_tokens import ActionTokenizer
+from .autoregressive import plan_autoregressive
+from .calls import (
+    Actions,
+    EditOptions,
+    ImagineResult,
+    InputError,
+    LateralShift,
+    PlanOptions,
+    PlanResult,
+    PlanSample,
+    Scene,
+    SurpriseResult,
+    check_edit,
+    check_plan_options,
+    finite,
+    pair,
+    per_request,
+)
 from .checkpoint import checkpoint_hash, load_model
 from .config import ModelConfig
 from .decisions import DecisionVocabulary
+from .editing import edit, edit_groups
 from .layouts import TASK_TOKEN, Kind, Layout, Special, nav_token, policy_layout, world_layout
 from .model import DiscreteWAM
-from .runtime import tune_allocator
+from .runtime import generator, resolve_dtype, tune_allocator
 from .transformer import KVCache
 
-MAX_ROUNDS = 30
-MAX_SAMPLES = 16
 TOPK_DECISIONS = 5
-
-
-class InputError(ValueError):
-    """Bad input to an engine call; ``field`` names where (for example ``scenes[1].frames``)."""
-
-    def __init__(self, field: str, message: str) -> None:
-        super().__init__(f"{field}: {message}")
-        self.field = field
-        self.message = message
-
-
-def derive_seed(seed: int, *keys: Any) -> int:
-    digest = hashlib.blake2b(repr((int(seed),) + keys).encode(), digest_size=8).digest()
-    return int.from_bytes(digest, "little") & ((1 << 63) - 1)
-
-
-def generator(seed: int, *keys: Any) -> torch.Generator:
-    return torch.Generator().manual_seed(derive_seed(seed, *keys))
-
-
-def cpu_supports_bf16() -> bool:
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
-
-
-def resolve_dtype(dtype: str | torch.dtype, device: torch.device) -> torch.dtype:
-    if isinstance(dtype, torch.dtype):
-        return dtype
-    if dtype == "auto":
-        return torch.bfloat16 if device.type == "cuda" or cpu_supports_bf16() else torch.float32
-    table = {"bf16": torch.bfloat16, "bfloat16": torch.bfloat16, "fp32": torch.float32, "float32": torch.float32}
-    if dtype not in table:
-        raise ValueError(f"dtype must be auto, bf16 or fp32, got {dtype!r}")
-    return table[dtype]
-
-
-# ---------------------------------------------------------------------- inputs and outputs
-@dataclass
-class Scene:
-    """One driving scene. Give ``frames`` (uint8 RGB (n_context_frames, H, W, 3), oldest first,
-    the current frame last) or ``frame_tokens`` ((n_context_frames, tokens_per_frame) VQ ids)."""
-
-    velocity: tuple[float, float]  # (vx, vy) m/s, ego frame
-    acceleration: tuple[float, float] = (0.0, 0.0)  # (ax, ay) m/s^2, ego frame
-    yaw_rate: float = 0.0  # rad/s, counter-clockwise positive
-    command: str = "unknown"  # left | straight | right | unknown
-    frames: Any = None
-    frame_tokens: Any = None
-
-
-@dataclass
-class Actions:
-    """An action sequence: exactly one of a trajectory ((40|8, 2|3) ego-frame poses), accelerations
-    ((40, 2) a_x, a_y in m/s^2, instantaneous frame) or action tokens ((40,) ids)."""
-
-    trajectory: Any = None
-    accelerations: Any = None
-    tokens: Any = None
-
-
-@dataclass
-class LateralShift:
-    """A counterfactual: the factual trajectory moved ``offset_m`` metres left (negative: right),
-    ramped in smoothly over the horizon."""
-
-    offset_m: float
-
-
-@dataclass
-class PlanOptions:
-    scheduler: str = DEFAULT_SCHEDULER
-    scheduler_params: dict = field(default_factory=dict)
-    rounds: int = 3
-    decision: str | int = "argmax"  # "argmax" | "sample" (from the top-D) | a decision index
-    top_d: int | None = None  # None: the config's top_d
-    n_samples: int = 1
-    decoding: str = "expectation"  # "expectation" | "mode_aware"
-    temperature: float = 0.0  # 0: candidates are the argmax; > 0: sampled at this temperature
-    seed: int = 0
-    return_probabilities: bool = False
-
-
-@dataclass
-class EditOptions:
-    """Editing of the future visual block in ``imagine`` and ``surprise``."""
-
-    scheduler: str = "full_replace"
-    scheduler_params: dict = field(default_factory=dict)
-    rounds: int = 1
-    seed: int = 0
-
-
-@dataclass
-class PlanSample:
-    decision_index: int
-    decision_probability: float
-    poses: np.ndarray  # (40, 3) x, y, heading at 0.1 .. 4.0 s
-    navsim_poses: np.ndarray  # (8, 3) at 0.5 .. 4.0 s
-    accelerations: np.ndarray  # (40, 2) a_x, a_y
-    action_tokens: np.ndarray  # (40,)
-    confidence: np.ndarray  # (40,) probability of each final token
-    entropy: np.ndarray  # (40,) normalised entropy of each final distribution
-    rounds: list[RoundStats]
-    probabilities: np.ndarray | None = None  # (40, V) when asked for
-
-
-@dataclass
-class PlanResult:
-    samples: list[PlanSample]
-    decision_topk: list[tuple[int, float]]  # (index, probability), best first
-
-
-@dataclass
-class ImagineResult:
-    future_tokens: np.ndarray  # (n_future_frames, tokens_per_frame)
-    frames: np.ndarray | None  # uint8 (n_future_frames, H, W, 3) when decoded
-    rounds: list[RoundStats]
-    action_tokens: np.ndarray  # (40,) the conditioning actions' nearest tokens
-
-
-@dataclass
-class SurpriseResult:
-    per_frame: np.ndarray  # (n_counterfactuals, n_future_frames) KL in nats, mean over the frame's tokens
-    overall: np.ndarray  # (n_counterfactuals,) mean over frames
-    pixel_l1: np.ndarray | None  # (n_counterfactuals,) mean |decoded factual - decoded counterfactual| / 255
 
 
 @dataclass
@@ -219,18 +103,18 @@ class WorldActionModel:
 
     def check_actions(self, actions: Actions, scene: Scene, where: str = "actions") -> None:
         """Validate an action sequence for a scene; raises InputError naming the field."""
-        self._actions(where, actions, torch.tensor(_pair(scene.velocity, "scene.velocity"), dtype=torch.float64))
+        self._actions(where, actions, torch.tensor(pair(scene.velocity, "scene.velocity"), dtype=torch.float64))
 
     def check_plan_options(self, o: PlanOptions, where: str = "options") -> None:
         """Validate planning options for this model; raises InputError naming the field."""
-        self._check_edit(where, o.scheduler, o.scheduler_params, o.rounds)
-        _check_plan_options(where, o, self.cfg)
+        check_edit(where, o.scheduler, o.scheduler_params, o.rounds)
+        check_plan_options(where, o, self.cfg)
 
     def _scene_state(self, where: str, s: Scene) -> tuple[list[float], int]:
         values = [
-            *_pair(s.velocity, f"{where}.velocity"),
-            *_pair(s.acceleration, f"{where}.acceleration"),
-            _finite(s.yaw_rate, f"{where}.yaw_rate"),
+            *pair(s.velocity, f"{where}.velocity"),
+            *pair(s.acceleration, f"{where}.acceleration"),
+            finite(s.yaw_rate, f"{where}.yaw_rate"),
         ]
         try:
             return values, nav_token(s.command)
@@ -338,15 +222,6 @@ class WorldActionModel:
         except ValueError as e:
             raise InputError(f"{where}.trajectory", str(e)) from None
 
-    @staticmethod
-    def _check_edit(where: str, scheduler: str, params: dict, rounds: int):
-        if isinstance(rounds, bool) or not isinstance(rounds, int) or not 1 <= rounds <= MAX_ROUNDS:
-            raise InputError(f"{where}.rounds", f"must be an integer in [1, {MAX_ROUNDS}], got {rounds!r}")
-        try:
-            return make_scheduler(scheduler, params)
-        except (TypeError, ValueError) as e:
-            raise InputError(f"{where}.scheduler", str(e)) from None
-
     # ------------------------------------------------------------------ running the model
     def _segment_embeds(self, layout: Layout, ctx: _Context) -> Tensor:
         """Embeddings of the context segments [task, frames, ego, nav] of ``layout``."""
@@ -378,66 +253,6 @@ class WorldActionModel:
     def _probs(self, head, h: Tensor) -> Tensor:
         return torch.softmax(self.model.logits(head, h), dim=-1)
 
-    def _groups(self, row_req: list[int], opts: list, where: str = "options") -> list[_EditGroup]:
-        """Rows sharing scheduler, parameters and rounds (and drawing no random candidates) are
-        edited as one group by one scheduler; a row's answer is the same in any group."""
-        by_key: dict[Any, list[int]] = {}
-        for row, req in enumerate(row_req):
-            o = opts[req]
-            temperature = getattr(o, "temperature", 0.0)
-            key = (o.scheduler, tuple(sorted(o.scheduler_params.items())), o.rounds) if temperature <= 0 else req
-            by_key.setdefault(key, []).append(row)
-        groups = []
-        for rows in by_key.values():
-            o = opts[row_req[rows[0]]]
-            sched = self._check_edit(f"{where}[{row_req[rows[0]]}]", o.scheduler, o.scheduler_params, o.rounds)
-            temperature = getattr(o, "temperature", 0.0)
-            index = slice(0, len(row_req)) if len(rows) == len(row_req) else torch.tensor(rows, device=self.device)
-            groups.append(_EditGroup(sched, rows, index, o.rounds, temperature, generator(o.seed, "edit-sample")))
-        return groups
-
-    def _edit(self, step_fn, init_tokens: Tensor, groups: list[_EditGroup]):
-        """The editing loop shared by every stream. ``step_fn(tokens) -> probs (R, N, V)``. A row
-        stops when its rounds are spent or when one of its rounds (after the first) accepts
-        nothing; its input is then unchanged, so further rounds could not change it either.
-        Returns the final tokens, the committed distributions (each position's last accepted
-        prediction) and the per-row round statistics."""
-        tokens = init_tokens
-        R = tokens.shape[0]
-        committed: Tensor | None = None
-        prev: Tensor | None = None
-        stats: list[list[RoundStats]] = [[] for _ in range(R)]
-        live = torch.ones(R, dtype=torch.bool, device=tokens.device)
-        for r in range(1, max(g.rounds for g in groups) + 1):
-            probs = step_fn(tokens)
-            if committed is None:
-                committed = probs.clone()
-            new_tokens = tokens.clone()
-            for g in groups:
-                if r > g.rounds:
-                    live[g.index] = False
-                    continue
-                g_live = live[g.index]
-                if not bool(g_live.any()):
-                    continue
-                p = probs[g.index]
-                cand = _candidates(p, g.temperature, g.generator)
-                out = g.scheduler.step(RoundInput(r, p, cand, tokens[g.index], None if prev is None else prev[g.index]))
-                accept = out.accept & g_live[:, None]
-                new_tokens[g.index] = torch.where(accept, out.tokens, tokens[g.index])
-                if r > 1:
-                    committed[g.index] = torch.where(accept[..., None], p, committed[g.index])
-                for row, alive, st in zip(g.rows, g_live.tolist(), out.stats, strict=True):
-                    if alive:
-                        stats[row].append(st)
-                if r > 1:
-                    live[g.index] = g_live & accept.any(-1)
-            tokens, prev = new_tokens, probs
-            if not bool(live.any()):
-                break
-        assert committed is not None
-        return tokens, committed, stats
-
     # ------------------------------------------------------------------ plan
     def plan(
         self, scenes: list[Scene], options: list[PlanOptions] | PlanOptions | None = None, use_cache: bool = True
@@ -453,7 +268,7 @@ class WorldActionModel:
         at 0.5 .. 4.0 s. ``use_cache=False`` recomputes the whole sequence every round (the
         benchmark's reference; results agree with the cached path).
         """
-        opts = _per_request(options, len(scenes), PlanOptions)
+        opts = per_request(options, len(scenes), PlanOptions)
         ctx = self._context(scenes)
         cfg, L = self.cfg, self.policy
         for i, o in enumerate(opts):
@@ -490,7 +305,7 @@ class WorldActionModel:
                     for i, s in zip(row_req, row_sample, strict=True)
                 ]
             ).to(self.device)
-            tokens, committed, stats = self._edit(step_fn, init, self._groups(row_req, opts))
+            tokens, committed, stats = edit(step_fn, init, edit_groups(row_req, opts, self.device))
             return self._plan_results(opts, ctx, dprobs, rows, row_req, decisions, tokens, committed, stats)
 
     def _choose_decisions(self, probs: Tensor, o: PlanOptions) -> list[int]:
@@ -554,50 +369,9 @@ class WorldActionModel:
             results.append(PlanResult(samples, topk))
         return results
 
-    # ------------------------------------------------------------------ autoregressive baseline
     def plan_autoregressive(self, scenes: list[Scene], use_cache: bool = True) -> list[np.ndarray]:
-        """The paper's AR latency baseline: argmax decision, then 40 action tokens one at a time
-        under a causal action mask; with the KV cache (one token per step) or without it (the
-        whole sequence rerun every step, as the paper times it). Returns poses (40, 3) per scene."""
-        ctx = self._context(scenes)
-        L = self.policy_ar
-        B = len(scenes)
-        with torch.inference_mode():
-            x_ctx = torch.cat([self._segment_embeds(L, ctx), self._special(B, Special.DECISION_QUERY)], dim=1)
-            cache, h = self._prefill(L, x_ctx, "decision_query")
-            dec = self._probs(self.model.decision_head, h[:, -1]).argmax(-1)
-            x_dec = self.model.embed(Kind.DECISION, dec[:, None])
-            engine = self
-            a0 = L.starts["actions"]
-
-            class Cached:
-                def first_logits(self):
-                    hd = engine._run(L, x_dec, "decision", "decision", cache)
-                    return engine.model.logits(engine.model.action_head, hd[:, -1])
-
-                def next_logits(self, toks):
-                    t = toks.shape[1] - 1
-                    x = engine.model.embed(Kind.ACTION, toks[:, -1:])
-                    pos = L.positions()[:, a0 + t : a0 + t + 1].to(engine.device)
-                    hd = engine.model.hidden(x, pos, None, cache, a0 + t)
-                    return engine.model.logits(engine.model.action_head, hd[:, -1])
-
-            class Uncached:
-                def first_logits(self):
-                    hd = engine._run(L, torch.cat([x_ctx, x_dec], 1), "task", "decision", None)
-                    return engine.model.logits(engine.model.action_head, hd[:, -1])
-
-                def next_logits(self, toks):
-                    x = torch.cat([x_ctx, x_dec, engine.model.embed(Kind.ACTION, toks)], 1)
-                    end = a0 + toks.shape[1]
-                    mask = L.mask()[:end, :end].to(engine.device)
-                    hd = engine.model.hidden(x, L.positions()[:, :end].to(engine.device), mask)
-                    return engine.model.logits(engine.model.action_head, hd[:, -1])
-
-            tokens, probs = _decode_ar(Cached() if use_cache else Uncached(), self.cfg.n_action_tokens)
-            acc = self.tokenizer.expectation(probs.cpu())
-            poses = self.tokenizer.integrate(acc, ctx.velocity)
-        return [p.numpy() for p in poses]
+        """The paper's AR latency baseline (``autoregressive.plan_autoregressive``)."""
+        return plan_autoregressive(self, scenes, use_cache)
 
     # ------------------------------------------------------------------ world model
     def _action_payload(
@@ -612,7 +386,7 @@ class WorldActionModel:
 
     def _shifted(self, where: str, factual: tuple[Tensor, Tensor], offset_m: float, velocity: Tensor):
         """Soft tokens of the factual trajectory shifted sideways by ``offset_m``."""
-        offset = _finite(offset_m, f"{where}.offset_m")
+        offset = finite(offset_m, f"{where}.offset_m")
         ids, w = factual
         dense = torch.zeros(ids.shape[0], self.cfg.action_vocab, dtype=torch.float64)
         dense.scatter_add_(-1, ids.cpu(), w.cpu().double())
@@ -649,7 +423,7 @@ class WorldActionModel:
             h = self._run(L, self.model.embed(Kind.VISION, tokens), "future", "future", cache)
             return self._probs(self.model.vision_head, h)
 
-        return self._edit(step, init.to(self.device), self._groups(rows.tolist(), opts))
+        return edit(step, init.to(self.device), edit_groups(rows.tolist(), opts, self.device))
 
     def imagine(
         self, scenes: list[Scene], actions: list[Actions | None], options=None, decode: bool = True
@@ -660,10 +434,10 @@ class WorldActionModel:
         the frames as uint8 RGB through the VQ decoder."""
         if len(actions) != len(scenes):
             raise InputError("actions", f"one action sequence per scene: {len(scenes)} scenes, {len(actions)} actions")
-        opts = _per_request(options, len(scenes), EditOptions)
+        opts = per_request(options, len(scenes), EditOptions)
         ctx = self._context(scenes)
         for i, o in enumerate(opts):
-            self._check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
+            check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
         with torch.inference_mode():
             rows = torch.arange(len(scenes), device=self.device)
             plans = self._own_plans(scenes, [i for i, a in enumerate(actions) if a is None], lambda i: opts[i].seed)
@@ -712,10 +486,10 @@ class WorldActionModel:
         """
         if len(factual) != len(scenes) or len(counterfactuals) != len(scenes):
             raise InputError("factual", "one factual sequence and one list of counterfactuals per scene")
-        opts = _per_request(options, len(scenes), EditOptions)
+        opts = per_request(options, len(scenes), EditOptions)
         ctx = self._context(scenes)
         for i, o in enumerate(opts):
-            self._check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
+            check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
         for i, cfs in enumerate(counterfactuals):
             if not cfs:
                 raise InputError(f"counterfactuals[{i}]", "at least one counterfactual is required")
@@ -813,64 +587,3 @@ def load_checkpoint(
     model, raw = load_model(path, device=dev, dtype=dt)
     name = raw.get("card", {}).get("name") or raw.get("preset") or "discrete-wam"
     return WorldActionModel(model, name=name, checkpoint_id=checkpoint_hash(path), card=raw.get("card", {}))
-
-
-def _per_request(options, n: int, cls):
-    if options is None:
-        return [cls() for _ in range(n)]
-    if isinstance(options, cls):
-        return [options] * n
-    options = list(options)
-    if len(options) != n:
-        raise InputError("options", f"one options object per scene: {n} scenes, {len(options)} options")
-    return options
-
-
-@dataclass
-class _EditGroup:
-    scheduler: Any
-    rows: list[int]
-    index: slice | Tensor  # selects the group's rows
-    rounds: int
-    temperature: float
-    generator: torch.Generator
-
-
-def _candidates(probs: Tensor, temperature: float, gen: torch.Generator) -> Tensor:
-    if temperature <= 0:
-        return probs.argmax(-1)
-    p = probs.clamp_min(1e-30).log().div(temperature).softmax(-1).reshape(-1, probs.shape[-1])
-    return torch.multinomial(p.cpu(), 1, generator=gen).view(probs.shape[:-1]).to(probs.device)
-
-
-def _finite(v, where: str) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise InputError(where, "must be a number") from None
-    if not np.isfinite(f):
-        raise InputError(where, "must be finite")
-    return f
-
-
-def _pair(v, where: str) -> tuple[float, float]:
-    try:
-        a, b = v
-    except (TypeError, ValueError):
-        raise InputError(where, "must be a pair of numbers") from None
-    return _finite(a, where), _finite(b, where)
-
-
-def _check_plan_options(where: str, o: PlanOptions, cfg: ModelConfig) -> None:
-    if isinstance(o.n_samples, bool) or not isinstance(o.n_samples, int) or not 1 <= o.n_samples <= MAX_SAMPLES:
-        raise InputError(f"{where}.n_samples", f"must be an integer in [1, {MAX_SAMPLES}]")
-    if isinstance(o.decision, bool) or not (o.decision in ("argmax", "sample") or isinstance(o.decision, int)):
-        raise InputError(f"{where}.decision", "must be 'argmax', 'sample' or a decision index")
-    if isinstance(o.decision, int) and not 0 <= o.decision < cfg.n_decisions:
-        raise InputError(f"{where}.decision", f"decision index must lie in [0, {cfg.n_decisions})")
-    if o.top_d is not None and not 1 <= o.top_d <= cfg.n_decisions:
-        raise InputError(f"{where}.top_d", f"must lie in [1, {cfg.n_decisions}]")
-    if o.decoding not in ("expectation", "mode_aware"):
-        raise InputError(f"{where}.decoding", "must be 'expectation' or 'mode_aware'")
-    if not np.isfinite(o.temperature) or not 0 <= o.temperature <= 10:
-        raise InputError(f"{where}.temperature", "must lie in [0, 10]")

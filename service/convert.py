@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from model_core import Actions, EditOptions, InputError, LateralShift, PlanOptions, Scene, WorldActionModel
-from model_core.engine import PlanResult
+from model_core.calls import PlanResult
 
 from .images import ImageError, decode_image, encode_png
 from .schemas import ActionsIn, EditIn, PlanInclude, PlanOptionsIn, SceneIn

@@ -12,7 +12,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException
 
 from model_core import PRESETS
-from model_core.engine import MAX_ROUNDS
+from model_core.calls import MAX_ROUNDS
 from schedulers import DEFAULT_SCHEDULER, REGISTRY
 
 from . import convert

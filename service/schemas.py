@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
-from model_core.engine import MAX_ROUNDS, MAX_SAMPLES
+from model_core.calls import MAX_ROUNDS, MAX_SAMPLES
 from schedulers import DEFAULT_SCHEDULER, REGISTRY, make_scheduler
 
 STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)

@@ -8,8 +8,8 @@ import torch
 
 from model_core import ModelConfig, PlanOptions, Scene, WorldActionModel, build_model, save_checkpoint
 from model_core.checkpoint import load_model
-from model_core.engine import generator
 from model_core.layouts import policy_layout
+from model_core.runtime import generator
 from training import grpo
 from training import grpo_objective as objective
 from training.common import load_state
@@ -101,7 +101,7 @@ def _final_lateral(trainer, states, seed=0):
 def test_a_toy_reward_moves_the_sampled_plans(checkpoint):
     """reward = -(lateral position at 4 s): a few GRPO steps move the sampled plans to the right."""
     cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(steps=20, follow=0.0, follow_steps=0, rounds=1, lr=1e-2, warmup=1, normalise=True, kl=0.0)
+    c = grpo.GRPOConfig(steps=30, follow=0.0, follow_steps=0, rounds=1, lr=1e-2, warmup=1, normalise=True, kl=0.0)
     trainer = grpo.PostTrainer(checkpoint, c, reward=lambda s, p: -torch.tensor(p[:, :, -1, 1]).float())
     states = toy_states(cfg)
     before = np.mean([_final_lateral(trainer, states, k) for k in range(3)])

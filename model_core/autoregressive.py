@@ -1,0 +1,61 @@
+"""The paper's autoregressive latency baseline: the same model decoding its 40 action tokens one
+at a time under a causal action mask, with or without a KV cache."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from schedulers import decode_autoregressive
+
+from .calls import Scene
+from .layouts import Kind, Special
+
+if TYPE_CHECKING:
+    from .engine import WorldActionModel
+
+
+def plan_autoregressive(engine: WorldActionModel, scenes: list[Scene], use_cache: bool = True) -> list[np.ndarray]:
+    """The paper's AR latency baseline: argmax decision, then 40 action tokens one at a time
+    under a causal action mask; with the KV cache (one token per step) or without it (the
+    whole sequence rerun every step, as the paper times it). Returns poses (40, 3) per scene."""
+    ctx = engine._context(scenes)
+    L = engine.policy_ar
+    B = len(scenes)
+    with torch.inference_mode():
+        x_ctx = torch.cat([engine._segment_embeds(L, ctx), engine._special(B, Special.DECISION_QUERY)], dim=1)
+        cache, h = engine._prefill(L, x_ctx, "decision_query")
+        dec = engine._probs(engine.model.decision_head, h[:, -1]).argmax(-1)
+        x_dec = engine.model.embed(Kind.DECISION, dec[:, None])
+        a0 = L.starts["actions"]
+
+        class Cached:
+            def first_logits(self):
+                hd = engine._run(L, x_dec, "decision", "decision", cache)
+                return engine.model.logits(engine.model.action_head, hd[:, -1])
+
+            def next_logits(self, toks):
+                t = toks.shape[1] - 1
+                x = engine.model.embed(Kind.ACTION, toks[:, -1:])
+                pos = L.positions()[:, a0 + t : a0 + t + 1].to(engine.device)
+                hd = engine.model.hidden(x, pos, None, cache, a0 + t)
+                return engine.model.logits(engine.model.action_head, hd[:, -1])
+
+        class Uncached:
+            def first_logits(self):
+                hd = engine._run(L, torch.cat([x_ctx, x_dec], 1), "task", "decision", None)
+                return engine.model.logits(engine.model.action_head, hd[:, -1])
+
+            def next_logits(self, toks):
+                x = torch.cat([x_ctx, x_dec, engine.model.embed(Kind.ACTION, toks)], 1)
+                end = a0 + toks.shape[1]
+                mask = L.mask()[:end, :end].to(engine.device)
+                hd = engine.model.hidden(x, L.positions()[:, :end].to(engine.device), mask)
+                return engine.model.logits(engine.model.action_head, hd[:, -1])
+
+        tokens, probs = decode_autoregressive(Cached() if use_cache else Uncached(), engine.cfg.n_action_tokens)
+        acc = engine.tokenizer.expectation(probs.cpu())
+        poses = engine.tokenizer.integrate(acc, ctx.velocity)
+    return [p.numpy() for p in poses]

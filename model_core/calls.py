@@ -1,0 +1,173 @@
+"""The engine's calls: their inputs (``Scene``, ``Actions``, ``LateralShift``), options
+(``PlanOptions``, ``EditOptions``) and results, and the checks every call shares; an
+``InputError`` names the field at fault.
+
+Units and frames: ego frame at the current time, x forward, y left; metres, seconds, radians,
+m/s and m/s^2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from schedulers import DEFAULT_SCHEDULER, RoundStats, make_scheduler
+
+from .config import ModelConfig
+
+MAX_ROUNDS = 30
+MAX_SAMPLES = 16
+
+
+class InputError(ValueError):
+    """Bad input to an engine call; ``field`` names where (for example ``scenes[1].frames``)."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+
+
+@dataclass
+class Scene:
+    """One driving scene. Give ``frames`` (uint8 RGB (n_context_frames, H, W, 3), oldest first,
+    the current frame last) or ``frame_tokens`` ((n_context_frames, tokens_per_frame) VQ ids)."""
+
+    velocity: tuple[float, float]  # (vx, vy) m/s, ego frame
+    acceleration: tuple[float, float] = (0.0, 0.0)  # (ax, ay) m/s^2, ego frame
+    yaw_rate: float = 0.0  # rad/s, counter-clockwise positive
+    command: str = "unknown"  # left | straight | right | unknown
+    frames: Any = None
+    frame_tokens: Any = None
+
+
+@dataclass
+class Actions:
+    """An action sequence: exactly one of a trajectory ((40|8, 2|3) ego-frame poses), accelerations
+    ((40, 2) a_x, a_y in m/s^2, instantaneous frame) or action tokens ((40,) ids)."""
+
+    trajectory: Any = None
+    accelerations: Any = None
+    tokens: Any = None
+
+
+@dataclass
+class LateralShift:
+    """A counterfactual: the factual trajectory moved ``offset_m`` metres left (negative: right),
+    ramped in smoothly over the horizon."""
+
+    offset_m: float
+
+
+@dataclass
+class PlanOptions:
+    scheduler: str = DEFAULT_SCHEDULER
+    scheduler_params: dict = field(default_factory=dict)
+    rounds: int = 3
+    decision: str | int = "argmax"  # "argmax" | "sample" (from the top-D) | a decision index
+    top_d: int | None = None  # None: the config's top_d
+    n_samples: int = 1
+    decoding: str = "expectation"  # "expectation" | "mode_aware"
+    temperature: float = 0.0  # 0: candidates are the argmax; > 0: sampled at this temperature
+    seed: int = 0
+    return_probabilities: bool = False
+
+
+@dataclass
+class EditOptions:
+    """Editing of the future visual block in ``imagine`` and ``surprise``."""
+
+    scheduler: str = "full_replace"
+    scheduler_params: dict = field(default_factory=dict)
+    rounds: int = 1
+    seed: int = 0
+
+
+@dataclass
+class PlanSample:
+    decision_index: int
+    decision_probability: float
+    poses: np.ndarray  # (40, 3) x, y, heading at 0.1 .. 4.0 s
+    navsim_poses: np.ndarray  # (8, 3) at 0.5 .. 4.0 s
+    accelerations: np.ndarray  # (40, 2) a_x, a_y
+    action_tokens: np.ndarray  # (40,)
+    confidence: np.ndarray  # (40,) probability of each final token
+    entropy: np.ndarray  # (40,) normalised entropy of each final distribution
+    rounds: list[RoundStats]
+    probabilities: np.ndarray | None = None  # (40, V) when asked for
+
+
+@dataclass
+class PlanResult:
+    samples: list[PlanSample]
+    decision_topk: list[tuple[int, float]]  # (index, probability), best first
+
+
+@dataclass
+class ImagineResult:
+    future_tokens: np.ndarray  # (n_future_frames, tokens_per_frame)
+    frames: np.ndarray | None  # uint8 (n_future_frames, H, W, 3) when decoded
+    rounds: list[RoundStats]
+    action_tokens: np.ndarray  # (40,) the conditioning actions' nearest tokens
+
+
+@dataclass
+class SurpriseResult:
+    per_frame: np.ndarray  # (n_counterfactuals, n_future_frames) KL in nats, mean over the frame's tokens
+    overall: np.ndarray  # (n_counterfactuals,) mean over frames
+    pixel_l1: np.ndarray | None  # (n_counterfactuals,) mean |decoded factual - decoded counterfactual| / 255
+
+
+def per_request(options, n: int, cls):
+    if options is None:
+        return [cls() for _ in range(n)]
+    if isinstance(options, cls):
+        return [options] * n
+    options = list(options)
+    if len(options) != n:
+        raise InputError("options", f"one options object per scene: {n} scenes, {len(options)} options")
+    return options
+
+
+def finite(v, where: str) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise InputError(where, "must be a number") from None
+    if not np.isfinite(f):
+        raise InputError(where, "must be finite")
+    return f
+
+
+def pair(v, where: str) -> tuple[float, float]:
+    try:
+        a, b = v
+    except (TypeError, ValueError):
+        raise InputError(where, "must be a pair of numbers") from None
+    return finite(a, where), finite(b, where)
+
+
+def check_plan_options(where: str, o: PlanOptions, cfg: ModelConfig) -> None:
+    if isinstance(o.n_samples, bool) or not isinstance(o.n_samples, int) or not 1 <= o.n_samples <= MAX_SAMPLES:
+        raise InputError(f"{where}.n_samples", f"must be an integer in [1, {MAX_SAMPLES}]")
+    if isinstance(o.decision, bool) or not (o.decision in ("argmax", "sample") or isinstance(o.decision, int)):
+        raise InputError(f"{where}.decision", "must be 'argmax', 'sample' or a decision index")
+    if isinstance(o.decision, int) and not 0 <= o.decision < cfg.n_decisions:
+        raise InputError(f"{where}.decision", f"decision index must lie in [0, {cfg.n_decisions})")
+    if o.top_d is not None and not 1 <= o.top_d <= cfg.n_decisions:
+        raise InputError(f"{where}.top_d", f"must lie in [1, {cfg.n_decisions}]")
+    if o.decoding not in ("expectation", "mode_aware"):
+        raise InputError(f"{where}.decoding", "must be 'expectation' or 'mode_aware'")
+    if not np.isfinite(o.temperature) or not 0 <= o.temperature <= 10:
+        raise InputError(f"{where}.temperature", "must lie in [0, 10]")
+
+
+def check_edit(where: str, scheduler: str, params: dict, rounds: int):
+    if isinstance(rounds, bool) or not isinstance(rounds, int) or not 1 <= rounds <= MAX_ROUNDS:
+        raise InputError(f"{where}.rounds", f"must be an integer in [1, {MAX_ROUNDS}], got {rounds!r}")
+    try:
+        return make_scheduler(scheduler, params)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{where}.scheduler", str(e)) from None

@@ -1,0 +1,96 @@
+"""The parallel token-editing loop (the paper's iterative refinement), shared by the action block
+of ``plan`` and the future visual block of ``imagine`` and ``surprise``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from schedulers import RoundInput, RoundStats
+
+from .calls import check_edit
+from .runtime import generator
+
+
+@dataclass
+class EditGroup:
+    """Rows edited together by one scheduler."""
+
+    scheduler: Any
+    rows: list[int]
+    index: slice | Tensor  # selects the group's rows
+    rounds: int
+    temperature: float
+    generator: torch.Generator
+
+
+def candidates(probs: Tensor, temperature: float, gen: torch.Generator) -> Tensor:
+    if temperature <= 0:
+        return probs.argmax(-1)
+    p = probs.clamp_min(1e-30).log().div(temperature).softmax(-1).reshape(-1, probs.shape[-1])
+    return torch.multinomial(p.cpu(), 1, generator=gen).view(probs.shape[:-1]).to(probs.device)
+
+
+def edit_groups(row_req: list[int], opts: list, device: torch.device, where: str = "options") -> list[EditGroup]:
+    """Rows sharing scheduler, parameters and rounds (and drawing no random candidates) are
+    edited as one group by one scheduler; a row's answer is the same in any group."""
+    by_key: dict[Any, list[int]] = {}
+    for row, req in enumerate(row_req):
+        o = opts[req]
+        temperature = getattr(o, "temperature", 0.0)
+        key = (o.scheduler, tuple(sorted(o.scheduler_params.items())), o.rounds) if temperature <= 0 else req
+        by_key.setdefault(key, []).append(row)
+    groups = []
+    for rows in by_key.values():
+        o = opts[row_req[rows[0]]]
+        sched = check_edit(f"{where}[{row_req[rows[0]]}]", o.scheduler, o.scheduler_params, o.rounds)
+        temperature = getattr(o, "temperature", 0.0)
+        index = slice(0, len(row_req)) if len(rows) == len(row_req) else torch.tensor(rows, device=device)
+        groups.append(EditGroup(sched, rows, index, o.rounds, temperature, generator(o.seed, "edit-sample")))
+    return groups
+
+
+def edit(step_fn, init_tokens: Tensor, groups: list[EditGroup]):
+    """The editing loop shared by every stream. ``step_fn(tokens) -> probs (R, N, V)``. A row
+    stops when its rounds are spent or when one of its rounds (after the first) accepts
+    nothing; its input is then unchanged, so further rounds could not change it either.
+    Returns the final tokens, the committed distributions (each position's last accepted
+    prediction) and the per-row round statistics."""
+    tokens = init_tokens
+    R = tokens.shape[0]
+    committed: Tensor | None = None
+    prev: Tensor | None = None
+    stats: list[list[RoundStats]] = [[] for _ in range(R)]
+    live = torch.ones(R, dtype=torch.bool, device=tokens.device)
+    for r in range(1, max(g.rounds for g in groups) + 1):
+        probs = step_fn(tokens)
+        if committed is None:
+            committed = probs.clone()
+        new_tokens = tokens.clone()
+        for g in groups:
+            if r > g.rounds:
+                live[g.index] = False
+                continue
+            g_live = live[g.index]
+            if not bool(g_live.any()):
+                continue
+            p = probs[g.index]
+            cand = candidates(p, g.temperature, g.generator)
+            out = g.scheduler.step(RoundInput(r, p, cand, tokens[g.index], None if prev is None else prev[g.index]))
+            accept = out.accept & g_live[:, None]
+            new_tokens[g.index] = torch.where(accept, out.tokens, tokens[g.index])
+            if r > 1:
+                committed[g.index] = torch.where(accept[..., None], p, committed[g.index])
+            for row, alive, st in zip(g.rows, g_live.tolist(), out.stats, strict=True):
+                if alive:
+                    stats[row].append(st)
+            if r > 1:
+                live[g.index] = g_live & accept.any(-1)
+        tokens, prev = new_tokens, probs
+        if not bool(live.any()):
+            break
+    assert committed is not None
+    return tokens, committed, stats
