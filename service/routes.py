@@ -18,7 +18,7 @@ from schedulers import DEFAULT_SCHEDULER, REGISTRY
 from . import convert
 from .auth import key_accepted
 from .batcher import DeadlineExceeded
-from .runner import KINDS, WorkItem
+from .runner import KINDS, ImagineWork, PlanWork, SurpriseWork, WorkItem
 from .schemas import (
     ErrorResponse,
     HealthResponse,
@@ -154,7 +154,7 @@ async def plan(body: PlanRequest, request: Request, state: State) -> Any:
         raise convert.FieldError("body.options.n_samples", f"at most {state.settings.max_samples}")
     opts = convert.checked_plan_options(body.options, body.include, "body.options", state.engine)
     scenes = await _scenes(state, scenes_in, fields)
-    items = [WorkItem("plan", (s, opts)) for s in scenes]
+    items = [WorkItem(PlanWork(s, opts)) for s in scenes]
     results = await _run_items(request, state, items, body.deadline_ms)
     out = []
     for r, _ in results:
@@ -170,7 +170,7 @@ async def imagine(body: ImagineRequest, request: Request, state: State) -> Any:
     given actions would lead to, or the model's own plan when ``actions`` is omitted."""
     (scene,) = await _scenes(state, [body.scene], ["body.scene"])
     actions = convert.checked_actions(body.actions, "body.actions", state.engine, scene)
-    item = WorkItem("imagine", (scene, actions, convert.edit_options(body.options), body.return_frames))
+    item = WorkItem(ImagineWork(scene, actions, convert.edit_options(body.options), body.return_frames))
     ((r, timings),) = await _run_items(request, state, [item], body.deadline_ms)
     state.metrics.observe_rounds("imagine", r.rounds)
     out = await asyncio.to_thread(convert.imagine_out, state.engine, r, body.return_frames, body.return_tokens)
@@ -190,7 +190,7 @@ async def surprise(body: SurpriseRequest, request: Request, state: State) -> Any
     eng = state.engine
     cfs = convert.counterfactual_list(body.counterfactuals, body.lateral_offsets, "body.counterfactuals", eng, scene)
     factual = convert.checked_actions(body.factual, "body.factual", eng, scene)
-    item = WorkItem("surprise", (scene, factual, cfs, convert.edit_options(body.options), body.pixel_l1))
+    item = WorkItem(SurpriseWork(scene, factual, cfs, convert.edit_options(body.options), body.pixel_l1))
     ((r, timings),) = await _run_items(request, state, [item], body.deadline_ms)
     out = convert.surprise_out(state.engine, r, len(body.counterfactuals), list(body.lateral_offsets))
     return JSONResponse({"model": _model_id(state), **out, "timings": timings})

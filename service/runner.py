@@ -20,19 +20,46 @@ from model_core import (
 
 log = logging.getLogger("dwam.runner")
 
-KINDS = ("plan", "imagine", "surprise")
+
+@dataclass
+class PlanWork:
+    scene: Scene
+    options: PlanOptions
+
+
+@dataclass
+class ImagineWork:
+    scene: Scene
+    actions: Actions | None  # None: the model's own plan
+    options: EditOptions
+    decode: bool  # decode the imagined frames to pixels
+
+
+@dataclass
+class SurpriseWork:
+    scene: Scene
+    factual: Actions | None  # None: the model's own plan
+    counterfactuals: list[Actions | LateralShift]
+    options: EditOptions
+    pixel_l1: bool
+
+
+Work = PlanWork | ImagineWork | SurpriseWork
+KIND_OF: dict[type, str] = {PlanWork: "plan", ImagineWork: "imagine", SurpriseWork: "surprise"}
+KINDS = tuple(KIND_OF.values())
 
 
 @dataclass
 class WorkItem:
-    """One scene's work. ``payload`` by kind:
-    plan: (Scene, PlanOptions); imagine: (Scene, Actions | None, EditOptions, decode: bool);
-    surprise: (Scene, Actions | None, list[Actions | LateralShift], EditOptions, pixel_l1: bool)."""
+    """One scene's work, as queued: batches hold items of one kind."""
 
-    kind: str
-    payload: tuple
+    work: Work
     deadline: float = float("inf")  # time.monotonic() by which it must start
     enqueued: float = field(default_factory=time.monotonic)
+
+    @property
+    def kind(self) -> str:
+        return KIND_OF[type(self.work)]
 
 
 class ModelRunner:
@@ -72,26 +99,25 @@ class ModelRunner:
     def _run(self, kind: str, items: list[WorkItem]) -> list[Any]:
         eng = self.engine
         assert eng is not None, "runner not loaded"
+        works = [it.work for it in items]
+        if any(KIND_OF[type(w)] != kind for w in works):
+            raise ValueError(f"a {kind} batch holds other work")
         if kind == "plan":
-            return eng.plan([it.payload[0] for it in items], [it.payload[1] for it in items])
+            return eng.plan([w.scene for w in works], [w.options for w in works])
         if kind == "imagine":
-            decode = any(it.payload[3] for it in items)
             return eng.imagine(
-                [it.payload[0] for it in items],
-                [it.payload[1] for it in items],
-                [it.payload[2] for it in items],
-                decode=decode,
+                [w.scene for w in works],
+                [w.actions for w in works],
+                [w.options for w in works],
+                decode=any(w.decode for w in works),
             )
-        if kind == "surprise":
-            l1 = any(it.payload[4] for it in items)
-            return eng.surprise(
-                [it.payload[0] for it in items],
-                [it.payload[1] for it in items],
-                [it.payload[2] for it in items],
-                [it.payload[3] for it in items],
-                pixel_l1=l1,
-            )
-        raise ValueError(f"unknown call kind {kind!r}")
+        return eng.surprise(
+            [w.scene for w in works],
+            [w.factual for w in works],
+            [w.counterfactuals for w in works],
+            [w.options for w in works],
+            pixel_l1=any(w.pixel_l1 for w in works),
+        )
 
 
-__all__ = ["KINDS", "ModelRunner", "WorkItem", "Scene", "Actions", "EditOptions", "PlanOptions", "LateralShift"]
+__all__ = ["KINDS", "ImagineWork", "ModelRunner", "PlanWork", "SurpriseWork", "WorkItem"]

@@ -29,7 +29,7 @@ from ray.serve.handle import DeploymentHandle
 
 from ..app import create_app
 from ..batcher import DeadlineExceeded, QueueFull
-from ..runner import KINDS, ModelRunner, WorkItem
+from ..runner import KINDS, ModelRunner, Work, WorkItem
 from ..settings import Settings
 from ..state import ServiceState
 
@@ -42,11 +42,10 @@ REPLICA_GONE = (ActorDiedError, ActorUnavailableError, RayActorError)
 
 @dataclass
 class RemoteItem:
-    """One scene's work as sent to a replica: the payload and the wall-clock deadline (monotonic
-    clocks are per machine)."""
+    """One scene's work as sent to a replica, with a wall-clock deadline (monotonic clocks are
+    per machine)."""
 
-    kind: str
-    payload: tuple
+    work: Work
     deadline_unix: float
 
 
@@ -103,7 +102,7 @@ class ModelReplica:
         out: list[RemoteResult] = [RemoteResult(DeadlineExceeded(), 0.0, 0.0, 0, False) for _ in items]
         if not live:
             return out
-        work = [WorkItem(kind, items[i].payload) for i in live]
+        work = [WorkItem(items[i].work) for i in live]
         started = time.monotonic()
         try:
             loop = asyncio.get_running_loop()
@@ -140,7 +139,7 @@ class RemoteBatcher:
         left = item.deadline - time.monotonic()
         if left <= 0:
             raise DeadlineExceeded()
-        remote = RemoteItem(item.kind, item.payload, time.time() + left)
+        remote = RemoteItem(item.work, time.time() + left)
         sent = time.monotonic()
         self.waiting[item.kind] += 1
         try:
