@@ -36,6 +36,7 @@ log = logging.getLogger("dwam.service")
 PROBES = ("/healthz", "/readyz", "/metrics")
 OPEN_PATHS = PROBES + DOCS_PATHS  # answered while loading and draining
 REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
+MODEL_ROUTES = {f"/v1/{kind}": kind for kind in KINDS}  # POST routes whose work is queued
 
 
 def local_batcher(state: ServiceState) -> Batcher:
@@ -155,11 +156,8 @@ def _register_errors(app: FastAPI) -> None:
     @app.exception_handler(QueueFull)
     async def _full(request: Request, exc: QueueFull):
         app.state.svc.metrics.rejections.labels("queue_full").inc()
-        return JSONResponse(
-            error_body("overloaded", str(exc)),
-            status_code=429,
-            headers={"Retry-After": str(int(round(exc.retry_after_s)) or 1)},
-        )
+        body, headers = overloaded(exc)
+        return JSONResponse(body, status_code=429, headers=headers)
 
     @app.exception_handler(DeadlineExceeded)
     async def _deadline(request: Request, exc: DeadlineExceeded):
@@ -175,6 +173,11 @@ def _register_errors(app: FastAPI) -> None:
             status_code=exc.status_code,
             headers=getattr(exc, "headers", None),
         )
+
+
+def overloaded(exc: QueueFull) -> tuple[dict, dict]:
+    """A 429's body and headers."""
+    return error_body("overloaded", str(exc)), {"Retry-After": str(int(round(exc.retry_after_s)) or 1)}
 
 
 HTTP_KINDS = {
@@ -247,6 +250,12 @@ class ServiceMiddleware:
                 m.rejections.labels(reason).inc()
                 msg = "the server is shutting down" if st.draining else "the model is still loading"
                 await _send_json(send_wrapper, 503, error_body("unavailable", msg), {"Retry-After": "1"})
+                return
+            kind = MODEL_ROUTES.get(path) if scope.get("method") == "POST" else None
+            if kind is not None and st.batcher is not None and (refused := st.batcher.refusal(kind)) is not None:
+                # admission before work: a full queue refuses before the body is read or decoded
+                m.rejections.labels("queue_full").inc()
+                await _send_json(send_wrapper, 429, *overloaded(refused))
                 return
             limit = st.settings.max_body_bytes
             length = headers.get("content-length")

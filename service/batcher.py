@@ -71,15 +71,22 @@ class Batcher:
     def depth(self, kind: str) -> int:
         return self.queues[kind].qsize()
 
+    def refusal(self, kind: str) -> QueueFull | None:
+        """The refusal a new item of this kind would get now (the queue is full), or None: the
+        middleware asks before a body is even read."""
+        q = self.queues[kind]
+        if not q.full():
+            return None
+        waits = (q.qsize() / self.max_batch_size + 1) * self.batch_seconds
+        return QueueFull(kind, max(1.0, waits))
+
     async def submit(self, item: WorkItem):
         """Queue one item and wait for its result; raises QueueFull or DeadlineExceeded."""
         q = self.queues[item.kind]
         fut: asyncio.Future = asyncio.get_running_loop().create_future()
-        try:
-            q.put_nowait(_Entry(item, fut))
-        except asyncio.QueueFull:
-            waits = (q.qsize() / self.max_batch_size + 1) * self.batch_seconds
-            raise QueueFull(item.kind, max(1.0, waits)) from None
+        if (refused := self.refusal(item.kind)) is not None:
+            raise refused
+        q.put_nowait(_Entry(item, fut))
         self.arrived[item.kind].set()
         self.in_flight += 1
         try:

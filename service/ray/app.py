@@ -135,6 +135,9 @@ class RemoteBatcher:
     def depth(self, kind: str) -> int:
         return self.waiting[kind]
 
+    def refusal(self, kind: str) -> QueueFull | None:
+        return None  # the replicas' queues refuse (max_queued_requests)
+
     async def submit(self, item: WorkItem):
         left = item.deadline - time.monotonic()
         if left <= 0:

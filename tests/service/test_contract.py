@@ -1,6 +1,7 @@
 """The API contract against real servers: the OpenAPI tells the truth (schemathesis, all checks),
 errors are JSON on a kept connection, and slow or greedy clients are cut off by the settings."""
 
+import concurrent.futures
 import http.client
 import json
 import os
@@ -19,7 +20,7 @@ from prometheus_client import CONTENT_TYPE_LATEST
 from model_core import ModelConfig
 
 from .conftest import scene_body, start_server
-from .test_serving import FailingRunner
+from .test_serving import FailingRunner, SlowRunner
 
 CFG = ModelConfig.from_name("test")
 HERE = Path(__file__).resolve().parent
@@ -208,3 +209,27 @@ def test_connections_past_the_cap_are_closed(tight):
     assert held[0].recv(100).startswith(b"HTTP/1.1 200")
     for s in held:
         s.close()
+
+
+def test_a_full_queue_refuses_before_reading_the_body(checkpoint):
+    """With the queue full, a plan is refused 429 from its headers alone: its body is never read."""
+    srv = start_server(checkpoint, SlowRunner, queue_size=1, max_batch_size=1, max_wait_ms=0, body_timeout_s=5)
+    try:
+        with concurrent.futures.ThreadPoolExecutor(4) as pool:
+            busy = [
+                pool.submit(httpx.post, srv.url + "/v1/plan", json={"scene": scene_body(CFG, k)}, timeout=60)
+                for k in range(4)
+            ]
+            time.sleep(0.4)  # one running, one queued: the queue is full
+            s = _connect(srv)
+            t = time.monotonic()
+            s.sendall(
+                b"POST /v1/plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100000\r\n\r\n"
+            )
+            s.settimeout(3)
+            head = s.recv(4096)
+            assert head.startswith(b"HTTP/1.1 429") and b"retry-after" in head.lower(), head[:200]
+            assert time.monotonic() - t < 1.0
+            assert {f.result().status_code for f in busy} <= {200, 429}
+    finally:
+        srv.stop()
