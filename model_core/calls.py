@@ -8,6 +8,7 @@ m/s and m/s^2.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,6 +20,12 @@ from .config import ModelConfig
 
 MAX_ROUNDS = 30
 MAX_SAMPLES = 16
+
+Cancelled = Callable[[], bool]  # asked between editing rounds: True stops the call (``Abandoned``)
+
+
+class Abandoned(Exception):
+    """A call stopped between editing rounds because nobody waits for its answer any more."""
 
 
 class InputError(ValueError):

@@ -11,7 +11,7 @@ from torch import Tensor
 
 from schedulers import RoundInput, RoundStats
 
-from .calls import check_edit
+from .calls import Abandoned, Cancelled, check_edit
 from .runtime import generator
 
 
@@ -53,12 +53,13 @@ def edit_groups(row_req: list[int], opts: list, device: torch.device, where: str
     return groups
 
 
-def edit(step_fn, init_tokens: Tensor, groups: list[EditGroup]):
+def edit(step_fn, init_tokens: Tensor, groups: list[EditGroup], cancelled: Cancelled | None = None):
     """The editing loop shared by every stream. ``step_fn(tokens) -> probs (R, N, V)``. A row
     stops when its rounds are spent or when one of its rounds (after the first) accepts
     nothing; its input is then unchanged, so further rounds could not change it either.
     Returns the final tokens, the committed distributions (each position's last accepted
-    prediction) and the per-row round statistics."""
+    prediction) and the per-row round statistics. ``cancelled()``, asked before every round,
+    stops the loop with ``Abandoned``."""
     tokens = init_tokens
     R = tokens.shape[0]
     committed: Tensor | None = None
@@ -66,6 +67,8 @@ def edit(step_fn, init_tokens: Tensor, groups: list[EditGroup]):
     stats: list[list[RoundStats]] = [[] for _ in range(R)]
     live = torch.ones(R, dtype=torch.bool, device=tokens.device)
     for r in range(1, max(g.rounds for g in groups) + 1):
+        if cancelled is not None and cancelled():
+            raise Abandoned()
         probs = step_fn(tokens)
         if committed is None:
             committed = probs.clone()

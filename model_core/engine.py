@@ -29,6 +29,7 @@ from .action_tokens import ActionTokenizer
 from .autoregressive import plan_autoregressive
 from .calls import (
     Actions,
+    Cancelled,
     EditOptions,
     ImagineResult,
     InputError,
@@ -255,7 +256,11 @@ class WorldActionModel:
 
     # ------------------------------------------------------------------ plan
     def plan(
-        self, scenes: list[Scene], options: list[PlanOptions] | PlanOptions | None = None, use_cache: bool = True
+        self,
+        scenes: list[Scene],
+        options: list[PlanOptions] | PlanOptions | None = None,
+        use_cache: bool = True,
+        cancelled: Cancelled | None = None,
     ) -> list[PlanResult]:
         """Plan a 4 s trajectory for each scene.
 
@@ -305,7 +310,7 @@ class WorldActionModel:
                     for i, s in zip(row_req, row_sample, strict=True)
                 ]
             ).to(self.device)
-            tokens, committed, stats = edit(step_fn, init, edit_groups(row_req, opts, self.device))
+            tokens, committed, stats = edit(step_fn, init, edit_groups(row_req, opts, self.device), cancelled)
             return self._plan_results(opts, ctx, dprobs, rows, row_req, decisions, tokens, committed, stats)
 
     def _choose_decisions(self, probs: Tensor, o: PlanOptions) -> list[int]:
@@ -394,10 +399,10 @@ class WorldActionModel:
         si, sw = self.tokenizer.encode(self.tokenizer.shift_laterally(poses, offset), velocity.numpy())
         return si.to(self.device), sw.to(self.device)
 
-    def _own_plans(self, scenes: list[Scene], need: list[int], seed_of) -> dict[int, Tensor]:
+    def _own_plans(self, scenes: list[Scene], need: list[int], seed_of, cancelled=None) -> dict[int, Tensor]:
         if not need:
             return {}
-        res = self.plan([scenes[i] for i in need], [PlanOptions(seed=seed_of(i)) for i in need])
+        res = self.plan([scenes[i] for i in need], [PlanOptions(seed=seed_of(i)) for i in need], cancelled=cancelled)
         return {i: torch.from_numpy(r.samples[0].accelerations) for i, r in zip(need, res, strict=True)}
 
     def _world_rollout(
@@ -408,6 +413,7 @@ class WorldActionModel:
         ws: Tensor,
         opts: list[EditOptions],
         noise_keys: list[tuple],
+        cancelled: Cancelled | None = None,
     ):
         """Prefill the world context once per request, expand over ``rows`` (row j belongs to
         request ``rows[j]``), append the clean action blocks and edit the future visual block with
@@ -423,10 +429,15 @@ class WorldActionModel:
             h = self._run(L, self.model.embed(Kind.VISION, tokens), "future", "future", cache)
             return self._probs(self.model.vision_head, h)
 
-        return edit(step, init.to(self.device), edit_groups(rows.tolist(), opts, self.device))
+        return edit(step, init.to(self.device), edit_groups(rows.tolist(), opts, self.device), cancelled)
 
     def imagine(
-        self, scenes: list[Scene], actions: list[Actions | None], options=None, decode: bool = True
+        self,
+        scenes: list[Scene],
+        actions: list[Actions | None],
+        options=None,
+        decode: bool = True,
+        cancelled: Cancelled | None = None,
     ) -> list[ImagineResult]:
         """Action-conditioned future frames: p(V_future | C, A). ``actions[i]`` None means the
         model's own plan (default plan options, the request's seed). The future block starts
@@ -440,10 +451,12 @@ class WorldActionModel:
             check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
         with torch.inference_mode():
             rows = torch.arange(len(scenes), device=self.device)
-            plans = self._own_plans(scenes, [i for i, a in enumerate(actions) if a is None], lambda i: opts[i].seed)
+            need = [i for i, a in enumerate(actions) if a is None]
+            plans = self._own_plans(scenes, need, lambda i: opts[i].seed, cancelled)
             pay = [self._action_payload(f"actions[{i}]", a, i, ctx, plans) for i, a in enumerate(actions)]
             ids, ws = torch.stack([p[0] for p in pay]), torch.stack([p[1] for p in pay])
-            tokens, _, stats = self._world_rollout(ctx, rows, ids, ws, opts, [(o.seed, "imagine-noise") for o in opts])
+            keys = [(o.seed, "imagine-noise") for o in opts]
+            tokens, _, stats = self._world_rollout(ctx, rows, ids, ws, opts, keys, cancelled)
             frames = None
             if decode:
                 F, N = self.cfg.n_future_frames, self.cfg.tokens_per_frame
@@ -470,6 +483,7 @@ class WorldActionModel:
         counterfactuals: list[list[Actions | LateralShift]],
         options=None,
         pixel_l1: bool = False,
+        cancelled: Cancelled | None = None,
     ) -> list[SurpriseResult]:
         """Surprise of counterfactual action sequences, S = KL(p(V_future | A, C) || p(V_future | A~, C)).
 
@@ -494,7 +508,8 @@ class WorldActionModel:
             if not cfs:
                 raise InputError(f"counterfactuals[{i}]", "at least one counterfactual is required")
         with torch.inference_mode():
-            plans = self._own_plans(scenes, [i for i, a in enumerate(factual) if a is None], lambda i: opts[i].seed)
+            need = [i for i, a in enumerate(factual) if a is None]
+            plans = self._own_plans(scenes, need, lambda i: opts[i].seed, cancelled)
             # unique action sequences per request: row 0 of each request is the factual
             row_req: list[int] = []
             ids_rows, ws_rows = [], []
@@ -527,6 +542,7 @@ class WorldActionModel:
                 torch.stack(ws_rows),
                 opts,
                 [(opts[r].seed, "surprise-noise") for r in row_req],
+                cancelled,
             )
             F, N = self.cfg.n_future_frames, self.cfg.tokens_per_frame
             logp = committed.clamp_min(1e-30).log()

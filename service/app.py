@@ -22,7 +22,7 @@ from model_core import InputError
 from model_core.checkpoint import read_config
 
 from .auth import DOCS_ASSETS, DOCS_PATHS, key_accepted, path_needs_key
-from .batcher import Batcher, DeadlineExceeded, QueueFull
+from .batcher import Batcher, DeadlineExceeded, Draining, QueueFull
 from .convert import FieldError
 from .metrics import Metrics
 from .openapi import install_openapi
@@ -159,6 +159,12 @@ def _register_errors(app: FastAPI) -> None:
         body, headers = overloaded(exc)
         return JSONResponse(body, status_code=429, headers=headers)
 
+    @app.exception_handler(Draining)
+    async def _draining(request: Request, exc: Draining):
+        app.state.svc.metrics.rejections.labels("draining").inc()
+        msg = "the server shut down before this request was answered; retry"
+        return JSONResponse(error_body("unavailable", msg), status_code=503, headers={"Retry-After": "1"})
+
     @app.exception_handler(DeadlineExceeded)
     async def _deadline(request: Request, exc: DeadlineExceeded):
         app.state.svc.metrics.rejections.labels("deadline").inc()
@@ -286,6 +292,7 @@ class ServiceMiddleware:
                         raise BodyTooLarge(limit)
                 return message
 
+            st.active += 1
             try:
                 await self.app(scope, receive_limited, send_wrapper)
             except Exception:
@@ -293,6 +300,8 @@ class ServiceMiddleware:
                 if status_holder["status"] is not None:
                     raise  # the answer has started: nothing to do but drop the connection
                 await _send_json(send_wrapper, 500, error_body("internal", "internal error"))
+            finally:
+                st.active -= 1
         finally:
             m.in_flight.dec()
             route = scope.get("route")

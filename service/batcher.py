@@ -29,10 +29,19 @@ class DeadlineExceeded(Exception):
     pass
 
 
+class Draining(Exception):
+    """The server is shutting down and the drain grace has passed."""
+
+
 @dataclass
 class _Entry:
     item: WorkItem
     future: asyncio.Future
+
+
+def _all_answered(entries: list[_Entry]):
+    futures = [e.future for e in entries]
+    return lambda: all(f.done() for f in futures)
 
 
 class Batcher:
@@ -55,6 +64,7 @@ class Batcher:
         self.in_flight = 0  # items submitted and not yet answered
         self.running = 0  # batches on the model thread or waiting for it
         self.batch_seconds = 0.05  # running estimate of one batch's compute time, for Retry-After
+        self.pending: set[asyncio.Future] = set()  # every submitted item's future until answered
 
     def start(self) -> None:
         for kind in KINDS:
@@ -89,10 +99,19 @@ class Batcher:
         q.put_nowait(_Entry(item, fut))
         self.arrived[item.kind].set()
         self.in_flight += 1
+        self.pending.add(fut)
         try:
             return await fut
         finally:
             self.in_flight -= 1
+            self.pending.discard(fut)
+
+    def abort(self, exc: Exception) -> None:
+        """Answer every item not yet answered with ``exc`` (queued or running: a running batch's
+        results are then dropped)."""
+        for fut in list(self.pending):
+            if not fut.done():
+                fut.set_exception(exc)
 
     async def _collect(self, kind: str) -> None:
         q = self.queues[kind]
@@ -129,7 +148,11 @@ class Batcher:
             started = time.monotonic()
             self.running += 1
             try:
-                results = await loop.run_in_executor(self.executor, self.runner.run, kind, [e.item for e in live])
+                # between editing rounds: stop once every caller of the batch has its answer (a
+                # 504, a client gone, the drain) -- the model moves on within one round
+                results = await loop.run_in_executor(
+                    self.executor, self.runner.run, kind, [e.item for e in live], _all_answered(live)
+                )
             except Exception as exc:  # noqa: BLE001 - every caller of the batch gets the error
                 results = [exc] * len(live)
             finally:

@@ -17,6 +17,7 @@ from model_core import (
     WorldActionModel,
     load_checkpoint,
 )
+from model_core.calls import Cancelled
 
 log = logging.getLogger("dwam.runner")
 
@@ -79,37 +80,40 @@ class ModelRunner:
         self.engine.warmup()
         log.info("warm-up took %.2f s", time.perf_counter() - t)
 
-    def run(self, kind: str, items: list[WorkItem]) -> list[Any]:
+    def run(self, kind: str, items: list[WorkItem], cancelled: Cancelled | None = None) -> list[Any]:
         """Run one batch of one kind; returns one result per item, in order. An exception that
         concerns one item (bad input the schema could not catch) is returned in its place
-        instead of failing its batch-mates: the batch is retried one item at a time."""
+        instead of failing its batch-mates: the batch is retried one item at a time.
+        ``cancelled()`` is asked between editing rounds: True (nobody waits for any of the
+        batch's answers) stops the batch with ``Abandoned``."""
         try:
-            return self._run(kind, items)
+            return self._run(kind, items, cancelled)
         except ValueError:
             if len(items) == 1:
                 raise
         out: list[Any] = []
         for it in items:
             try:
-                out.extend(self._run(kind, [it]))
+                out.extend(self._run(kind, [it], cancelled))
             except Exception as e:  # noqa: BLE001 - handed back to that item's caller
                 out.append(e)
         return out
 
-    def _run(self, kind: str, items: list[WorkItem]) -> list[Any]:
+    def _run(self, kind: str, items: list[WorkItem], cancelled: Cancelled | None) -> list[Any]:
         eng = self.engine
         assert eng is not None, "runner not loaded"
         works = [it.work for it in items]
         if any(KIND_OF[type(w)] != kind for w in works):
             raise ValueError(f"a {kind} batch holds other work")
         if kind == "plan":
-            return eng.plan([w.scene for w in works], [w.options for w in works])
+            return eng.plan([w.scene for w in works], [w.options for w in works], cancelled=cancelled)
         if kind == "imagine":
             return eng.imagine(
                 [w.scene for w in works],
                 [w.actions for w in works],
                 [w.options for w in works],
                 decode=any(w.decode for w in works),
+                cancelled=cancelled,
             )
         return eng.surprise(
             [w.scene for w in works],
@@ -117,6 +121,7 @@ class ModelRunner:
             [w.counterfactuals for w in works],
             [w.options for w in works],
             pixel_l1=any(w.pixel_l1 for w in works),
+            cancelled=cancelled,
         )
 
 

@@ -12,12 +12,16 @@ when it arrives in one read. ``GuardedH11`` closes each: headers must arrive wit
 from __future__ import annotations
 
 import asyncio
+import time
 
 import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
+from .batcher import Draining
 from .settings import Settings
 
+ABORT_GRACE_S = 2.0  # after the drain grace: time for the 503s of aborted work to go out
+SHUTDOWN_S = 5  # uvicorn's own shutdown, once drained
 TIMEOUT_408 = b"HTTP/1.1 408 Request Timeout\r\ncontent-length: 0\r\nconnection: close\r\n\r\n"
 
 
@@ -79,22 +83,41 @@ def uvicorn_config(app, settings: Settings, **overrides) -> uvicorn.Config:
         h11_max_incomplete_event_size=settings.max_header_bytes,
         timeout_keep_alive=settings.keep_alive_s,
         limit_concurrency=settings.max_connections + 1,  # uvicorn counts the asking connection too
-        timeout_graceful_shutdown=int(settings.drain_grace_s) or None,
+        timeout_graceful_shutdown=SHUTDOWN_S,  # the drain itself is DrainingServer's
         access_log=False,
     )
     return uvicorn.Config(app, **{**kw, **overrides})
 
 
 class DrainingServer(uvicorn.Server):
-    """On SIGTERM/SIGINT: readiness goes 503 and new requests are refused at once, in-flight work
-    finishes within the drain grace, and the exit is clean (0)."""
+    """SIGTERM or SIGINT: readiness answers 503 and new work is refused at once while the listener
+    stays open; in-flight requests have ``drain_grace_s`` to finish; what is still running then is
+    answered a JSON 503 with Retry-After; the exit is clean (0). A second signal exits at once."""
 
     def __init__(self, config: uvicorn.Config, state) -> None:
         super().__init__(config)
         self.state = state
+        self.drain_started: float | None = None
+        self.aborted_at: float | None = None
 
     def handle_exit(self, sig, frame) -> None:
-        self.state.draining = True
-        super().handle_exit(sig, frame)
+        if self.drain_started is not None:
+            super().handle_exit(sig, frame)
+        else:
+            self.state.draining = True
+            self.drain_started = time.monotonic()
         # a drained shutdown is a clean exit, not a death by the signal uvicorn would re-raise
         self._captured_signals.clear()
+
+    async def on_tick(self, counter: int) -> bool:
+        if self.drain_started is not None and not self.should_exit:
+            now = time.monotonic()
+            if self.state.active == 0:
+                self.should_exit = True
+            elif self.aborted_at is None and now - self.drain_started >= self.state.settings.drain_grace_s:
+                self.aborted_at = now
+                if self.state.batcher is not None:
+                    self.state.batcher.abort(Draining())
+            elif self.aborted_at is not None and now - self.aborted_at >= ABORT_GRACE_S:
+                self.should_exit = True
+        return await super().on_tick(counter)

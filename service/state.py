@@ -21,6 +21,7 @@ class ServiceState:
     ready: bool = False
     draining: bool = False
     load_error: str | None = None
+    active: int = 0  # requests being handled, probes and docs aside (the drain waits for them)
     tasks: list = field(default_factory=list)
 
     @property

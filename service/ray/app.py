@@ -138,6 +138,9 @@ class RemoteBatcher:
     def refusal(self, kind: str) -> QueueFull | None:
         return None  # the replicas' queues refuse (max_queued_requests)
 
+    def abort(self, exc: Exception) -> None:
+        pass  # Ray Serve drains its replicas itself (graceful_shutdown_timeout_s)
+
     async def submit(self, item: WorkItem):
         left = item.deadline - time.monotonic()
         if left <= 0:

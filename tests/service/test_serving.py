@@ -24,13 +24,13 @@ ROOT = Path(__file__).resolve().parents[2]
 class SlowRunner(ModelRunner):
     """The real runner, with each batch taking at least 0.25 s."""
 
-    def run(self, kind, items):
+    def run(self, kind, items, cancelled=None):
         time.sleep(0.25)
-        return super().run(kind, items)
+        return super().run(kind, items, cancelled)
 
 
 class FailingRunner(ModelRunner):
-    def run(self, kind, items):
+    def run(self, kind, items, cancelled=None):
         raise RuntimeError("/secret/path/weights.bin exploded")
 
 
@@ -179,62 +179,87 @@ def test_settings_refuse_remote_binding_without_a_key():
 
 
 @pytest.mark.slow
-def test_sigterm_drains_and_exits_zero(checkpoint, tmp_path):
-    """SIGTERM: readiness goes 503 or the port closes, the in-flight request finishes, exit code 0."""
+def _serve_subprocess(checkpoint, grace_s: float):
     import socket
 
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     sock.close()
-    # a grace period long enough for the in-flight request on a loaded machine
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "DWAM_DRAIN_GRACE_S": "60"}
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "service.cli",
-            "serve",
-            "--checkpoint",
-            str(checkpoint),
-            "--port",
-            str(port),
-            "--dtype",
-            "fp32",
-            "--log-level",
-            "warning",
-        ],
-        cwd=ROOT,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-    )
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "DWAM_DRAIN_GRACE_S": str(grace_s)}
+    cmd = [sys.executable, "-m", "service.cli", "serve", "--checkpoint", str(checkpoint), "--port", str(port)]
+    cmd += ["--dtype", "fp32", "--log-level", "warning"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        try:
+            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    return proc, url
+
+
+LONG_PLAN = {
+    "scenes": [scene_body(CFG, k) for k in range(4)],  # about 2 s of model work
+    "options": {"rounds": 30, "n_samples": 16, "scheduler": "full_replace"},
+}
+
+
+def test_sigterm_drains_and_exits_zero(checkpoint):
+    """SIGTERM: the listener stays open and readiness answers 503, new work gets 503, the in-flight
+    request finishes, exit code 0."""
+    proc, url = _serve_subprocess(checkpoint, 60)  # a grace long enough for a loaded machine
     try:
-        deadline = time.time() + 60
-        while time.time() < deadline:
-            try:
-                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        body = {
-            "scenes": [scene_body(CFG, k) for k in range(4)],  # about 2 s of model work
-            "options": {"rounds": 30, "n_samples": 16, "scheduler": "full_replace"},
-        }
         with concurrent.futures.ThreadPoolExecutor(1) as ex:
-            long = ex.submit(lambda: httpx.post(url + "/v1/plan", json=body, timeout=60))
+            long = ex.submit(lambda: httpx.post(url + "/v1/plan", json=LONG_PLAN, timeout=60))
             time.sleep(0.3)
             proc.send_signal(signal.SIGTERM)
-            time.sleep(0.1)
-            try:
-                refused = httpx.get(url + "/readyz", timeout=2).status_code == 503
-            except httpx.HTTPError:
-                refused = True  # the listening socket is already closed
-            assert refused
+            time.sleep(0.3)
+            ready = httpx.get(url + "/readyz", timeout=5)
+            assert ready.status_code == 503 and ready.json()["status"] == "draining"
+            new = httpx.post(url + "/v1/plan", json={"scene": scene_body(CFG)}, timeout=5)
+            assert new.status_code == 503 and new.headers["retry-after"] == "1"
             assert long.result().status_code == 200
         assert proc.wait(timeout=30) == 0
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_work_past_the_drain_grace_gets_a_json_503(checkpoint):
+    """In-flight work longer than the drain grace is answered a JSON 503 with Retry-After, and the
+    exit is still clean."""
+    proc, url = _serve_subprocess(checkpoint, 0.3)
+    try:
+        with concurrent.futures.ThreadPoolExecutor(1) as ex:
+            body = {**LONG_PLAN, "scenes": LONG_PLAN["scenes"] * 4}
+            long = ex.submit(lambda: httpx.post(url + "/v1/plan", json=body, timeout=60))
+            time.sleep(0.5)
+            proc.send_signal(signal.SIGTERM)
+            r = long.result()
+            assert r.status_code == 503 and r.headers["retry-after"] == "1", r.text
+            assert r.json()["error"]["type"] == "unavailable"
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_expired_work_frees_the_model_within_a_round(checkpoint):
+    """A heavy plan answered 504 at its deadline stops between editing rounds: a light plan sent
+    right after is answered long before the heavy one would have finished."""
+    srv = start_server(checkpoint, warmup=False)
+    try:
+        t = time.perf_counter()
+        assert httpx.post(srv.url + "/v1/plan", json=LONG_PLAN, timeout=60).status_code == 200
+        heavy_s = time.perf_counter() - t
+        late = httpx.post(srv.url + "/v1/plan", json={**LONG_PLAN, "deadline_ms": 200}, timeout=60)
+        assert late.status_code == 504
+        t = time.perf_counter()
+        assert _plan(srv.url).status_code == 200
+        assert time.perf_counter() - t < heavy_s / 2, heavy_s
+    finally:
+        srv.stop()
