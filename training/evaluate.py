@@ -28,28 +28,22 @@ braking curve_speed --policies model --closed-loop-seeds 20``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import multiprocessing as mp
-import os
 import time
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import torch
 from scipy.stats import spearmanr
 
-from model_core import Actions, EditOptions, LateralShift, PlanOptions, Scene, load_checkpoint
+from model_core import Actions, EditOptions, LateralShift, PlanOptions, load_checkpoint
 
-from .common import BRAKE_MPS2, load_worker_engine
-from .logs import Episode, episodes, scene_at, split_seeds
-from .scoring import ScoringScene, arc_length, score
-from .sim.driver import POLICIES, drive, resized
-from .sim.env import SCENARIOS, make_env
-from .sim.expert import install_expert
-from .sim.forks import offset_log
-from .sim.record import log_meta
+from .closed_loop import closed_loop
+from .eval_scenes import plan_all, test_scenes, to_scene
+from .logs import split_seeds
+from .probes import braking_response, curve_speed_response, lane_response
+from .scoring import ScoringScene, score
+from .sim.driver import POLICIES, resized
 
 SCHEDULER_TABLE = [
     ("full_replace", 1),
@@ -67,40 +61,6 @@ SECTIONS = ("open_loop", "closed_loop", "schedulers", "world", "surprise", "lane
 OFFSETS = (-6.0, -4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0, 6.0)
 
 
-def test_scenes(engine, logs: str, split: str, every: int, limit: int | None):
-    cfg = engine.cfg
-    out = []
-    for p in episodes(logs, split):
-        ep = Episode.load(p)
-        if ep.meta.get("perturbed"):  # recovery data for training; the test is clean driving
-            continue
-        for f in range(0, len(ep.frame_steps), every):
-            rec = scene_at(
-                ep,
-                f,
-                cfg.n_context_frames,
-                round(cfg.future_frame_interval_s / 0.5),
-                cfg.n_future_frames,
-                cfg.n_action_tokens,
-            )
-            if rec is not None:
-                out.append((ep, rec))
-    if limit is not None and len(out) > limit:
-        pick = np.random.default_rng(0).choice(len(out), limit, replace=False)
-        out = [out[i] for i in sorted(pick)]
-    return out
-
-
-def to_scene(ep: Episode, rec) -> Scene:
-    return Scene(
-        velocity=tuple(rec.velocity),
-        acceleration=tuple(rec.acceleration),
-        yaw_rate=rec.yaw_rate,
-        command=rec.command,
-        frames=ep.frames[rec.context_frames],
-    )
-
-
 def constant_velocity(rec, steps: int = 40, dt: float = 0.1) -> np.ndarray:
     t = dt * np.arange(1, steps + 1)
     v = rec.velocity
@@ -110,13 +70,6 @@ def constant_velocity(rec, steps: int = 40, dt: float = 0.1) -> np.ndarray:
 def l2_at(poses: np.ndarray, ref: np.ndarray) -> dict[str, float]:
     d = np.linalg.norm(poses[..., :2] - ref[..., :2], axis=-1)  # (S, 40)
     return {f"l2_{h}s": float(d[:, 10 * h - 1].mean()) for h in HORIZONS}
-
-
-def plan_all(engine, scenes, options: PlanOptions, batch: int = 32) -> list:
-    out = []
-    for i in range(0, len(scenes), batch):
-        out.extend(engine.plan(scenes[i : i + batch], options))
-    return out
 
 
 def open_loop(engine, data) -> dict:
@@ -173,201 +126,6 @@ def scheduler_table(engine, data) -> list[dict]:
             }
         )
     return rows
-
-
-# ----------------------------------------------------------------------------- closed loop
-
-
-def closed_loop(
-    engine, per_scenario: int, split: str = "test", policies=POLICIES, checkpoint: str | None = None, workers: int = 1
-) -> dict:
-    """Every policy drives the first ``per_scenario`` seeds of the split in every scenario
-    (``sim.driver.drive``); with ``workers`` > 1 the episodes run in that many processes, each
-    loading ``checkpoint`` once (the episodes are deterministic, so the figures are the same)."""
-    seeds = split_seeds(split, per_scenario)
-    jobs = [(policy, sc, seed) for policy in policies for sc in SCENARIOS for seed in seeds]
-    if workers > 1:
-        if checkpoint is None:
-            raise ValueError("closed_loop with workers > 1 needs the checkpoint's path")
-        threads = max(1, (os.cpu_count() or 2) // workers)
-        with mp.get_context("spawn").Pool(workers, _init_worker, (checkpoint, threads)) as pool:
-            outcomes = pool.map(_drive_job, jobs)
-    else:
-        outcomes = [drive(engine, sc, seed, policy) for policy, sc, seed in jobs]
-    runs = dict(zip(jobs, outcomes, strict=True))
-    out = {}
-    for policy in policies:
-        out[policy] = {
-            **_closed_summary([runs[policy, sc, seed] for sc in SCENARIOS for seed in seeds]),
-            "by_scenario": {sc: _closed_summary([runs[policy, sc, seed] for seed in seeds]) for sc in SCENARIOS},
-            "seeds": seeds,
-        }
-    return out
-
-
-_worker_engine = None
-
-
-def _init_worker(checkpoint: str, threads: int) -> None:
-    global _worker_engine
-    _worker_engine = load_worker_engine(checkpoint, threads)
-
-
-def _drive_job(job: tuple[str, str, int]) -> dict:
-    policy, scenario, seed = job
-    return drive(_worker_engine, scenario, seed, policy)
-
-
-def _closed_summary(runs: list[dict]) -> dict:
-    return {
-        "episodes": len(runs),
-        "collision_rate": float(np.mean([r["collision"] for r in runs])),
-        "offroad_rate": float(np.mean([r["offroad"] for r in runs])),
-        "progress_m": float(np.mean([r["progress_m"] for r in runs])),
-        "mean_speed": float(np.mean([r["mean_speed"] for r in runs])),
-    }
-
-
-# ----------------------------------------------------------------------------- lane response
-LANE_CASES = tuple((lat, 0.0) for lat in (-1.5, -1.0, -0.5, 0.5, 1.0, 1.5)) + tuple(
-    (0.0, h) for h in (-0.04, -0.02, 0.02, 0.04)
-)
-LANE_SCENARIOS = ("highway-sparse", "highway-3lane")
-
-
-def lane_response(engine, seeds: list[int], scenarios=LANE_SCENARIOS, cases=LANE_CASES, after_s: float = 3.0) -> dict:
-    """How the model answers a car off its lane's centre or direction, the state its closed-loop
-    drift reaches: on each episode, after the expert's first ``after_s`` seconds, the car is
-    carried 1 s along a line ending ``lateral`` m off the lane's centre, turned ``heading`` rad
-    off its direction (each case of ``cases``, left positive; ``offsets.offset_log``), and the
-    model plans from that second's frames and motion; the label is the keep-lane expert's way
-    back. Reported: the sideways position at 2 s of the plans against the labels' (slope and
-    correlation over every case; 1 is the expert's answer, 0 no answer), the mean error there,
-    and the mean of each over the cases."""
-    model, label, rows = [], [], []
-    for scenario in scenarios:
-        for seed in seeds:
-            env, _ = make_env(scenario)
-            env.reset(seed=seed)
-            expert = install_expert(env, SCENARIOS[scenario].get("expert_speed"))
-            for _ in range(round(after_s / 0.1)):
-                env.step(np.zeros(2, dtype=np.float32))
-            meta = log_meta(scenario, seed)
-            for lateral, heading in cases:
-                log = offset_log(env, list(expert.route or []), float(expert.target_speed), lateral, heading)
-                if log is None:
-                    continue
-                ep = Episode(Path(f"{scenario}-{seed}"), meta, **log)
-                rec = scene_at(ep, 2)
-                plan = engine.plan([to_scene(ep, rec)], PlanOptions(rounds=3))[0].samples[0].poses
-                model.append(float(plan[19, 1]))
-                label.append(float(rec.future[19, 1]))
-                rows.append((lateral, heading))
-            env.close()
-    model_y, label_y = np.array(model), np.array(label)
-    slope = float(np.polyfit(label_y, model_y, 1)[0])
-    by_case = {}
-    for case in cases:
-        m = np.array([r == case for r in rows])
-        if m.any():
-            by_case[f"{case[0]:+.1f} m {case[1]:+.2f} rad"] = {
-                "label_y2": float(label_y[m].mean()),
-                "model_y2": float(model_y[m].mean()),
-            }
-    return {
-        "states": len(rows),
-        "slope_y2": slope,
-        "correlation_y2": float(np.corrcoef(label_y, model_y)[0, 1]),
-        "error_y2_m": float(np.abs(model_y - label_y).mean()),
-        "by_case": by_case,
-        "scenarios": list(scenarios),
-        "seeds": seeds,
-    }
-
-
-# ----------------------------------------------------------------------------- braking response
-def braking_response(engine, logs: str, split: str, seed: int = 0) -> dict:
-    """How the model answers the expert's braking (a closing lead car, a merge, a roundabout's
-    entry): every scene of the split whose future brakes (its labelled mean longitudinal
-    acceleration over 4 s below -BRAKE_MPS2, the same rule as ``train --brake-weight``), and as many
-    steady ones (within 0.2 m/s^2 of holding speed) drawn at random. Reported: the mean
-    acceleration over 4 s of the plans and of the logs on the braking scenes, the slope and
-    correlation of the one against the other over both sets (1 is the log's answer, 0 no answer),
-    and the error of the distance covered in 4 s on the braking scenes, against constant velocity
-    (only the count where fewer than two scenes brake)."""
-    data = test_scenes(engine, logs, split, 1, None)
-    tok = engine.tokenizer
-    log_a = np.array([tok.trajectory_to_accelerations(rec.future, rec.velocity)[:, 0].mean() for _, rec in data])
-    braking = np.flatnonzero(log_a < -BRAKE_MPS2)
-    if len(braking) < 2:  # nothing to fit
-        return {"braking_scenes": len(braking)}
-    steady = np.flatnonzero(np.abs(log_a) < 0.2)
-    steady = np.random.default_rng(seed).choice(steady, min(len(steady), len(braking)), replace=False)
-    pick = np.concatenate([braking, np.sort(steady)])
-    plans = plan_all(engine, [to_scene(*data[i]) for i in pick], PlanOptions(rounds=3))
-    model_a = np.array([r.samples[0].accelerations[:, 0].mean() for r in plans])
-    n = len(braking)
-    log_s = np.array([arc_length(data[i][1].future)[-1] for i in braking])
-    model_s = np.array([arc_length(r.samples[0].poses)[-1] for r in plans[:n]])
-    cv_s = np.array([4.0 * np.hypot(*data[i][1].velocity) for i in braking])
-    return {
-        "braking_scenes": n,
-        "steady_scenes": len(steady),
-        "log_accel": float(log_a[braking].mean()),
-        "model_accel": float(model_a[:n].mean()),
-        "slope": float(np.polyfit(log_a[pick], model_a, 1)[0]),
-        "correlation": float(np.corrcoef(log_a[pick], model_a)[0, 1]),
-        "distance_error_4s_m": float(np.abs(model_s - log_s).mean()),
-        "constant_velocity_distance_error_4s_m": float(np.abs(cv_s - log_s).mean()),
-        "by_scenario": dict(sorted(Counter(data[i][0].meta["scenario"] for i in braking).items())),
-    }
-
-
-def chord_curvature(poses: np.ndarray, steps: int = 20) -> np.ndarray:
-    """(..., T, 2+) ego-frame poses -> (...,) signed curvature (1/m, left positive) of the circle
-    through the car, tangent to its x axis, and the pose after ``steps`` steps (2 s at 10 Hz)."""
-    x, y = poses[..., steps - 1, 0], poses[..., steps - 1, 1]
-    return 2.0 * y / np.maximum(x**2 + y**2, 1e-6)
-
-
-def curve_speed_response(engine, data, slower: float = 0.7, min_curvature: float = 0.02) -> dict:
-    """How the plans in a curve answer the speed the model is given: every scene whose log curves
-    (its 2 s chord curvature at least ``min_curvature``, a 50 m radius) planned as it is and again
-    with the ego state's velocity times ``slower``, the context frames unchanged (they still show
-    the car at its own speed). The same path driven slower needs less sideways acceleration: the
-    ratio of the slower plans' curvature to the others' is 1 where the plans keep the path at the
-    speed they are given, and 1 / slower^2 (2.04 at 0.7) where they keep the sideways acceleration
-    (the velocity input not read, or read only through the frames). Reported: the mean curvatures
-    (the log's, the plans' at both speeds, toward the log's curve), that ratio (of the means), the
-    plans' mean sideways acceleration over 2 s at both speeds, and the scenes per scenario."""
-    k_logs = chord_curvature(np.stack([rec.future for _, rec in data])) if data else np.zeros(0)
-    pick = np.flatnonzero(np.abs(k_logs) >= min_curvature)
-    if not len(pick):
-        return {"scenes": 0}
-    curves, sign = [data[i] for i in pick], np.sign(k_logs[pick])  # toward the log's curve
-    scenes = [to_scene(ep, rec) for ep, rec in curves]
-    slow = [dataclasses.replace(sc, velocity=tuple(slower * np.array(sc.velocity))) for sc in scenes]
-    options = PlanOptions(rounds=3)
-    plans = {}
-    for name, batch in (("fast", scenes), ("slow", slow)):
-        samples = [r.samples[0] for r in plan_all(engine, batch, options)]
-        plans[name] = (
-            float(np.mean(sign * chord_curvature(np.stack([s.poses for s in samples])))),
-            float(np.mean(sign * np.array([s.accelerations[:20, 1].mean() for s in samples]))),
-        )
-    (k_fast, ay_fast), (k_slow, ay_slow) = plans["fast"], plans["slow"]
-    return {
-        "scenes": len(curves),
-        "slower": slower,
-        "log_curvature": float(np.abs(k_logs[pick]).mean()),
-        "model_curvature": k_fast,
-        "model_curvature_slower": k_slow,
-        "ratio": k_slow / k_fast,
-        "ratio_same_sideways_acceleration": 1.0 / slower**2,
-        "model_ay": ay_fast,
-        "model_ay_slower": ay_slow,
-        "by_scenario": dict(sorted(Counter(ep.meta["scenario"] for ep, _ in curves).items())),
-    }
 
 
 # ----------------------------------------------------------------------------- world model, surprise

@@ -6,7 +6,7 @@ Closed loop, the model's cars drift slowly: a heading 0.01-0.04 rad off the lane
 off its centre, with no sideways motion of their own to speak of. In the expert's logs such a
 state is rare (the expert keeps its lane's centre, and where it is off it, it is changing lane
 and moving sideways), and a trained model answers it with a bias rather than the way back
-(``evaluate.lane_response``). Here the expert drives a training episode as ``collect`` does, and
+(``probes.lane_response``). Here the expert drives a training episode as ``collect`` does, and
 every ``--every`` seconds the simulator is copied: in the copy the ego is carried for 1 s along a
 straight line at its present speed, turned ``heading`` off its lane's direction and ending
 ``lateral`` off its centre (drawn uniformly from +-``--max-lateral`` m and +-``--max-heading``

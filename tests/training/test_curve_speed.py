@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from model_core import Scene
-from training import evaluate
+from training import probes
 
 
 def _arc(speed: float, curvature: float, steps: int = 40, dt: float = 0.1) -> np.ndarray:
@@ -47,9 +47,9 @@ def _planner(keep: str):
 
 @pytest.mark.parametrize("keep, ratio", [("path", 1.0), ("sideways", 1 / 0.49)])
 def test_curve_speed_response_reads_what_the_plans_keep(monkeypatch, keep, ratio):
-    monkeypatch.setattr(evaluate, "to_scene", lambda ep, rec: Scene(velocity=tuple(rec.velocity), frames=rec))
-    monkeypatch.setattr(evaluate, "plan_all", _planner(keep))
-    r = evaluate.curve_speed_response(None, _data(), slower=0.7)
+    monkeypatch.setattr(probes, "to_scene", lambda ep, rec: Scene(velocity=tuple(rec.velocity), frames=rec))
+    monkeypatch.setattr(probes, "plan_all", _planner(keep))
+    r = probes.curve_speed_response(None, _data(), slower=0.7)
     assert r["scenes"] == 2 and r["by_scenario"] == {"racetrack": 1, "roundabout": 1}
     assert r["ratio"] == pytest.approx(ratio, rel=0.02)
     assert r["ratio_same_sideways_acceleration"] == pytest.approx(1 / 0.49)
@@ -62,5 +62,5 @@ def test_curve_speed_response_reads_what_the_plans_keep(monkeypatch, keep, ratio
 
 def test_chord_curvature_of_circles():
     for k in (1 / 15, -1 / 40, 1 / 200):
-        assert evaluate.chord_curvature(_arc(8.0, k)) == pytest.approx(k, rel=1e-6)
-    assert evaluate.chord_curvature(_arc(8.0, 1e-9)) == pytest.approx(0.0, abs=1e-6)
+        assert probes.chord_curvature(_arc(8.0, k)) == pytest.approx(k, rel=1e-6)
+    assert probes.chord_curvature(_arc(8.0, 1e-9)) == pytest.approx(0.0, abs=1e-6)

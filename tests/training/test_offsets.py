@@ -10,7 +10,7 @@ from training.logs import Episode, scene_at
 
 pytest.importorskip("highway_env")
 
-from training import evaluate, offsets  # noqa: E402
+from training import offsets, probes  # noqa: E402
 from training.sim import env as sim_env  # noqa: E402
 from training.sim import expert as sim_expert  # noqa: E402
 from training.sim import forks as sim_forks  # noqa: E402
@@ -68,9 +68,9 @@ def test_offset_episodes_are_written_once_and_drawn_per_seed(tmp_path):
 
 
 def test_lane_response_reads_the_experts_way_back(engine):
-    """``evaluate.lane_response``: per case, the label is the expert's way back (to the right from
+    """``probes.lane_response``: per case, the label is the expert's way back (to the right from
     left of the lane's centre, and the other way), and the model's plans are measured against it."""
-    r = evaluate.lane_response(engine, [2], scenarios=("highway-sparse",), cases=((1.0, 0.0), (-1.0, 0.0)))
+    r = probes.lane_response(engine, [2], scenarios=("highway-sparse",), cases=((1.0, 0.0), (-1.0, 0.0)))
     assert r["states"] == 2 and np.isfinite([r["slope_y2"], r["error_y2_m"]]).all()
     left, right = r["by_case"]["+1.0 m +0.00 rad"], r["by_case"]["-1.0 m +0.00 rad"]
     assert -1.1 < left["label_y2"] < -0.7 and 0.7 < right["label_y2"] < 1.1

@@ -11,7 +11,7 @@ import pytest
 pytest.importorskip("highway_env")
 
 from model_core import PlanOptions, Scene, load_checkpoint  # noqa: E402
-from training import card, collect, dagger, dataset, evaluate, offsets, train, vq  # noqa: E402
+from training import card, collect, dagger, dataset, evaluate, offsets, probes, train, vq  # noqa: E402
 from training.logs import Episode, scene_at, split_of  # noqa: E402
 from training.sim import env as sim_env  # noqa: E402
 
@@ -106,9 +106,9 @@ def test_pipeline_end_to_end(tmp_path, engine, monkeypatch):
             for r, a in zip(recs, acc, strict=True)
         ]
 
-    monkeypatch.setattr(evaluate, "to_scene", lambda ep, rec: rec)
-    monkeypatch.setattr(evaluate, "plan_all", oracle)
-    exact = evaluate.braking_response(load_checkpoint(out), str(logs), "test")
+    monkeypatch.setattr(probes, "to_scene", lambda ep, rec: rec)
+    monkeypatch.setattr(probes, "plan_all", oracle)
+    exact = probes.braking_response(load_checkpoint(out), str(logs), "test")
     assert exact["braking_scenes"] == report["braking"]["braking_scenes"] and exact["log_accel"] < -0.5
     assert np.isclose(exact["slope"], 1.0) and np.isclose(exact["correlation"], 1.0)
     assert exact["model_accel"] == pytest.approx(exact["log_accel"]) and exact["distance_error_4s_m"] < 1e-6
