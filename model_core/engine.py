@@ -1,4 +1,6 @@
-"""WorldActionModel: batched ``plan()``, ``imagine()`` and ``surprise()`` (DESIGN.md section 3).
+"""WorldActionModel: batched ``plan()``, ``imagine()`` and ``surprise()`` of Discrete-WAM ("Discrete-WAM:
+Unified Discrete Vision-Action Token Editing for World-Policy Learning", the paper this project
+implements: hierarchical decision, parallel token editing, action-conditioned world model).
 
 Inference pattern. The context (task token, camera frames, ego state, navigation command) is
 causal and comes first, so its KV cache is exact: it is computed once per request and expanded

@@ -12,14 +12,9 @@ that state (keeping its lane nearest the car, its route and the scenario's targe
 drives 4 s. Each fork is one log (format: ``logs.py``) of the model's last second, its history,
 followed by the expert's 4 s: ``perturbed`` marks the model's steps, so ``scene_at`` cuts one
 scene from each fork, at the moment the expert took over, with the expert's future as its label.
-Forks are taken only while the car is on the road (``--fork-off-road`` for all): a car that has
-left the road stays off it for seconds, and the expert's way back from there (heading changes of
-0.2-0.4 rad, hard braking) outweighed the corrections on the road in a first round.
-With ``--keep-lane`` the forks' expert makes no MOBIL lane change: from a small drift, MOBIL
-often chose the next lane (on the highways, 29-33% of the forks of two rounds that began
-within 1 m of their lane's centre went more than 2 m sideways in 4 s), a label that reads as
-"carry on drifting"; kept in its lane,
-the expert's answer is the way back to its centre and heading.
+Forks are taken only while the car is on the road (``--fork-off-road`` for all). With
+``--keep-lane`` the forks' expert makes no MOBIL lane change, so its answer to a drift is the way
+back to its lane's centre and heading. (Why these defaults: ``docs/experiments.md``.)
 
 Files: ``<out>/train/<scenario>-<seed:05d>-<step:04d>.npz``, one per fork, and
 ``<out>/rollouts/<scenario>-<seed:05d>.json`` per episode (the model's own run: collision,

@@ -96,10 +96,20 @@ def test_editing_stops_when_a_round_accepts_nothing(engine, test_cfg):
     assert len(rounds) == 2 and rounds[1].accept_ratio == 0.0
 
 
-def test_mode_aware_decoding_runs(engine, test_cfg):
-    """Mode-aware decoding returns a finite trajectory of the same shape."""
-    (r,) = engine.plan([make_scene(test_cfg)], PlanOptions(decoding="mode_aware"))
-    assert np.isfinite(r.samples[0].poses).all()
+def test_mode_aware_decoding_is_what_the_plan_decodes(engine, test_cfg):
+    """decoding="mode_aware" decodes the committed distributions by their main mode (the
+    tokenizer's mode_aware), and that differs from their mean (the default)."""
+    scene = make_scene(test_cfg)
+    answers = {
+        mode: engine.plan([scene], PlanOptions(decoding=mode, return_probabilities=True))[0].samples[0]
+        for mode in ("expectation", "mode_aware")
+    }
+    probs = torch.from_numpy(answers["mode_aware"].probabilities)[None]
+    velocity = torch.tensor([scene.velocity], dtype=torch.float64)
+    for mode, sample in answers.items():
+        decoded = engine.tokenizer.decode(probs, velocity, mode=mode)["poses"][0].numpy()
+        assert np.allclose(sample.poses, decoded, atol=1e-5), mode
+    assert np.abs(answers["mode_aware"].poses - answers["expectation"].poses).max() > 1e-3
 
 
 def test_autoregressive_baseline_with_and_without_cache(engine, test_cfg):

@@ -106,14 +106,17 @@ def test_replace_js_freeze_freezes_after_k_settled_rounds():
 
 
 def test_replace_js_freeze_resets_the_count_when_unsettled():
-    """An unsettled round resets the stable count, so no freeze happens."""
+    """Settled, unsettled, settled: the unsettled round resets the count, so two settled rounds
+    that are not consecutive do not freeze the token (freeze_after=2)."""
     s = ReplaceJSFreeze(entropy_threshold=0.9, js_threshold=0.1, freeze_after=2)
     sharp, flat = dist(P_SHARP), dist(P_FLAT)
     s.step(rin(1, sharp, [3]))
-    s.step(rin(2, sharp, [0], sharp))  # stable 1
-    s.step(rin(3, flat, [0], sharp))  # unsettled: stable 0
-    s.step(rin(4, sharp, [0], flat))  # unsettled (JS large)
-    assert not bool(s.state["frozen"].any())
+    s.step(rin(2, sharp, [0], sharp))  # settled: count 1
+    s.step(rin(3, flat, [0], sharp))  # unsettled: count 0
+    s.step(rin(4, sharp, [0], sharp))  # settled: count 1, not 2
+    assert s.state["stable"].tolist() == [[1]] and not bool(s.state["frozen"].any())
+    s.step(rin(5, sharp, [0], sharp))  # settled again: count 2, frozen
+    assert bool(s.state["frozen"].all())
 
 
 def test_parameters_are_validated():

@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 from prometheus_client.parser import text_string_to_metric_families
 
-from model_core import ModelConfig
+from model_core import ModelConfig, load_checkpoint
 from service.client import AsyncClient
 
 from .conftest import scene_body
@@ -49,10 +49,20 @@ def test_request_id_and_server_timing(client):
 
 
 @pytest.mark.parametrize("fmt", ["PNG", "JPEG"])
-def test_plan_from_pixels(client, fmt):
-    """Camera frames as base64 PNG or JPEG go through the real tokenizer."""
-    r = client.http.post("/v1/plan", json={"scene": scene_body(CFG, pixels=True, fmt=fmt)})
-    assert r.status_code == 200, r.text
+def test_plan_from_pixels(client, checkpoint, fmt):
+    """Camera frames as base64 PNG or JPEG go through the real tokenizer: the plan equals the plan
+    from the VQ tokens of the decoded pixels."""
+    scene = scene_body(CFG, pixels=True, fmt=fmt)
+    pixels = np.stack([np.asarray(Image.open(io.BytesIO(base64.b64decode(f))).convert("RGB")) for f in scene["frames"]])
+    engine = load_checkpoint(checkpoint, dtype="fp32")
+    tokens = engine.encode_frames(pixels).tolist()
+    by_tokens = {k: v for k, v in scene.items() if k != "frames"} | {"frame_tokens": tokens}
+    include = {"tokens": True}
+    a = client.http.post("/v1/plan", json={"scene": scene, "include": include})
+    b = client.http.post("/v1/plan", json={"scene": by_tokens, "include": include})
+    assert a.status_code == b.status_code == 200, a.text
+    sa, sb = a.json()["results"][0]["samples"][0], b.json()["results"][0]["samples"][0]
+    assert sa["action_tokens"] == sb["action_tokens"] and sa["poses"] == sb["poses"]
 
 
 def test_several_scenes_in_one_call(client):
