@@ -24,15 +24,20 @@ def checkpoint(tmp_path_factory):
     return path
 
 
+def free_port() -> int:
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    return port
+
+
 class LiveServer:
     """A real uvicorn server on 127.0.0.1 in a thread."""
 
     def __init__(self, app, settings: Settings) -> None:
         self.app = app
-        sock = socket.socket()
-        sock.bind(("127.0.0.1", 0))
-        self.port = sock.getsockname()[1]
-        sock.close()
+        self.port = free_port()
         config = uvicorn_config(app, settings, host="127.0.0.1", port=self.port, log_level="warning")
         self.server = uvicorn.Server(config)
         self.server.install_signal_handlers = lambda: None

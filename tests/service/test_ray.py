@@ -3,7 +3,6 @@ metrics as the single-process service, and a killed replica loses no request."""
 
 import concurrent.futures
 import re
-import socket
 import time
 
 import httpx
@@ -16,23 +15,15 @@ import ray  # noqa: E402
 from model_core import ModelConfig  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
-from .conftest import scene_body  # noqa: E402
+from .conftest import free_port, scene_body  # noqa: E402
 
 CFG = ModelConfig.from_name("test")
 pytestmark = pytest.mark.ray
 
 
-def _free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 @pytest.fixture(scope="module")
 def ray_url(checkpoint):
-    port = _free_port()
+    port = free_port()
     settings = Settings(checkpoint=checkpoint, dtype="fp32", port=port, warmup=False, max_batch_size=8, max_wait_ms=5)
     launch.start_local(settings, replicas=2, threads_per_replica=1)
     url = f"http://127.0.0.1:{port}"

@@ -15,7 +15,7 @@ import pytest
 from model_core import ModelConfig
 from service.runner import ModelRunner
 
-from .conftest import scene_body, start_server
+from .conftest import free_port, scene_body, start_server
 
 CFG = ModelConfig.from_name("test")
 ROOT = Path(__file__).resolve().parents[2]
@@ -180,12 +180,7 @@ def test_settings_refuse_remote_binding_without_a_key():
 
 @pytest.mark.slow
 def _serve_subprocess(checkpoint, grace_s: float):
-    import socket
-
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    sock.close()
+    port = free_port()
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "DWAM_DRAIN_GRACE_S": str(grace_s)}
     cmd = [sys.executable, "-m", "service.cli", "serve", "--checkpoint", str(checkpoint), "--port", str(port)]
     cmd += ["--dtype", "fp32", "--log-level", "warning"]
