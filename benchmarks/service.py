@@ -39,22 +39,18 @@ def free_port() -> int:
 
 
 class Server:
-    def __init__(self, checkpoint: str, *flags: str, ready_timeout: float = 120.0) -> None:
+    """``dwam serve`` (or, with ``script``, another server taking --checkpoint and --port) in a
+    subprocess on 127.0.0.1, once its /readyz answers 200."""
+
+    def __init__(self, checkpoint: str, *flags: str, ready_timeout: float = 120.0, script: str | None = None) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        cmd = [
-            sys.executable,
-            "-m",
-            "service.cli",
-            "serve",
-            "--checkpoint",
-            checkpoint,
-            "--port",
-            str(self.port),
-            "--log-level",
-            "warning",
-            *flags,
-        ]
+        head = (
+            [sys.executable, script]
+            if script
+            else [sys.executable, "-m", "service.cli", "serve", "--log-level", "warning"]
+        )
+        cmd = [*head, "--checkpoint", checkpoint, "--port", str(self.port), *flags]
         self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.time() + ready_timeout
         while time.time() < deadline:
@@ -128,6 +124,7 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=40, help="sequential requests for direct vs HTTP")
     ap.add_argument("--soak", type=float, default=0.0, help="seconds of extra load at concurrency 8, for RSS")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "service.json"))
+    ap.add_argument("--peer", action="store_true", help="also the LitServe wrapper (the bench extra)")
     args = ap.parse_args()
     result: dict = {
         "hardware": {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version()},
@@ -138,6 +135,14 @@ def main() -> None:
         "off": ("--no-batching", "--queue-size", "256"),
     }
     load: dict = {}
+    if args.peer:  # the LitServe wrapper of our engine, the same load, in this run
+        peer = Server(args.checkpoint, script=str(ROOT / "benchmarks" / "litserve_peer.py"), ready_timeout=300)
+        try:
+            for conc in (1, 8, 32):
+                res = asyncio.run(run_load(peer.url, "plan", args.seconds, concurrency=conc))
+                load[f"litserve-{conc}"] = res["routes"]["plan"]
+        finally:
+            peer.stop()
     for mode, flags in servers.items():
         srv = Server(args.checkpoint, *flags)
         rss: list = []
@@ -171,6 +176,10 @@ def main() -> None:
     result["load"] = load
     on32, off32 = load["on-32"]["throughput_rps"], load["off-32"]["throughput_rps"]
     result["batching_gain_at_32"] = on32 / off32
+    if args.peer:
+        result["ours_over_litserve"] = {
+            c: load[f"on-{c}"]["throughput_rps"] / load[f"litserve-{c}"]["throughput_rps"] for c in (1, 8, 32)
+        }
     result["p99_over_p50_at_8"] = load["on-8"]["p99_ms"] / load["on-8"]["p50_ms"]
     d = result["direct_vs_http"]
     print(
@@ -188,6 +197,9 @@ def main() -> None:
         f"\nbatching on / off at concurrency 32: {result['batching_gain_at_32']:.2f}x; "
         f"p99/p50 at concurrency 8: {result['p99_over_p50_at_8']:.2f}"
     )
+    if args.peer:
+        ratios = ", ".join(f"{r:.2f}x at {c}" for c, r in result["ours_over_litserve"].items())
+        print(f"ours / the LitServe wrapper (req/s): {ratios}")
     print(
         f"server RSS max: batching on {result['rss_batching_on_max_mib']:.0f} MiB, "
         f"off {result['rss_batching_off_max_mib']:.0f} MiB"
