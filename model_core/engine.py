@@ -165,7 +165,7 @@ class WorldActionModel:
             ego.append(values)
             vel.append(values[:2])
         if to_encode:
-            # one batched pass of the tokenizer over every frame that came as pixels
+            # the tokenizer over every frame that came as pixels
             frames = [self.model.vq.prepare(fr) for _, fr in to_encode]
             with torch.inference_mode():
                 ids = self._encode_prepared(torch.cat(frames))
@@ -180,9 +180,15 @@ class WorldActionModel:
         )
 
     def _encode_prepared(self, x: Tensor) -> Tensor:
+        """VQ ids of prepared frames (B, 3, H, W), one frame per pass, so that a frame's tokens
+        never depend on the frames it is batched with: in bf16 the convolution kernels give a
+        frame slightly different sums at different batch sizes and even at different places in
+        one batch (one pass over a scene's frames against one frame at a time changed up to 8 of
+        384 tokens and moved plans by 3 m). The closed loop (a frame at a time) and the service
+        (every frame of a batch) then see the same tokens."""
         vq = self.model.vq
-        _, ids, _ = vq.quantize(vq.quant_conv(vq.encoder(x.to(self.device, self.dtype))))
-        return ids
+        x = x.to(self.device, self.dtype)
+        return torch.cat([vq.quantize(vq.quant_conv(vq.encoder(x[k : k + 1])))[1] for k in range(len(x))])
 
     def encode_frames(self, frames) -> np.ndarray:
         """uint8 RGB (B, H, W, 3) -> VQ ids (B, tokens_per_frame)."""
@@ -190,7 +196,7 @@ class WorldActionModel:
         if not frames.flags.writeable:  # e.g. a PIL image's buffer: torch warns on read-only memory
             frames = frames.copy()
         with torch.inference_mode():
-            return self.model.vq.encode(torch.as_tensor(frames)).cpu().numpy()
+            return self._encode_prepared(self.model.vq.prepare(torch.as_tensor(frames))).cpu().numpy()
 
     def decode_frames(self, tokens) -> np.ndarray:
         """VQ ids (B, tokens_per_frame) -> uint8 RGB (B, H, W, 3)."""

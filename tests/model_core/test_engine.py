@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from model_core import Actions, EditOptions, InputError, PlanOptions, Scene, WorldActionModel, build_model
+from model_core import Actions, EditOptions, InputError, ModelConfig, PlanOptions, Scene, WorldActionModel, build_model
 from tests.conftest import make_scene
 
 
@@ -219,3 +219,23 @@ def test_lateral_shift_counterfactuals(engine, test_cfg):
     fact = Actions(trajectory=_straight())
     (r,) = engine.surprise([scene], [fact], [[LateralShift(0.0), LateralShift(4.0), LateralShift(-4.0)]])
     assert r.overall[0] < 1e-9 and r.overall[1] > 0 and r.overall[2] > 0
+
+
+def test_frame_tokens_do_not_depend_on_the_batch():
+    """In bf16 a frame's VQ tokens are the same alone, in a batch of frames, and inside a batch of
+    scenes given as pixels (the tiny preset's tokenizer, where one batched pass over 8 frames
+    changes some tokens): the service and the closed loop see the same tokens."""
+    cfg = ModelConfig.from_name("tiny")
+    torch.manual_seed(0)
+    model = build_model(cfg, seed=0).to(torch.bfloat16)
+    eng = WorldActionModel(model)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (8, cfg.image_height, cfg.image_width, 3), dtype=np.uint8)
+    alone = np.concatenate([eng.encode_frames(frames[k : k + 1]) for k in range(8)])
+    assert np.array_equal(eng.encode_frames(frames), alone)
+    assert np.array_equal(eng.encode_frames(frames[3:]), alone[3:])
+    F = cfg.n_context_frames
+    scenes = [Scene(velocity=(5.0, 0.0), frames=frames[k : k + F]) for k in range(8 - F + 1)]
+    ctx = eng._context(scenes)
+    for k in range(len(scenes)):
+        assert np.array_equal(ctx.frame_tokens[k].cpu().numpy(), alone[k : k + F].reshape(-1))
