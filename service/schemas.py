@@ -14,6 +14,8 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationIn
 from model_core.calls import MAX_ROUNDS, MAX_SAMPLES
 from schedulers import DEFAULT_SCHEDULER, REGISTRY, make_scheduler
 
+from .settings import LIST_MAX
+
 STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 CLOSED = ConfigDict(extra="forbid")  # answers: exactly the documented fields
 
@@ -260,7 +262,7 @@ class PlanRequest(BaseModel):
     )
     scene: SceneIn | None = Field(None, description="one scene")
     scenes: list[SceneIn] | None = Field(
-        None, min_length=1, max_length=1024, description="several scenes, answered in order (at most max_scenes)"
+        None, min_length=1, max_length=LIST_MAX, description="several scenes, answered in order (at most max_scenes)"
     )
     options: PlanOptionsIn = Field(default_factory=PlanOptionsIn, description="planning options")
     include: PlanInclude = Field(default_factory=PlanInclude, description="optional parts of the answer")
@@ -300,13 +302,15 @@ class SurpriseRequest(BaseModel):
     scene: SceneIn = Field(description="the scene")
     factual: ActionsIn | None = Field(None, description="omit to use the model's own plan")
     counterfactuals: list[ActionsIn] = Field(
-        default_factory=list, max_length=1024, description="alternative action sequences (at most max_counterfactuals)"
+        default_factory=list,
+        max_length=LIST_MAX,
+        description="alternative action sequences (at most max_counterfactuals)",
     )
     lateral_offsets: list[
         Annotated[float, Field(ge=-LATERAL_OFFSET_MAX_M, le=LATERAL_OFFSET_MAX_M, description="m")]
     ] = Field(
         default_factory=list,
-        max_length=1024,
+        max_length=LIST_MAX,
         description=f"metres left (+) / right (-) of the factual trajectory, each within +-{LATERAL_OFFSET_MAX_M:g} "
         "(at most max_counterfactuals)",
     )

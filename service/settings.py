@@ -8,7 +8,10 @@ from pathlib import Path
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from model_core.calls import MAX_SAMPLES
+
 ROOT = Path(__file__).resolve().parents[1]
+LIST_MAX = 1024  # the most items a request's list may hold, whatever the settings (the schemas' bound)
 DEFAULT_CHECKPOINT = ROOT / "checkpoints" / "default"
 
 
@@ -28,9 +31,9 @@ class Settings(BaseSettings):
     # limits
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)
     max_image_pixels: int = Field(1024 * 1024, ge=1)
-    max_scenes: int = Field(16, ge=1, le=1024)
-    max_counterfactuals: int = Field(32, ge=1, le=1024)
-    max_samples: int = Field(16, ge=1, le=16)
+    max_scenes: int = Field(16, ge=1, le=LIST_MAX)
+    max_counterfactuals: int = Field(32, ge=1, le=LIST_MAX)
+    max_samples: int = Field(MAX_SAMPLES, ge=1, le=MAX_SAMPLES)
     default_deadline_ms: float = Field(30_000, gt=0)
     # connections (service.server and the app middleware)
     header_timeout_s: float = Field(10.0, gt=0, le=3600)  # a request's headers, from connect or the last answer
