@@ -85,7 +85,8 @@ grpo: setup-train
 	$(PY) -m training.dagger --checkpoint $(GRPO_INIT) --out data/grpo/states0 --episodes 10 --first-seed 1000 \
 		--seconds 20 --fork-every 1.0
 	$(PY) -m training.grpo --init $(GRPO_INIT) --states data/grpo/states0 --run $(GRPO_RUN) --out $(GRPO_RUN)/checkpoint \
-		--steps 140 --follow-steps 40 --normalise --refresh-every 50 --refresh-episodes 1 --eval-every 20
+		--steps 100 --follow 0 --follow-steps 0 --argmax-share 1.0 --lr 1e-3 --warmup 5 --inner 4 --penalty 0.5 \
+		--normalise --eval-every 20
 EVAL ?= $(RUN)
 evaluate: setup-train
 	$(PY) -m training.evaluate --checkpoint $(EVAL)/checkpoint --logs data/logs --run $(EVAL) --out $(EVAL)/eval
