@@ -204,7 +204,7 @@ class BodyTooLarge(StarletteHTTPException):
 
 class BodyTooSlow(StarletteHTTPException):
     def __init__(self, timeout_s: float) -> None:
-        super().__init__(408, f"the request body stalled for over {timeout_s:g} s", headers={"Connection": "close"})
+        super().__init__(408, f"the request body took over {timeout_s:g} s", headers={"Connection": "close"})
 
 
 class ServiceMiddleware:
@@ -274,13 +274,16 @@ class ServiceMiddleware:
                 )
                 return
             received, body_done, timeout_s = 0, False, st.settings.body_timeout_s
+            body_deadline: float | None = None  # the whole body within body_timeout_s of its first read
 
             async def receive_limited():
-                nonlocal received, body_done
+                nonlocal received, body_done, body_deadline
                 if body_done:  # the body is in: what follows is a disconnect, however late
                     return await receive()
+                if body_deadline is None:
+                    body_deadline = time.monotonic() + timeout_s
                 try:
-                    message = await asyncio.wait_for(receive(), timeout_s)
+                    message = await asyncio.wait_for(receive(), max(0.0, body_deadline - time.monotonic()))
                 except TimeoutError:
                     m.rejections.labels("body_timeout").inc()
                     raise BodyTooSlow(timeout_s) from None

@@ -37,7 +37,7 @@ from .state import ServiceState
 ERRORS = {
     400: "the body could not be read (not UTF-8)",
     401: "the API key is missing or wrong (only with DWAM_API_KEY set)",
-    408: "the request's body did not arrive in time (body_timeout_s)",
+    408: "the request's body did not arrive within body_timeout_s",
     413: "the body is over max_body_bytes",
     422: "the request is invalid; error.fields names each bad field",
     429: "the queue is full; retry after Retry-After seconds",

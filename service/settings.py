@@ -37,7 +37,7 @@ class Settings(BaseSettings):
     default_deadline_ms: float = Field(30_000, gt=0)
     # connections (service.server and the app middleware)
     header_timeout_s: float = Field(10.0, gt=0, le=3600)  # a request's headers, from connect or the last answer
-    body_timeout_s: float = Field(10.0, gt=0, le=3600)  # the longest gap between two parts of a body: 408
+    body_timeout_s: float = Field(20.0, gt=0, le=3600)  # a whole request body, from its first byte: 408
     max_header_bytes: int = Field(16 * 1024, ge=1024, le=1024 * 1024)  # all headers together: 431
     max_connections: int = Field(256, ge=1, le=100_000)  # open connections; past it new ones are closed
     keep_alive_s: float = Field(5.0, gt=0, le=3600)  # an idle keep-alive connection is closed after this

@@ -191,6 +191,24 @@ def test_stalled_body_gets_408(tight):
     assert json.loads(body)["error"]["type"] == "request_timeout"
 
 
+def test_trickled_body_gets_408(tight):
+    """A body sent a byte at a time, each byte well within the limit, still has body_timeout_s in all."""
+    s = _connect(tight)
+    s.sendall(b"POST /v1/plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 500\r\n\r\n")
+    t = time.monotonic()
+    data = b""
+    s.settimeout(0.1)
+    while time.monotonic() - t < 5 and not data:
+        try:
+            s.sendall(b" ")
+            data = s.recv(4096)
+        except TimeoutError:
+            continue
+        except (BrokenPipeError, ConnectionResetError):
+            break
+    assert data.startswith(b"HTTP/1.1 408") and time.monotonic() - t < 3, data[:200]
+
+
 def test_oversized_headers_get_431(tight):
     """Headers over max_header_bytes are refused with 431, even when they arrive in one piece."""
     r = httpx.get(tight.url + "/healthz", headers={"X-Padding": "a" * 8000})
