@@ -18,19 +18,17 @@ from schedulers import DEFAULT_SCHEDULER, REGISTRY
 from . import convert
 from .auth import key_accepted
 from .batcher import DeadlineExceeded
-from .runner import KINDS, ImagineWork, PlanWork, SurpriseWork, WorkItem
-from .schemas import (
+from .responses import (
     ErrorResponse,
     HealthResponse,
-    ImagineRequest,
     ImagineResponse,
     ModelInfoResponse,
-    PlanRequest,
     PlanResponse,
     ReadyResponse,
-    SurpriseRequest,
     SurpriseResponse,
 )
+from .runner import KINDS, ImagineWork, PlanWork, SurpriseWork, WorkItem
+from .schemas import ImagineRequest, PlanRequest, SurpriseRequest
 from .state import ServiceState
 
 # every status a route can answer besides 200, and when (the OpenAPI's "responses")
