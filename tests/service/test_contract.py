@@ -10,7 +10,9 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
 import time
+from functools import partial
 from pathlib import Path
 
 import httpx
@@ -18,9 +20,10 @@ import pytest
 from prometheus_client import CONTENT_TYPE_LATEST
 
 from model_core import ModelConfig
+from service.runner import ModelRunner
 
 from .conftest import scene_body, start_server
-from .test_serving import FailingRunner, SlowRunner
+from .test_serving import FailingRunner
 
 CFG = ModelConfig.from_name("test")
 HERE = Path(__file__).resolve().parent
@@ -229,16 +232,25 @@ def test_connections_past_the_cap_are_closed(tight):
         s.close()
 
 
+class HeldRunner(ModelRunner):
+    """The real runner, each batch held until ``release`` is set."""
+
+    release = threading.Event()
+
+    def run(self, kind, items, cancelled=None):
+        self.release.wait(30)
+        return super().run(kind, items, cancelled)
+
+
 def test_a_full_queue_refuses_before_reading_the_body(checkpoint):
     """With the queue full, a plan is refused 429 from its headers alone: its body is never read."""
-    srv = start_server(checkpoint, SlowRunner, queue_size=1, max_batch_size=1, max_wait_ms=0, body_timeout_s=5)
+    HeldRunner.release.clear()
+    srv = start_server(checkpoint, HeldRunner, queue_size=1, max_batch_size=1, max_wait_ms=0, body_timeout_s=5)
     try:
-        with concurrent.futures.ThreadPoolExecutor(4) as pool:
-            busy = [
-                pool.submit(httpx.post, srv.url + "/v1/plan", json={"scene": scene_body(CFG, k)}, timeout=60)
-                for k in range(4)
-            ]
-            time.sleep(0.4)  # one running, one queued: the queue is full
+        with concurrent.futures.ThreadPoolExecutor(2) as pool:
+            post = partial(httpx.post, srv.url + "/v1/plan", timeout=60)
+            held = [pool.submit(post, json={"scene": scene_body(CFG, k)}) for k in range(2)]
+            time.sleep(0.5)  # one batch held on the model thread, one item queued: the queue is full
             s = _connect(srv)
             t = time.monotonic()
             s.sendall(
@@ -248,6 +260,8 @@ def test_a_full_queue_refuses_before_reading_the_body(checkpoint):
             head = s.recv(4096)
             assert head.startswith(b"HTTP/1.1 429") and b"retry-after" in head.lower(), head[:200]
             assert time.monotonic() - t < 1.0
-            assert {f.result().status_code for f in busy} <= {200, 429}
+            HeldRunner.release.set()
+            assert [f.result().status_code for f in held] == [200, 200]
     finally:
+        HeldRunner.release.set()
         srv.stop()
