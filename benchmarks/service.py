@@ -14,6 +14,7 @@ import asyncio
 import json
 import os
 import platform
+import signal
 import socket
 import subprocess
 import sys
@@ -27,6 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from model_core.checkpoint import read_config  # noqa: E402
 from service.loadtest import run_load, synthetic_bodies  # noqa: E402
 
 
@@ -51,7 +53,10 @@ class Server:
             else [sys.executable, "-m", "service.cli", "serve", "--log-level", "warning"]
         )
         cmd = [*head, "--checkpoint", checkpoint, "--port", str(self.port), *flags]
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        # its own process group: stop() also ends what it spawned (LitServe's workers, Ray's processes)
+        self.proc = subprocess.Popen(
+            cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+        )
         deadline = time.time() + ready_timeout
         while time.time() < deadline:
             try:
@@ -74,7 +79,12 @@ class Server:
         try:
             self.proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
-            self.proc.kill()
+            pass
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)  # anything of its group still running
+        except ProcessLookupError:
+            pass
+        self.proc.wait()
 
 
 def direct_vs_http(checkpoint: str, server: Server, n: int) -> dict:
@@ -137,9 +147,10 @@ def main() -> None:
     load: dict = {}
     if args.peer:  # the LitServe wrapper of our engine, the same load, in this run
         peer = Server(args.checkpoint, script=str(ROOT / "benchmarks" / "litserve_peer.py"), ready_timeout=300)
+        body = synthetic_bodies({"config": read_config(args.checkpoint)[0].to_dict()})["plan"]  # no /v1/model there
         try:
             for conc in (1, 8, 32):
-                res = asyncio.run(run_load(peer.url, "plan", args.seconds, concurrency=conc))
+                res = asyncio.run(run_load(peer.url, "plan", args.seconds, concurrency=conc, body=body))
                 load[f"litserve-{conc}"] = res["routes"]["plan"]
         finally:
             peer.stop()

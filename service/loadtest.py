@@ -119,10 +119,10 @@ async def run_load(
     headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
     limits = httpx.Limits(max_connections=max(concurrency, 64), max_keepalive_connections=max(concurrency, 64))
     async with httpx.AsyncClient(base_url=url, headers=headers, timeout=timeout, limits=limits) as client:
-        model = (await client.get("/v1/model")).json()
-        bodies = synthetic_bodies(model)
         if body is not None:
             bodies = {route: body}
+        else:
+            bodies = synthetic_bodies((await client.get("/v1/model")).json())
         routes = list(ROUTES) if route == "mixed" else [route]
         rec = Recorder()
         rnd = random.Random(0)
