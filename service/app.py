@@ -48,6 +48,7 @@ def local_batcher(state: ServiceState) -> Batcher:
         max_wait_ms=s.max_wait_ms if s.batching else 0.0,
         queue_size=s.queue_size,
         on_batch=state.metrics.observe_batch,
+        max_batch_rows=s.max_batch_rows,
     )
 
 

@@ -1,11 +1,12 @@
 """Dynamic batching per call kind on an asyncio loop, model work on one worker thread.
 
 Each kind has a bounded queue. A collector takes the first waiting item and everything queued
-behind it; while the model thread is busy it also waits up to ``max_wait_ms`` for more (up to
-``max_batch_size``), while it is idle it starts at once, so a lone request pays no batching
-delay. It drops items whose caller has gone or whose deadline has passed (answering them) and
-runs the batch on the single model thread. A full queue refuses at once (``QueueFull``), so
-overload is answered quickly.
+behind it, up to ``max_batch_size`` items and ``max_batch_rows`` model sequences (a surprise with
+32 counterfactuals is 33 rows, so heavy requests are not batched into one slower than running them
+apart). While the model thread is busy it also waits up to ``max_wait_ms`` for more; while it is
+idle it starts at once, so a lone request pays no batching delay. It drops items whose caller has
+gone or whose deadline has passed (answering them) and runs the batch on the single model thread.
+A full queue refuses at once (``QueueFull``), so overload is answered quickly.
 """
 
 from __future__ import annotations
@@ -53,9 +54,12 @@ class Batcher:
         max_wait_ms: float,
         queue_size: int,
         on_batch: Callable[[str, int, float, list], None] | None = None,
+        max_batch_rows: int = 1 << 30,
     ) -> None:
         self.runner = runner
         self.max_batch_size, self.max_wait_s, self.queue_size = max_batch_size, max_wait_ms / 1e3, queue_size
+        self.max_batch_rows = max_batch_rows  # the model's sequences per batch (WorkItem.rows)
+        self.held: dict[str, _Entry] = {}  # per kind, the item that did not fit the last batch
         self.on_batch = on_batch
         self.queues: dict[str, asyncio.Queue[_Entry]] = {}
         self.arrived: dict[str, asyncio.Event] = {}
@@ -117,14 +121,21 @@ class Batcher:
         q = self.queues[kind]
         loop = asyncio.get_running_loop()
         while True:
-            batch = [await q.get()]
+            first = self.held.pop(kind, None) or await q.get()
+            batch, rows = [first], first.item.rows
             end = time.monotonic() + self.max_wait_s
             while len(batch) < self.max_batch_size:
                 try:
-                    batch.append(q.get_nowait())
-                    continue
+                    e = q.get_nowait()
                 except asyncio.QueueEmpty:
-                    pass
+                    e = None
+                if e is not None:
+                    if rows + e.item.rows > self.max_batch_rows:  # it starts the next batch
+                        self.held[kind] = e
+                        break
+                    batch.append(e)
+                    rows += e.item.rows
+                    continue
                 left = end - time.monotonic()
                 if left <= 0 or self.running == 0:  # an idle model: waiting would only add latency
                     break

@@ -154,6 +154,7 @@ class Limits(BaseModel):
     max_body_bytes: int = Field(description="request body size")
     max_image_pixels: int = Field(description="pixels per frame")
     max_batch_size: int = Field(description="scenes per model batch")
+    max_batch_rows: int = Field(description="model sequences (samples, counterfactuals) per batch")
     queue_size: int = Field(description="scenes waiting, per kind, before 429")
 
 

@@ -220,6 +220,7 @@ async def model_info(state: State) -> Any:
             "max_body_bytes": s.max_body_bytes,
             "max_image_pixels": s.max_image_pixels,
             "max_batch_size": s.max_batch_size,
+            "max_batch_rows": s.max_batch_rows,
             "queue_size": s.queue_size,
         },
     }

@@ -62,6 +62,17 @@ class WorkItem:
     def kind(self) -> str:
         return KIND_OF[type(self.work)]
 
+    @property
+    def rows(self) -> int:
+        """The sequences the model runs for it: a plan's samples, a surprise's factual and
+        counterfactuals, one imagined future."""
+        w = self.work
+        if isinstance(w, PlanWork):
+            return w.options.n_samples
+        if isinstance(w, SurpriseWork):
+            return 1 + len(w.counterfactuals)
+        return 1
+
 
 class ModelRunner:
     def __init__(self, checkpoint: str, device: str = "cpu", dtype: str = "auto") -> None:

@@ -25,6 +25,7 @@ class Settings(BaseSettings):
     dtype: str = Field("auto", pattern="^(auto|bf16|fp32)$")
     # dynamic batching, per call kind; sizes count scenes
     max_batch_size: int = Field(16, ge=1, le=256)
+    max_batch_rows: int = Field(64, ge=1, le=4096)  # model sequences per batch: samples, counterfactuals
     max_wait_ms: float = Field(5.0, ge=0, le=1000)
     queue_size: int = Field(64, ge=1, le=100_000)
     batching: bool = True  # False: every scene runs alone (for comparison)

@@ -258,3 +258,31 @@ def test_expired_work_frees_the_model_within_a_round(checkpoint):
         assert time.perf_counter() - t < heavy_s / 2, heavy_s
     finally:
         srv.stop()
+
+
+class RecordingRunner(ModelRunner):
+    """The real runner, recording each batch's rows; each batch takes at least 0.2 s."""
+
+    batches: list = []
+
+    def run(self, kind, items, cancelled=None):
+        self.batches.append([it.rows for it in items])
+        time.sleep(0.2)
+        return super().run(kind, items, cancelled)
+
+
+def test_batches_are_bounded_by_rows(checkpoint):
+    """max_batch_rows bounds the model sequences of a batch: plans of 8 samples go two at a time
+    under a budget of 16 rows, and every one is answered."""
+    RecordingRunner.batches = []
+    srv = start_server(checkpoint, RecordingRunner, warmup=False, max_batch_size=8, max_batch_rows=16, max_wait_ms=50)
+    try:
+        body = {"scenes": [scene_body(CFG, k) for k in range(4)], "options": {"n_samples": 8}}
+        with concurrent.futures.ThreadPoolExecutor(2) as ex:
+            answers = list(ex.map(lambda _: httpx.post(srv.url + "/v1/plan", json=body, timeout=60), range(2)))
+        assert [a.status_code for a in answers] == [200, 200]
+        assert all(len(r["samples"]) == 8 for a in answers for r in a.json()["results"])
+        sizes = [sum(b) for b in RecordingRunner.batches]
+        assert sum(sizes) == 2 * 4 * 8 and max(sizes) <= 16 and max(len(b) for b in RecordingRunner.batches) == 2
+    finally:
+        srv.stop()
