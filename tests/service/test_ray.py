@@ -2,8 +2,10 @@
 metrics as the single-process service, and a killed replica loses no request."""
 
 import concurrent.futures
+import importlib
 import re
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -11,6 +13,7 @@ import pytest
 launch = pytest.importorskip("service.ray.launch")  # before ray itself: Ray then binds 127.0.0.1
 
 import ray  # noqa: E402
+import yaml  # noqa: E402  (Ray's own dependency)
 
 from model_core import ModelConfig  # noqa: E402
 from service.settings import Settings  # noqa: E402
@@ -98,3 +101,19 @@ def test_a_killed_replica_loses_nothing(ray_url):
     assert codes == [200] * 24, codes
     t = time.time()
     assert _plan(ray_url, 99).status_code == 200 and time.time() - t < 10
+
+
+def test_the_serve_configs_build_the_app():
+    """deploy/ray's serve_config.yaml and the RayService's serveConfigV2 name an importable builder
+    whose args are valid settings (a typo in either would fail here, not on the cluster)."""
+    root = Path(__file__).resolve().parents[2]
+    serve_config = yaml.safe_load((root / "deploy/ray/serve_config.yaml").read_text())
+    rayservice = yaml.safe_load((root / "deploy/ray/rayservice.yaml").read_text())
+    configs = [serve_config, yaml.safe_load(rayservice["spec"]["serveConfigV2"])]
+    for config in configs:
+        (app,) = config["applications"]
+        module, name = app["import_path"].split(":")
+        builder = getattr(importlib.import_module(module), name)
+        assert builder(app["args"]) is not None
+        for deployment in app.get("deployments", []):
+            assert deployment["name"] in ("Model", "Ingress")
