@@ -38,6 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from model_core import ModelConfig, PlanOptions, Scene, WorldActionModel, build_model  # noqa: E402
+from model_core.autoregressive import plan_autoregressive  # noqa: E402
 from model_core.layouts import policy_layout  # noqa: E402
 from model_core.runtime import resolve_dtype  # noqa: E402
 
@@ -107,8 +108,8 @@ def bench_preset(name: str, dtype: torch.dtype, repeats: int, batches=(1, 8, 32)
         out["latency_ms"][r] = row
     editing = PlanOptions(rounds=3, scheduler="replace_confidence", scheduler_params={"threshold": 0.0})
     ed = 1e3 * median_time(lambda: eng.plan(one, editing), repeats)
-    ar_cache = 1e3 * median_time(lambda: eng.plan_autoregressive(one, True), repeats)
-    ar_nocache = 1e3 * median_time(lambda: eng.plan_autoregressive(one, False), max(1, repeats // 2))
+    ar_cache = 1e3 * median_time(lambda: plan_autoregressive(eng, one, True), repeats)
+    ar_nocache = 1e3 * median_time(lambda: plan_autoregressive(eng, one, False), max(1, repeats // 2))
     out["editing_vs_ar_ms"] = {
         "editing_r3": ed,
         "ar_kv_cache": ar_cache,

@@ -3,18 +3,14 @@ at a time under a causal action mask, with or without a KV cache."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 import torch
 
 from schedulers import decode_autoregressive
 
 from .calls import Scene
+from .engine import WorldActionModel
 from .layouts import Kind, Special
-
-if TYPE_CHECKING:
-    from .engine import WorldActionModel
 
 
 def plan_autoregressive(engine: WorldActionModel, scenes: list[Scene], use_cache: bool = True) -> list[np.ndarray]:

@@ -28,7 +28,6 @@ from torch import Tensor
 from schedulers.base import normalized_entropy
 
 from .action_tokens import ActionTokenizer
-from .autoregressive import plan_autoregressive
 from .calls import (
     Actions,
     Cancelled,
@@ -381,10 +380,6 @@ class WorldActionModel:
             topk = [(int(k), float(v)) for v, k in zip(top.values, top.indices, strict=True)]
             results.append(PlanResult(samples, topk))
         return results
-
-    def plan_autoregressive(self, scenes: list[Scene], use_cache: bool = True) -> list[np.ndarray]:
-        """The paper's AR latency baseline (``autoregressive.plan_autoregressive``)."""
-        return plan_autoregressive(self, scenes, use_cache)
 
     # ------------------------------------------------------------------ world model
     def _action_payload(

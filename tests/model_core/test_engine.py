@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from model_core import Actions, EditOptions, InputError, ModelConfig, PlanOptions, Scene, WorldActionModel, build_model
+from model_core.autoregressive import plan_autoregressive
 from tests.conftest import make_scene
 
 
@@ -115,7 +116,7 @@ def test_mode_aware_decoding_is_what_the_plan_decodes(engine, test_cfg):
 def test_autoregressive_baseline_with_and_without_cache(engine, test_cfg):
     """The AR baseline decodes the same trajectory with and without its KV cache."""
     scenes = [make_scene(test_cfg, 1), make_scene(test_cfg, 2)]
-    a, b = engine.plan_autoregressive(scenes, True), engine.plan_autoregressive(scenes, False)
+    a, b = plan_autoregressive(engine, scenes, True), plan_autoregressive(engine, scenes, False)
     assert a[0].shape == (40, 3) and np.abs(a[0] - b[0]).max() < 1e-4 and np.abs(a[1] - b[1]).max() < 1e-4
 
 
