@@ -164,7 +164,8 @@ def _register_errors(app: FastAPI) -> None:
     async def _draining(request: Request, exc: Draining):
         app.state.svc.metrics.rejections.labels("draining").inc()
         msg = "the server shut down before this request was answered; retry"
-        return JSONResponse(error_body("unavailable", msg), status_code=503, headers={"Retry-After": "1"})
+        body, headers = unavailable(msg)
+        return JSONResponse(body, status_code=503, headers=headers)
 
     @app.exception_handler(DeadlineExceeded)
     async def _deadline(request: Request, exc: DeadlineExceeded):
@@ -180,6 +181,11 @@ def _register_errors(app: FastAPI) -> None:
             status_code=exc.status_code,
             headers=getattr(exc, "headers", None),
         )
+
+
+def unavailable(message: str) -> tuple[dict, dict]:
+    """A 503's body and headers (loading, draining, or drained before the answer)."""
+    return error_body("unavailable", message), {"Retry-After": "1"}
 
 
 def overloaded(exc: QueueFull) -> tuple[dict, dict]:
@@ -256,7 +262,7 @@ class ServiceMiddleware:
                 reason = "draining" if st.draining else "not_ready"
                 m.rejections.labels(reason).inc()
                 msg = "the server is shutting down" if st.draining else "the model is still loading"
-                await _send_json(send_wrapper, 503, error_body("unavailable", msg), {"Retry-After": "1"})
+                await _send_json(send_wrapper, 503, *unavailable(msg))
                 return
             kind = MODEL_ROUTES.get(path) if scope.get("method") == "POST" else None
             if kind is not None and st.batcher is not None and (refused := st.batcher.refusal(kind)) is not None:

@@ -65,7 +65,6 @@ class Batcher:
         self.arrived: dict[str, asyncio.Event] = {}
         self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dwam-model")
         self.tasks: list[asyncio.Task] = []
-        self.in_flight = 0  # items submitted and not yet answered
         self.running = 0  # batches on the model thread or waiting for it
         self.batch_seconds = 0.05  # running estimate of one batch's compute time, for Retry-After
         self.pending: set[asyncio.Future] = set()  # every submitted item's future until answered
@@ -102,12 +101,10 @@ class Batcher:
             raise refused
         q.put_nowait(_Entry(item, fut))
         self.arrived[item.kind].set()
-        self.in_flight += 1
         self.pending.add(fut)
         try:
             return await fut
         finally:
-            self.in_flight -= 1
             self.pending.discard(fut)
 
     def abort(self, exc: Exception) -> None:
