@@ -3,8 +3,12 @@ PYTHON ?= python3.11
 VENV ?= .venv
 PY := $(VENV)/bin/python
 TORCH ?= torch==2.13.0
-# extra pip flags for torch, e.g. TORCH_FLAGS="--index-url https://download.pytorch.org/whl/cpu" (Docker)
-TORCH_FLAGS ?=
+# torch's CPU build by default (PyPI's Linux wheel is the CUDA build, gigabytes); for a CUDA build
+# give another index, e.g. TORCH_INDEX=https://download.pytorch.org/whl/cu126, or TORCH_FLAGS= for PyPI's
+TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
+TORCH_FLAGS ?= --extra-index-url $(TORCH_INDEX)
+# the project's extras for `make setup`: SETUP_EXTRAS= installs the service alone (the Docker image)
+SETUP_EXTRAS ?= [dev]
 CHECKPOINT ?= checkpoints/default
 
 .PHONY: setup setup-train test serve checkpoint bench bench-paper bench-service data train dagger grpo evaluate lint clean
@@ -13,7 +17,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q $(TORCH_FLAGS) $(TORCH)
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.$(SETUP_EXTRAS)'
 	touch $@
 
 $(VENV)/.installed-train: $(VENV)/.installed

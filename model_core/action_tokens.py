@@ -145,6 +145,20 @@ class ActionTokenizer:
         out = torch.zeros(*ids.shape[:-1], self.vocab, dtype=torch.float64)
         return out.scatter_add_(-1, ids, w)
 
+    def hard_ids(self, accel: np.ndarray) -> np.ndarray:
+        """accel (..., n_steps, 2) -> one prototype id per step (..., n_steps): the nearest grid
+        point, with each step's rounding error carried into the next (error diffusion), so that
+        the integrated velocity stays within half a grid step times dt of the exact one."""
+        a = np.clip(np.asarray(accel, dtype=np.float64), -self.accel_max, self.accel_max)
+        carry = np.zeros(a.shape[:-2] + (2,))
+        out = np.empty(a.shape[:-1], dtype=np.int64)
+        for h in range(a.shape[-2]):
+            want = np.clip(a[..., h, :] + carry, -self.accel_max, self.accel_max)
+            idx = np.rint((want + self.accel_max) / self.step).astype(np.int64).clip(0, self.grid - 1)
+            carry = want - (idx * self.step - self.accel_max)
+            out[..., h] = idx[..., 0] * self.grid + idx[..., 1]
+        return out
+
     def encode(self, poses, velocity) -> tuple[Tensor, Tensor]:
         """Trajectory -> (ids (n_steps, 4), weights (n_steps, 4))."""
         return self.soft_labels(torch.from_numpy(self.trajectory_to_accelerations(poses, velocity)))

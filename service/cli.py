@@ -1,14 +1,16 @@
-"""``dwam``: serve, one-shot plan/imagine/surprise on a scene file, load test, make a checkpoint.
+"""``dwam``: serve; one-shot plan, imagine, surprise on a request file; load test; drive; make a checkpoint.
 
     dwam serve [--host 127.0.0.1] [--port 8000] [--checkpoint DIR] ...
-    dwam plan scene.json [--out answer.json] [--png plan.png]
-    dwam imagine scene.json [--out answer.json] [--png strip.png]
-    dwam surprise scene.json [--out answer.json]
+    dwam plan plan.json [--url http://127.0.0.1:8000] [--json] [--out answer.json] [--png plan.png]
+    dwam imagine imagine.json [--url ...] [--json] [--out answer.json] [--png strip.png]
+    dwam surprise surprise.json [--url ...] [--json] [--out answer.json] [--png surprise.png]
     dwam loadtest --url http://127.0.0.1:8000 --concurrency 8 --duration 30
+    dwam drive --url http://127.0.0.1:8000 --scenario highway-dense --seed 0 --out drive.gif
     dwam make-checkpoint --out checkpoints/default [--preset tiny] [--seed 0]
 
-A scene file holds a request body of the matching route (see /docs); it is validated by the
-same schemas and run through the same conversion code as the HTTP API, without a server.
+A request file holds a body of the matching route (see /docs; ``dwam example-scene`` writes
+real ones); without ``--url`` it is validated by the same schemas and run through the same
+conversion code as the HTTP API, on a model loaded for the one call.
 """
 
 from __future__ import annotations
@@ -18,9 +20,8 @@ import asyncio
 import json
 import logging
 import sys
+from importlib.metadata import entry_points
 from pathlib import Path
-
-import numpy as np
 
 
 def _settings(args):
@@ -88,104 +89,36 @@ def _load_engine(args):
     )
 
 
-def _read_body(path: str, schema):
-    from pydantic import ValidationError
+def one_shot(args) -> int:
+    """One request file, answered locally or by ``--url``; a summary, ``--json``, ``--out``, ``--png``."""
+    from . import oneshot
+    from .client import APIError, Client
 
+    route = args.command
     try:
-        return schema.model_validate_json(Path(path).read_text())
-    except ValidationError as e:
-        for err in e.errors()[:5]:
-            loc = ".".join(str(x) for x in err["loc"])
-            print(f"{path}: {loc}: {err['msg']}", file=sys.stderr)
-        raise SystemExit(2) from None
-
-
-def _write(args, body: dict) -> None:
-    text = json.dumps(body, indent=1)
+        raw, body = oneshot.read_body(args.scene, route)
+        engine = None
+        if args.url:
+            with Client(args.url, api_key=args.api_key) as client:
+                answer = oneshot.remote_answer(client, route, raw)
+                cfg = client.model()["config"] if args.png else None
+        else:
+            engine = _load_engine(args)
+            answer = oneshot.local_answer(engine, route, body)
+            cfg = engine.describe()["config"]
+    except oneshot.BodyError as e:
+        print(f"dwam {route}: {e}", file=sys.stderr)
+        return 2
+    except APIError as e:
+        print(f"dwam {route}: {args.url}: {e}", file=sys.stderr)
+        return 2
+    text = json.dumps(answer, indent=1)
     if args.out:
         Path(args.out).write_text(text)
-    else:
-        print(text)
-
-
-def _current_frame(engine, scene) -> np.ndarray:
-    if scene.frames is not None:
-        frame = scene.frames[-1]
-        cfg = engine.cfg
-        if frame.shape[:2] != (cfg.image_height, cfg.image_width):
-            from PIL import Image
-
-            frame = np.asarray(Image.fromarray(frame).resize((cfg.image_width, cfg.image_height)))
-        return frame
-    return engine.decode_frames(np.asarray(scene.frame_tokens)[-1:])[0]
-
-
-def draw_plan_png(engine, scene, results: list, path: str) -> None:
-    """Each sampled trajectory drawn on the current frame (bird's-eye camera geometry of the config)."""
-    from PIL import Image, ImageDraw
-
-    cfg = engine.cfg
-    img = Image.fromarray(_current_frame(engine, scene)).resize((cfg.image_width * 2, cfg.image_height * 2))
-    draw = ImageDraw.Draw(img)
-    col0, row0 = cfg.camera_ego_px
-    ppm = cfg.camera_px_per_m
-    colours = [(255, 64, 64), (64, 160, 255), (255, 200, 0), (0, 220, 120)]
-    for k, s in enumerate(results[0].samples):
-        pts = [(2 * (col0 + x * ppm), 2 * (row0 - y * ppm)) for x, y, _ in [(0.0, 0.0, 0.0), *s.poses.tolist()]]
-        draw.line(pts, fill=colours[k % len(colours)], width=2)
-        for p in pts[5::5]:
-            draw.ellipse([p[0] - 2, p[1] - 2, p[0] + 2, p[1] + 2], fill=colours[k % len(colours)])
-    img.save(path)
-
-
-def one_shot(args) -> int:
-    from model_core import InputError
-
-    from . import convert
-    from .schemas import ImagineRequest, PlanRequest, SurpriseRequest
-
-    engine = _load_engine(args)
-    max_px = 1 << 24
-    try:
-        if args.command == "plan":
-            body = _read_body(args.scene, PlanRequest)
-            scenes = [convert.to_scene(s, f"scenes[{i}]", engine, max_px) for i, s in enumerate(body.all_scenes())]
-            res = engine.plan(scenes, convert.checked_plan_options(body.options, body.include, "options", engine))
-            _write(
-                args,
-                {
-                    "model": {"name": engine.name, "checkpoint": engine.checkpoint_id},
-                    "results": [convert.plan_result_out(engine, r, body.include) for r in res],
-                },
-            )
-            if args.png:
-                draw_plan_png(engine, scenes[0], res, args.png)
-        elif args.command == "imagine":
-            body = _read_body(args.scene, ImagineRequest)
-            scene = convert.to_scene(body.scene, "scene", engine, max_px)
-            (r,) = engine.imagine([scene], [convert.to_actions(body.actions)], convert.edit_options(body.options))
-            _write(args, convert.imagine_out(engine, r, body.return_frames, body.return_tokens))
-            if args.png:
-                from PIL import Image
-
-                Image.fromarray(np.concatenate(list(r.frames), axis=1)).save(args.png)
-        else:
-            body = _read_body(args.scene, SurpriseRequest)
-            scene = convert.to_scene(body.scene, "scene", engine, max_px)
-            cfs = convert.counterfactual_list(
-                body.counterfactuals, body.lateral_offsets, "counterfactuals", engine, scene
-            )
-            (r,) = engine.surprise(
-                [scene],
-                [convert.to_actions(body.factual)],
-                [cfs],
-                convert.edit_options(body.options),
-                pixel_l1=body.pixel_l1,
-            )
-            _write(args, convert.surprise_out(engine, r, len(body.counterfactuals), list(body.lateral_offsets)))
-    except (InputError, convert.FieldError) as e:
-        print(f"{args.scene}: {e}", file=sys.stderr)
-        return 2
+    print(text if args.json else oneshot.summary(route, answer))
+    if args.png:
+        oneshot.picture(route, answer, body, cfg, engine).save(args.png)
+        print(f"wrote {args.png}")
     return 0
 
 
@@ -208,32 +141,18 @@ def make_checkpoint(args) -> int:
     return 0
 
 
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
 def example_scene(args) -> int:
-    """Write a plan request body with a synthetic scene, for trying the CLI and the API."""
-    from model_core.checkpoint import read_config
-
-    from .images import encode_png
-    from .settings import DEFAULT_CHECKPOINT
-
-    cfg, _ = read_config(args.checkpoint or DEFAULT_CHECKPOINT)
-    frames = []
-    for k in range(cfg.n_context_frames):
-        img = np.full((cfg.image_height, cfg.image_width, 3), 90, np.uint8)  # asphalt
-        for lane in range(-2, 3):  # lane markings every 4 m, moving with the ego
-            row = int(cfg.camera_ego_px[1] - (lane * 4 + 2) * cfg.camera_px_per_m)
-            if 0 <= row < cfg.image_height:
-                img[row, (np.arange(cfg.image_width) + 3 * k) % 16 < 8] = 230
-        frames.append(encode_png(img))
-    body = {
-        "scene": {
-            "frames": frames,
-            "ego": {"velocity": [12.0, 0.0], "acceleration": [0.0, 0.0]},
-            "command": "straight",
-        },
-        "options": {"rounds": 3},
-    }
-    Path(args.out).write_text(json.dumps(body))
-    print(f"wrote {args.out}")
+    """Copy one of ``examples/``' request bodies (real scenes of the test split)."""
+    names = sorted(p.name for p in EXAMPLES.iterdir() if (p / "plan.json").exists()) if EXAMPLES.is_dir() else []
+    if args.example not in names:
+        print(f"dwam example-scene: no example {args.example!r} (have: {', '.join(names) or 'none'})", file=sys.stderr)
+        return 2
+    src = EXAMPLES / args.example / f"{args.route}.json"
+    Path(args.out).write_bytes(src.read_bytes())
+    print(f"wrote {args.out}: a /v1/{args.route} request, {args.example} ({src.parent})")
     return 0
 
 
@@ -265,29 +184,32 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--ray", action="store_true", help="serve on a local Ray Serve instance (the ray extra)")
     s.add_argument("--replicas", type=int, default=1, help="with --ray: model replicas")
     s.add_argument("--threads-per-replica", type=int, default=None, help="with --ray: torch threads per replica")
+    pictures = {
+        "plan": "the plan on the current frame",
+        "imagine": "context and imagined frames",
+        "surprise": "surprise per counterfactual and frame",
+    }
     for name in ("plan", "imagine", "surprise"):
-        p = sub.add_parser(name, help=f"one-shot {name} on a request file, without a server")
+        p = sub.add_parser(name, help=f"one-shot {name} on a request file (a local model, or a server with --url)")
         model_flags(p)
         p.add_argument("scene", help="JSON file with a request body for /v1/" + name)
-        p.add_argument("--out", default=None, help="write the answer here (default: stdout)")
-        if name != "surprise":
-            p.add_argument("--png", default=None, help="also draw the answer as a PNG")
+        p.add_argument("--url", default=None, help="send it to this running server instead of loading the model")
+        p.add_argument("--api-key", default=None, help="with --url: the server's key")
+        p.add_argument("--json", action="store_true", help="print the whole answer as JSON, not a summary")
+        p.add_argument("--out", default=None, help="also write the whole answer as JSON here")
+        p.add_argument("--png", default=None, help=f"also draw {pictures[name]} as a PNG")
     m = sub.add_parser("make-checkpoint", help="write a random-weight checkpoint from a fixed seed")
     m.add_argument("--out", required=True)
     m.add_argument("--preset", default="tiny")
     m.add_argument("--seed", type=int, default=0)
-    e = sub.add_parser("example-scene", help="write a synthetic plan request body")
+    e = sub.add_parser("example-scene", help="write a request body with a real scene (examples/)")
+    e.add_argument("--example", default="highway-dense", help="highway-dense, merge, roundabout or racetrack")
+    e.add_argument("--route", default="plan", choices=["plan", "imagine", "surprise"])
     e.add_argument("--out", default="scene.json")
-    e.add_argument("--checkpoint", default=None)
     lt = sub.add_parser("loadtest", help="closed- or open-loop load against a running server")
     from .loadtest import add_arguments
 
     add_arguments(lt)
-    ap.add_argument("--debug", action="store_true", help="full tracebacks instead of one-line errors")
-    for p in sub.choices.values():  # after the command too: dwam serve --debug
-        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     handlers = {
         "serve": serve,
         "plan": one_shot,
@@ -297,6 +219,17 @@ def main(argv: list[str] | None = None) -> int:
         "example-scene": example_scene,
         "loadtest": loadtest,
     }
+    for ep in entry_points(group="dwam.commands"):  # dwam drive, from training (not in the service image)
+        try:
+            ep.load()(sub, handlers)
+        except ImportError:
+            pass
+    ap.add_argument("--debug", action="store_true", help="full tracebacks instead of one-line errors")
+    for p in sub.choices.values():  # after the command too: dwam serve --debug
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # not a line per request
     try:
         return handlers[args.command](args)
     except Exception as e:  # noqa: BLE001 - one line for the user; --debug for the traceback

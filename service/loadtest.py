@@ -11,6 +11,7 @@ import argparse
 import asyncio
 import json
 import random
+import sys
 import time
 from collections import Counter, defaultdict
 from pathlib import Path
@@ -115,7 +116,9 @@ async def run_load(
     body: dict | None = None,
     api_key: str | None = None,
     timeout: float = 60.0,
+    progress: bool = False,
 ) -> dict:
+    """Run the load for ``duration`` s; with ``progress`` a live line on stderr (``Progress``)."""
     headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
     limits = httpx.Limits(max_connections=max(concurrency, 64), max_keepalive_connections=max(concurrency, 64))
     async with httpx.AsyncClient(base_url=url, headers=headers, timeout=timeout, limits=limits) as client:
@@ -128,6 +131,7 @@ async def run_load(
         rnd = random.Random(0)
         start = time.perf_counter()
         end = start + duration
+        reporter = asyncio.create_task(Progress(rec, start, duration).run()) if progress else None
         if rate is None:
 
             async def worker():
@@ -149,6 +153,9 @@ async def run_load(
             if tasks:
                 await asyncio.gather(*tasks)
         elapsed = time.perf_counter() - start
+        if reporter is not None:
+            reporter.cancel()
+            Progress(rec, start, duration).line(final=True)
     return {
         "url": url,
         "mode": "open" if rate else "closed",
@@ -157,6 +164,31 @@ async def run_load(
         "duration_s": elapsed,
         "routes": rec.summary(elapsed),
     }
+
+
+class Progress:
+    """A live line on stderr: elapsed, requests done, req/s, errors; redrawn in place on a
+    terminal every 0.5 s, else a line every 5 s (a log file stays readable)."""
+
+    def __init__(self, rec: Recorder, start: float, duration: float) -> None:
+        self.rec, self.start, self.duration = rec, start, duration
+        self.tty = sys.stderr.isatty()
+
+    def line(self, final: bool = False) -> None:
+        elapsed = time.perf_counter() - self.start
+        done = sum(sum(c.values()) for c in self.rec.status.values())
+        errors = sum(n for c in self.rec.status.values() for k, n in c.items() if k != 200)
+        text = (
+            f"{min(elapsed, self.duration):5.1f}/{self.duration:.0f} s  {done} requests  "
+            f"{done / max(elapsed, 1e-9):.1f} req/s  {errors} errors"
+        )
+        end = "\n" if final or not self.tty else ""
+        print(("\r" if self.tty else "") + text, end=end, file=sys.stderr, flush=True)
+
+    async def run(self) -> None:
+        while True:
+            await asyncio.sleep(0.5 if self.tty else 5.0)
+            self.line()
 
 
 def print_summary(res: dict) -> None:
@@ -174,7 +206,7 @@ def print_summary(res: dict) -> None:
 async def main(args) -> int:
     body = json.loads(Path(args.body).read_text()) if args.body else None
     res = await run_load(
-        args.url, args.route, args.duration, args.concurrency, args.rate, body, args.api_key, args.timeout
+        args.url, args.route, args.duration, args.concurrency, args.rate, body, args.api_key, args.timeout, True
     )
     print_summary(res)
     if args.out:

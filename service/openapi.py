@@ -7,12 +7,14 @@ settings is written in here, from the same values the server checks against."""
 
 from __future__ import annotations
 
+import json
+
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
 from model_core import ModelConfig
 
-from .settings import Settings
+from .settings import ROOT, Settings
 
 IMAGE_FORMAT = "image"  # a base64 PNG or JPEG of the model's camera size or aspect
 ANSWER_HEADERS = {
@@ -50,13 +52,38 @@ def integer_bounds(node) -> None:
             integer_bounds(v)
 
 
+EXAMPLE = ROOT / "examples" / "highway-dense"  # a real scene of the test split (examples/README.md)
+
+
+def real_examples(c: dict, cfg: ModelConfig) -> None:
+    """The request bodies' examples: a real scene (``EXAMPLE``), where its frames fit the model."""
+    for schema, route in (("PlanRequest", "plan"), ("ImagineRequest", "imagine"), ("SurpriseRequest", "surprise")):
+        path = EXAMPLE / f"{route}.json"
+        if path.exists() and len((body := json.loads(path.read_text()))["scene"]["frames"]) == cfg.n_context_frames:
+            c[schema]["examples"] = [body]
+
+
+def camera_contract(cfg: ModelConfig) -> str:
+    """What the frames must show: the camera of the model's training logs (the README's input contract)."""
+    col, row = cfg.camera_ego_px
+    ppm = cfg.camera_px_per_m
+    return (
+        f"the {cfg.n_context_frames} latest camera frames, oldest first, {cfg.context_frame_interval_s:g} s apart, "
+        f"the current one last: highway-env's top-down render rotated so that the ego drives to the right of "
+        f"the image (its left up), {ppm:g} px per metre, the ego's centre at pixel (column {col:g}, row {row:g}): "
+        f"{(cfg.image_width - col) / ppm:g} m ahead, {col / ppm:g} m behind, {row / ppm:g} m to each side; the ego "
+        "green (RGB 50, 200, 0), other cars blue, lanes white on grey"
+    )
+
+
 def tell_the_truth(schema: dict, cfg: ModelConfig, s: Settings) -> None:
     integer_bounds(schema)
     c = schema["components"]["schemas"]
     F, N, A = cfg.n_context_frames, cfg.tokens_per_frame, cfg.n_action_tokens
 
+    real_examples(c, cfg)
     frames = c["SceneIn"]["properties"]["frames"]
-    frames.update(minItems=F, maxItems=F)
+    frames.update(minItems=F, maxItems=F, description=camera_contract(cfg))
     frames["items"].update(
         format=IMAGE_FORMAT,
         contentEncoding="base64",

@@ -145,7 +145,7 @@ async def plan(body: PlanRequest, request: Request, state: State) -> Any:
     in parallel for up to ``options.rounds`` rounds. Poses are ego-frame (x forward, y left,
     metres; heading in radians) at 0.1 .. 4.0 s, and NAVSIM's 8 poses at 0.5 .. 4.0 s."""
     scenes_in = body.all_scenes()
-    fields = ["body.scene"] if body.scene is not None else [f"body.scenes[{i}]" for i in range(len(scenes_in))]
+    fields = body.scene_fields()
     if len(scenes_in) > state.settings.max_scenes:
         raise convert.FieldError("body.scenes", f"at most {state.settings.max_scenes} scenes per request")
     if body.options.n_samples > state.settings.max_samples:

@@ -279,6 +279,12 @@ class PlanRequest(BaseModel):
     def all_scenes(self) -> list[SceneIn]:
         return [self.scene] if self.scene is not None else list(self.scenes or [])
 
+    def scene_fields(self) -> list[str]:
+        """Each of ``all_scenes``' field path, for errors: ``body.scene`` or ``body.scenes[i]``."""
+        if self.scene is not None:
+            return ["body.scene"]
+        return [f"body.scenes[{i}]" for i in range(len(self.scenes or []))]
+
 
 class ImagineRequest(BaseModel):
     """A scene and the actions whose future frames to imagine."""

@@ -145,74 +145,207 @@ def build_card(run: Path, logs: list[Path], commands: list[str]) -> dict:
     }
 
 
-def markdown(card: dict) -> str:
-    lines = [f"# {card['name']}", "", card["data"], "", "## Commands", ""]
-    lines += [f"    {c}" for c in card["commands"]]
-    lines += ["", "## Training", "", f"steps {card['training_steps']}, seconds {card['training_seconds']}", ""]
+INTENDED_USE = [
+    "Planning, imagining and counterfactual scoring in highway-env scenes like its training logs (the six "
+    "scenarios below, the bird's-eye camera of the README's input contract), through the service or the engine.",
+    "A working default for developing and load-testing the serving stack, and a baseline for research on "
+    "world-action models, post-training and schedulers.",
+]
+OUT_OF_SCOPE = [
+    "Any real vehicle, and any use where a plan's safety matters: it collides and leaves the road in "
+    "highway-env's closed loop far more often than the expert that made its logs (below).",
+    "Real camera images, other renderers or other camera geometries: it has only seen highway-env's render.",
+    "Traffic and roads unlike the logs': intersections, pedestrians, reversing, speeds above about 30 m/s.",
+]
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.0f}%"
+
+
+def _bullets(text: str) -> list[str]:
+    """``describe_logs``' one sentence, split into bullets at its semicolons outside parentheses."""
+    parts, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        depth += {"(": 1, ")": -1}.get(ch, 0)
+        if ch == ";" and depth == 0:
+            parts.append(text[start:i])
+            start = i + 1
+    return [f"- {p.strip()}" for p in [*parts, text[start:]]]
+
+
+def markdown(card: dict, config: dict | None = None, n_parameters: int | None = None) -> str:
+    """The model card in the usual form: details, intended and out-of-scope use, training data,
+    evaluation (rounded), limitations, how to load and reproduce; the exact commands last."""
     ev = card.get("evaluation") or {}
+    lines = [f"# {card['name']}", ""]
+    lines += [
+        "Discrete-WAM, a discrete vision-action world-policy model for driving, trained on highway-env logs: "
+        "one decoder that plans (a decision token, then 40 action tokens edited in parallel), imagines future "
+        "camera frames for given actions, and scores how surprising counterfactual actions are.",
+        "",
+        "## Model details",
+        "",
+    ]
+    if config:
+        m = config
+        lines += [
+            f"- Decoder: Qwen3-style, {m['n_layers']} layers, width {m['d_model']}, {m['n_heads']} heads "
+            f"({m['n_kv_heads']} KV), interleaved MRoPE"
+            + (f"; {n_parameters / 1e6:.1f} M parameters with the VQ-VAE" if n_parameters else "")
+            + ".",
+            f"- Vision: a VQ-VAE, {m['codebook_size']} codes, {m['image_height'] // m['patch_size']}x"
+            f"{m['image_width'] // m['patch_size']} tokens per {m['image_width']}x{m['image_height']} frame; "
+            f"{m['n_context_frames']} context frames {m['context_frame_interval_s']:g} s apart; "
+            f"{m['n_future_frames']} imagined frames {m['future_frame_interval_s']:g} s apart.",
+            f"- Actions: {m['n_action_tokens']} tokens at {1 / m['action_dt']:g} Hz, each one of a "
+            f"{m['action_grid']}x{m['action_grid']} grid of accelerations within +-{m['accel_max']:g} m/s^2; "
+            f"decisions: {m['n_lateral']} lateral paths x {m['n_longitudinal']} speed profiles.",
+        ]
+    lines += [
+        "- Weights: bf16 safetensors, memory-mapped at load, the LoRA adapter of the last stage merged at load.",
+        "- Training: "
+        + ", ".join(f"{k} {v} steps" for k, v in card.get("training_steps", {}).items())
+        + f" ({sum(card.get('training_seconds', {}).values()) / 60:.0f} min on 2 CPU cores).",
+    ]
+    if card.get("post_training"):
+        pt = card["post_training"]
+        lines.append(
+            f"- Post-training: {pt['method'].upper()} (the paper's section 3.2), {pt['steps']} steps of "
+            f"{pt['states_per_step']} states x {pt['group']} plans from {pt['init']}."
+        )
+    lines += ["", "## Intended use", ""] + [f"- {x}" for x in INTENDED_USE]
+    lines += ["", "## Out of scope", ""] + [f"- {x}" for x in OUT_OF_SCOPE]
+    lines += ["", "## Training data", ""] + _bullets(card["data"])
+    lines += ["", "## Evaluation", ""]
     if ev.get("open_loop"):
         lines += [
-            "## Open loop (test split)",
+            f"Open loop on the test split ({ev.get('scenes', '?')} scenes; L2 in metres at 1-4 s, PDMS a "
+            "NAVSIM-style score against the logged future):",
             "",
-            "| method | L2 1 s | L2 2 s | L2 3 s | L2 4 s | PDMS |",
+            "| plans | L2 1 s | L2 2 s | L2 3 s | L2 4 s | PDMS |",
             "|---|---|---|---|---|---|",
         ]
-        for name in ("model", "log", "constant_velocity"):
+        for name, label in (("model", "model"), ("log", "the log itself"), ("constant_velocity", "constant velocity")):
             r = ev["open_loop"][name]
             lines.append(
-                f"| {name} | {r['l2_1s']:.2f} | {r['l2_2s']:.2f} | {r['l2_3s']:.2f} | {r['l2_4s']:.2f} | "
+                f"| {label} | {r['l2_1s']:.2f} | {r['l2_2s']:.2f} | {r['l2_3s']:.2f} | {r['l2_4s']:.2f} | "
                 f"{r['pdms']:.3f} |"
             )
-    if ev.get("open_loop", {}).get("by_scenario"):
-        lines += [
-            "",
-            "By scenario (PDMS; L2 at 4 s of the model's plans):",
-            "",
-            "| scenario | scenes | model | log | constant velocity | model L2 4 s |",
-            "|---|---|---|---|---|---|",
-        ]
-        for sc, r in ev["open_loop"]["by_scenario"].items():
-            lines.append(
-                f"| {sc} | {r['scenes']} | {r['model_pdms']:.3f} | {r['log_pdms']:.3f} | "
-                f"{r['constant_velocity_pdms']:.3f} | {r['model_l2_4s']:.2f} |"
-            )
+        if ev["open_loop"].get("by_scenario"):
+            lines += ["", "| scenario | scenes | PDMS model | log | constant velocity |", "|---|---|---|---|---|"]
+            for sc, r in ev["open_loop"]["by_scenario"].items():
+                lines.append(
+                    f"| {sc} | {r['scenes']} | {r['model_pdms']:.2f} | {r['log_pdms']:.2f} | "
+                    f"{r['constant_velocity_pdms']:.2f} |"
+                )
     if ev.get("schedulers"):
-        lines += ["", "## Schedulers", "", "| scheduler | rounds | mean L2 | PDMS |", "|---|---|---|---|"]
+        lines += ["", "Schedulers (test scenes, mean L2 over 1-4 s):", ""]
+        lines += ["| scheduler | rounds | mean L2 m | PDMS |", "|---|---|---|---|"]
         lines += [
-            f"| {r['scheduler']} | {r['rounds']} | {r['mean_l2']:.3f} | {r['pdms']:.3f} |" for r in ev["schedulers"]
+            f"| {r['scheduler']} | {r['rounds']} | {r['mean_l2']:.2f} | {r['pdms']:.3f} |" for r in ev["schedulers"]
         ]
     if ev.get("closed_loop"):
+        cl = ev["closed_loop"]
+        n = next(iter(cl.values()))["episodes"]
         lines += [
             "",
-            "## Closed loop",
+            f"Closed loop ({n} episodes of 20 s on the test seeds; the policy replans every 0.5 s and the "
+            "project's controller follows each plan; off-road: off every lane):",
             "",
-            "| policy | collisions | off-road | progress m | mean speed |",
-            "|---|---|---|---|---|",
+            "| policy | collisions | off-road | mean speed m/s |",
+            "|---|---|---|---|",
         ]
-        for k, r in ev["closed_loop"].items():
+        for k, r in cl.items():
             lines.append(
-                f"| {k} | {r['collision_rate']:.2f} | {r['offroad_rate']:.2f} | {r['progress_m']:.0f} | "
+                f"| {k.replace('_', ' ')} | {_pct(r['collision_rate'])} | {_pct(r['offroad_rate'])} | "
                 f"{r['mean_speed']:.1f} |"
             )
-        by = {k: r["by_scenario"] for k, r in ev["closed_loop"].items() if "by_scenario" in r}
+        by = {k: r["by_scenario"] for k, r in cl.items() if "by_scenario" in r}
         if by:
             policies = list(by)
             lines += [
                 "",
-                "By scenario (collisions / off-road, share of episodes):",
+                "By scenario, collisions / off-road:",
                 "",
-                "| scenario | " + " | ".join(policies) + " |",
+                "| scenario | " + " | ".join(k.replace("_", " ") for k in policies) + " |",
                 "|---|" + "---|" * len(policies),
             ]
             for sc in by[policies[0]]:
-                cells = [f"{by[k][sc]['collision_rate']:.2f} / {by[k][sc]['offroad_rate']:.2f}" for k in policies]
+                cells = [f"{_pct(by[k][sc]['collision_rate'])} / {_pct(by[k][sc]['offroad_rate'])}" for k in policies]
                 lines.append(f"| {sc} | " + " | ".join(cells) + " |")
-    for key in ("world_model", "surprise", "lane_response", "braking", "curve_speed"):
-        if ev.get(key):
-            lines += ["", f"## {key.replace('_', ' ')}", "", "```", json.dumps(ev[key], indent=1), "```"]
-    if card.get("shortfalls"):
-        lines += ["", "## Where it falls short", ""] + [f"- {s}" for s in card["shortfalls"]]
+    probes = []
+    if w := ev.get("world_model"):
+        probes.append(
+            f"| imagined frames ({w['scenes']} scenes) | token accuracy {_pct(w['token_accuracy'])}, "
+            f"PSNR {w['psnr_db']:.1f} dB |"
+        )
+    if su := ev.get("surprise"):
+        probes.append(
+            f"| surprise against PDMS over lateral sweeps | Spearman {su['spearman_per_scene_mean']:.2f} "
+            f"per scene, {su['spearman_pooled']:.2f} pooled |"
+        )
+    if la := ev.get("lane_response"):
+        probes.append(
+            f"| lane response (plans from off-centre states) | slope {la['slope_y2']:.2f} "
+            "(1: back to the lane as the expert) |"
+        )
+    if br := ev.get("braking"):
+        probes.append(
+            f"| braking (scenes whose log brakes) | plans {br['model_accel']:.2f} m/s^2 where the log "
+            f"brakes {br['log_accel']:.2f} (slope {br['slope']:.2f}) |"
+        )
+    if cs := ev.get("curve_speed"):
+        probes.append(
+            f"| curve speed (ego speed at {_pct(cs['slower'])} in curves) | curvature ratio "
+            f"{cs['ratio']:.2f} (1: same path; {cs['ratio_same_sideways_acceleration']:.2f}: same sideways "
+            "acceleration) |"
+        )
+    if probes:
+        lines += ["", "World model, surprise and response probes:", "", "| probe | result |", "|---|---|", *probes]
+    if card.get("limitations"):
+        lines += ["", "## Limitations and failure modes", ""] + [f"- {x}" for x in card["limitations"]]
+    lines += [
+        "",
+        "## How to load",
+        "",
+        "    from model_core import PlanOptions, Scene, load_checkpoint",
+        '    engine = load_checkpoint("checkpoints/default")  # verifies every file\'s hash; bf16 on AMX CPUs',
+        "    plan = engine.plan([Scene(velocity=(12.0, 0.0), frame_tokens=tokens)], PlanOptions(rounds=3))[0]",
+        "",
+        "or serve it: `make serve` (the README's first command), `dwam serve --checkpoint DIR`.",
+        "",
+        "## Reproduce",
+        "",
+        "`make data train evaluate` runs the recipe from nothing on 2 CPU cores (about 3.5 h); the variants tried "
+        "and their figures are in `docs/experiments.md`. The commands this checkpoint was made with, as run:",
+        "",
+        "<details><summary>commands</summary>",
+        "",
+        *[f"    {c}" for c in card["commands"]],
+        "",
+        "</details>",
+    ]
     return "\n".join(lines) + "\n"
+
+
+def render(checkpoint: Path, closed_loop: Path | None, limitations: Path | None) -> str:
+    """The Markdown card of a saved checkpoint, from its config.json's card; ``closed_loop``: an
+    evaluation report whose closed loop (more seeds) replaces the card's; ``limitations``: a JSON
+    list of sentences in place of the card's own."""
+    from safetensors import safe_open
+
+    raw = json.loads((checkpoint / "config.json").read_text())
+    card = dict(raw["card"])
+    if closed_loop is not None:
+        card["evaluation"] = {**card["evaluation"], "closed_loop": json.loads(closed_loop.read_text())["closed_loop"]}
+    if limitations is not None:
+        card["limitations"] = json.loads(limitations.read_text())
+    n = 0
+    with safe_open(checkpoint / "model.safetensors", "np") as f:
+        for k in f.keys():
+            n += int(np.prod(f.get_slice(k).get_shape()))
+    return markdown(card, raw["model"], n)
 
 
 def main(argv=None) -> None:
@@ -222,17 +355,25 @@ def main(argv=None) -> None:
     ap.add_argument("--logs", nargs="+", default=["data/logs"], help="the log roots the model was trained on")
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--commands", default=None, help="JSON list of the commands as run (default: the recipe)")
-    ap.add_argument("--shortfalls", default=None, help="JSON list of sentences for the card")
+    ap.add_argument("--limitations", default=None, help="JSON list of sentences: the card's limitations")
+    ap.add_argument("--render", default=None, help="only write MODEL_CARD.md beside this saved checkpoint")
+    ap.add_argument("--closed-loop", default=None, help="with --render: a report whose closed loop to show")
     args = ap.parse_args(argv)
+    if args.render:
+        ck = Path(args.render)
+        opt = lambda x: Path(x) if x else None  # noqa: E731
+        (ck.parent / "MODEL_CARD.md").write_text(render(ck, opt(args.closed_loop), opt(args.limitations)))
+        print(f"wrote {ck.parent / 'MODEL_CARD.md'}")
+        return
     from model_core import ModelConfig
 
     run = Path(args.run)
     commands = json.loads(Path(args.commands).read_text()) if args.commands else COMMANDS
     card = build_card(run, [Path(x) for x in args.logs], commands)
-    if args.shortfalls:
-        card["shortfalls"] = json.loads(Path(args.shortfalls).read_text())
+    if args.limitations:
+        card["limitations"] = json.loads(Path(args.limitations).read_text())
     export(ModelConfig.from_name(args.preset), run, Path(args.out), card)
-    (Path(args.out).parent / "MODEL_CARD.md").write_text(markdown(card))
+    (Path(args.out).parent / "MODEL_CARD.md").write_text(render(Path(args.out), None, None))
     print(f"wrote {args.out} and {Path(args.out).parent / 'MODEL_CARD.md'}")
 
 

@@ -4,18 +4,19 @@ token-edit plans, rewarded by the scorer's PDMS, with decisions that steer the p
     python -m training.grpo --init checkpoints/default --states data/grpo/states0 --run runs/grpo \\
         --out runs/grpo/checkpoint
 
-States. Closed-loop states: the current model drives training seeds in highway-env and every
-second the simulator is forked (``dagger``'s fork logs: the model's last second, then the expert
-driving the copy 4 s on, the other cars driving on as they do); a state is the scene at the fork
-(context frames, ego motion, command) with what the scorer needs of the next 4 s (the other cars'
-boxes, the drivable raster, and the expert's path, against which progress is measured). Logged
-scenes (``--logs``) can be mixed in. With ``--refresh-every`` the current policy drives new
-training seeds every so often and its forks replace the oldest states (on-policy).
+States (``grpo_states``): the forks of the current model's closed-loop drives, each with the
+scorer's view of its next 4 s and the expert's path there; logged scenes (``--logs``) can be mixed
+in. With ``--refresh-every`` the current policy drives new training seeds every so often and its
+forks replace the oldest states (on-policy).
 
 Sampling. Per state a group of G plans from the engine's own token-edit planner, candidates drawn
 at ``--temperature``, in both of the paper's ways (a share ``--argmax-share`` of the states each
 step): G plans under the most probable decision, or G plans whose decisions are drawn from the
 top-D (decision-level groups). The plan scored is the one its final action tokens integrate to.
+With ``--expert`` the expert's plan (its path as action tokens) takes the last place of each
+group: an off-policy candidate, scored and weighted like the others, so that a group in a curve
+holds a plan that follows it even where the policy samples none (its ratio is taken against the
+sampling policy's probability of those tokens, as for the others).
 
 Reward. PDMS of each plan against its state's future (``scoring.score``: NC, DAC, TTC, EP,
 comfort), minus ``--penalty`` for each of a collision and leaving the drivable area.
@@ -55,11 +56,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from model_core import PlanOptions, Scene, WorldActionModel, save_checkpoint
+from model_core import PlanOptions, WorldActionModel, save_checkpoint
 from model_core.checkpoint import load_model
 from model_core.layouts import Special, policy_layout
 
-from . import dagger
 from .common import RunLog, cosine_lr, load_state, save_state, seed_everything
 from .grpo_objective import (
     Batch,
@@ -71,11 +71,8 @@ from .grpo_objective import (
     policy_logprobs,
     scene_tensors,
 )
-from .logs import Episode, SceneRecord, episodes, scene_at, split_seeds
-from .scoring import ScoringScene, score
-from .sim.driver import resized
-from .sim.env import SCENARIOS
-from .sim.record import log_meta
+from .grpo_states import State, fork_states, log_states, refresh_states
+from .scoring import score
 from .train import LORA_ALPHA, LORA_RANK, LORA_TARGETS, add_lora, context_payloads, remove_lora
 
 
@@ -102,63 +99,7 @@ class GRPOConfig:
     eval_every: int = 20
     refresh_every: int = 0  # 0: the given states only
     refresh_episodes: int = 1  # per scenario
-
-
-# ----------------------------------------------------------------------------- states
-@dataclass
-class State:
-    """A scene to plan from, with the scorer's view of its next 4 s."""
-
-    name: str
-    scene: Scene  # frame tokens
-    scoring: ScoringScene
-    velocity: np.ndarray  # (2,) m/s, ego frame
-
-
-def state_from_record(engine: WorldActionModel, ep: Episode, rec: SceneRecord) -> State:
-    """Frames tokenised one at a time, as the closed loop does (``sim.driver.ModelDriver``)."""
-    frames = resized(ep.frames[rec.context_frames], engine.cfg)
-    tokens = np.concatenate([engine.encode_frames(f[None]) for f in frames])
-    scene = Scene(
-        velocity=tuple(rec.velocity),
-        acceleration=tuple(rec.acceleration),
-        yaw_rate=rec.yaw_rate,
-        command=rec.command,
-        frame_tokens=tokens,
-    )
-    return State(f"{rec.episode}@{rec.frame}", scene, ScoringScene.from_record(rec), np.asarray(rec.velocity))
-
-
-def fork_states(engine: WorldActionModel, root: str | Path) -> list[State]:
-    """One state per fork log under ``root`` (``dagger``'s layout): the scene where the expert takes over."""
-    out = []
-    for path in sorted(Path(root).glob("*/*.npz")):
-        if (rec := _first_record(ep := Episode.load(path), engine.cfg)) is not None:
-            out.append(state_from_record(engine, ep, rec))
-    return out
-
-
-def log_states(engine: WorldActionModel, root: str | Path, split: str = "train", every: int = 4) -> list[State]:
-    """Every ``every``-th scene of the clean logs of a split."""
-    out = []
-    for path in episodes(root, split):
-        ep = Episode.load(path)
-        if ep.meta.get("perturbed"):
-            continue
-        for f in range(0, len(ep.frame_steps), every):
-            if (rec := _record(ep, f, engine.cfg)) is not None:
-                out.append(state_from_record(engine, ep, rec))
-    return out
-
-
-def _record(ep: Episode, f: int, cfg) -> SceneRecord | None:
-    every = round(cfg.future_frame_interval_s / 0.5)
-    return scene_at(ep, f, cfg.n_context_frames, every, cfg.n_future_frames, cfg.n_action_tokens)
-
-
-def _first_record(ep: Episode, cfg) -> SceneRecord | None:
-    """A fork's scene: its first with a history and a future of the expert's."""
-    return next((r for f in range(len(ep.frame_steps)) if (r := _record(ep, f, cfg)) is not None), None)
+    expert: bool = False  # the expert's plan replaces a group's last sample (an off-policy candidate)
 
 
 # ----------------------------------------------------------------------------- sampling and reward
@@ -180,6 +121,8 @@ def plan_groups(engine: WorldActionModel, states: list[State], decision_level: l
         results = engine.plan([s.scene for s in states], opts)
     decisions = torch.tensor([[x.decision_index for x in r.samples] for r in results])
     tokens = torch.tensor(np.stack([[x.action_tokens for x in r.samples] for r in results])).long()
+    if c.expert:  # under the decision its sample had: the group's own where grouped under the argmax
+        tokens[:, -1] = torch.as_tensor(np.stack([s.expert for s in states])).long()
     return decisions, tokens, token_poses(engine, tokens, states)
 
 
@@ -357,23 +300,6 @@ def add_lora_back(model, wrapped: dict) -> dict:
         parent = model.get_submodule(name.rsplit(".", 2)[0])
         setattr(parent, name.rsplit(".", 2)[1], lora)
     return wrapped
-
-
-def refresh_states(engine: WorldActionModel, round_: int, episodes_per_scenario: int) -> list[State]:
-    """The current policy drives new training seeds in every scenario (``dagger.run_episode``,
-    a fork every second); its forks as states."""
-    out = []
-    seeds = split_seeds("train", episodes_per_scenario, 5000 + 100 * round_)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        for sc in SCENARIOS:
-            for seed in seeds:
-                forks, _ = dagger.run_episode(engine, sc, seed, 20.0, 1.0)
-                for fork in forks:
-                    fork.pop("step")
-                    ep = Episode(Path(f"{sc}-{seed:05d}"), log_meta(sc, seed), **fork)
-                    if (rec := _first_record(ep, engine.cfg)) is not None:
-                        out.append(state_from_record(engine, ep, rec))
-    return out
 
 
 def plot(run: Path) -> None:

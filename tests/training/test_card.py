@@ -3,23 +3,41 @@
 from training.card import markdown
 
 
-def test_closed_loop_tables_by_policy_and_scenario():
+def test_the_card_has_the_model_card_sections_and_rounded_tables():
+    """Model details, intended and out-of-scope use, data, evaluation (closed loop in whole
+    percent, by policy and scenario), limitations, how to load, and the commands last."""
+    from model_core import ModelConfig
+
     row = {"episodes": 2, "collision_rate": 0.5, "offroad_rate": 0.0, "progress_m": 100.0, "mean_speed": 10.0}
     by = {"merge": {**row, "collision_rate": 1.0}, "racetrack": {**row, "offroad_rate": 1.0}}
     card = {
         "name": "m",
-        "data": "logs",
+        "data": "logs (seeds 1-2; two kinds); split by seed",
         "commands": ["python -m training.collect"],
-        "training_steps": {},
-        "training_seconds": {},
-        "evaluation": {"closed_loop": {p: {**row, "by_scenario": by} for p in ("model", "expert")}},
-        "shortfalls": ["closed loop"],
+        "training_steps": {"stage1": 3},
+        "training_seconds": {"stage1": 120},
+        "evaluation": {"closed_loop": {p: {**row, "by_scenario": by} for p in ("model", "constant_velocity")}},
+        "limitations": ["it collides"],
     }
-    text = markdown(card)
-    assert "| model | 0.50 | 0.00 | 100 | 10.0 |" in text
-    assert "| scenario | model | expert |" in text
-    assert "| merge | 1.00 / 0.00 | 1.00 / 0.00 |" in text and "| racetrack | 0.50 / 1.00 | 0.50 / 1.00 |" in text
-    assert text.rstrip().endswith("- closed loop")
+    text = markdown(card, ModelConfig.from_name("test").to_dict(), 1_234_567)
+    heads = [line for line in text.splitlines() if line.startswith("## ")]
+    assert heads == [
+        "## Model details",
+        "## Intended use",
+        "## Out of scope",
+        "## Training data",
+        "## Evaluation",
+        "## Limitations and failure modes",
+        "## How to load",
+        "## Reproduce",
+    ]
+    assert "1.2 M parameters" in text and "stage1 3 steps (2 min" in text
+    assert "- logs (seeds 1-2; two kinds)\n- split by seed" in text  # bullets split outside parentheses
+    assert "| model | 50% | 0% | 10.0 |" in text and "| constant velocity | 50% | 0% | 10.0 |" in text
+    assert "| scenario | model | constant velocity |" in text
+    assert "| merge | 100% / 0% | 100% / 0% |" in text and "| racetrack | 50% / 100% | 50% / 100% |" in text
+    assert "- it collides" in text and text.rstrip().endswith("</details>")
+    assert text.index("    python -m training.collect") > text.index("## Reproduce")
 
 
 def test_describe_logs_tells_the_drawn_logs_from_the_clean_ones(tmp_path):

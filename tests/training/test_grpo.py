@@ -10,7 +10,7 @@ from model_core import ModelConfig, PlanOptions, Scene, WorldActionModel, build_
 from model_core.checkpoint import load_model
 from model_core.layouts import policy_layout
 from model_core.runtime import generator
-from training import grpo
+from training import grpo, grpo_states
 from training import grpo_objective as objective
 from training.common import load_state
 
@@ -22,13 +22,13 @@ def checkpoint(tmp_path_factory):
     return path
 
 
-def toy_states(cfg, n: int = 4) -> list[grpo.State]:
+def toy_states(cfg, n: int = 4) -> list[grpo_states.State]:
     rng = np.random.default_rng(0)
     out = []
     for i in range(n):
         v = np.array([8.0 + i, 0.0])
         tokens = rng.integers(0, cfg.codebook_size, (cfg.n_context_frames, cfg.tokens_per_frame))
-        out.append(grpo.State(f"toy{i}", Scene(velocity=tuple(v), command="straight", frame_tokens=tokens), None, v))
+        out.append(grpo_states.State(f"toy{i}", Scene(velocity=tuple(v), command="straight", frame_tokens=tokens), None, v))
     return out
 
 

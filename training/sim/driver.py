@@ -72,32 +72,52 @@ class PlanFollower:
         return np.array([acc / 5.0, -steer / (np.pi / 4)], dtype=np.float32)
 
 
-class ModelDriver(PlanFollower):
-    """The model's plans: it sees a camera frame every 0.5 s (tokenised by the checkpoint's
-    tokenizer) and plans from its frames, its ego motion and the route's command."""
+class SceneDriver(PlanFollower):
+    """Plans from what a user of the model has at each replan: the last camera frames (one every
+    0.5 s, at the model's size), the ego motion over the last steps and the route's command."""
 
-    def __init__(self, engine, route: list, options: PlanOptions | None = None) -> None:
+    def __init__(self, cfg, route: list) -> None:
         super().__init__(route)
-        self.engine = engine
-        self.options = options or PlanOptions(rounds=3)
-        self.tokens: deque = deque(maxlen=engine.cfg.n_context_frames)
+        self.cfg = cfg
+        self.frames: deque = deque(maxlen=cfg.n_context_frames)  # ``frame_input`` of each, oldest first
         self.past: deque = deque(maxlen=3)  # (position, heading) of the last steps, the current last
+
+    def frame_input(self, frame: np.ndarray):
+        """What is kept of a camera frame (H, W, 3) at the model's size: the frame itself."""
+        return frame
 
     def observe(self, vehicle, frame: np.ndarray | None = None) -> None:
         self.past.append((vehicle.position.copy(), vehicle.heading))
         if frame is not None:
-            self.tokens.append(self.engine.encode_frames(resized(frame[None], self.engine.cfg))[0])
+            self.frames.append(self.frame_input(resized(frame[None], self.cfg)[0]))
 
-    def plan(self, road, vehicle) -> np.ndarray:
+    def motion(self, road, vehicle) -> tuple[np.ndarray, np.ndarray, float, str]:
+        """Velocity, acceleration (ego frame), yaw rate and the navigation command now."""
         velocity, acceleration, yaw_rate = ego_motion(
             np.stack([p for p, _ in self.past]), np.array([h for _, h in self.past][1:])
         )
+        return velocity, acceleration, yaw_rate, navigation_command(road, vehicle, self.route)
+
+
+class ModelDriver(SceneDriver):
+    """The model's plans: each camera frame tokenised by the checkpoint's tokenizer as it comes."""
+
+    def __init__(self, engine, route: list, options: PlanOptions | None = None) -> None:
+        super().__init__(engine.cfg, route)
+        self.engine = engine
+        self.options = options or PlanOptions(rounds=3)
+
+    def frame_input(self, frame: np.ndarray) -> np.ndarray:
+        return self.engine.encode_frames(frame[None])[0]
+
+    def plan(self, road, vehicle) -> np.ndarray:
+        velocity, acceleration, yaw_rate, command = self.motion(road, vehicle)
         scene = Scene(
             velocity=tuple(velocity),
             acceleration=tuple(acceleration),
             yaw_rate=yaw_rate,
-            command=navigation_command(road, vehicle, self.route),
-            frame_tokens=np.stack(self.tokens),
+            command=command,
+            frame_tokens=np.stack(self.frames),
         )
         return self.engine.plan([scene], self.options)[0].samples[0].poses
 
@@ -122,15 +142,20 @@ def warmup_steps(cfg) -> int:
     return round((cfg.n_context_frames - 1) * FRAME_S / 0.1)
 
 
-def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0, observer=None) -> dict:
+def drive(
+    engine, scenario: str, seed: int, policy: str, seconds: float = 20.0, observer=None, make_driver=None, cfg=None
+) -> dict:
     """One closed-loop episode. Every policy starts the same way: the expert drives the first
     second, while the model's context frames fill (the logs' scenes have that history too); then
     the policy takes the wheel: the model replanning every 0.5 s, the expert's own plans
     (``expert_plans``) followed by the model's controller, constant velocity holding speed and
     heading, or the expert going on. ``observer(env, step, frame)``, where given, sees every step
-    before the policy acts (``frame``: the camera frame, every 0.5 s, else None)."""
-    if policy not in POLICIES:
+    before the policy acts (``frame``: the camera frame, every 0.5 s, else None).
+    ``make_driver(env, route) -> PlanFollower`` puts another source of plans at the wheel (the
+    policy name is then only its label; ``cfg``, the model's config, in place of ``engine``'s)."""
+    if policy not in POLICIES and make_driver is None:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
+    cfg = cfg if cfg is not None else engine.cfg
     env, config = make_env(scenario)
     env.reset(seed=seed)
     u = env.unwrapped
@@ -138,16 +163,18 @@ def drive(engine, scenario: str, seed: int, policy: str, seconds: float = 20.0, 
     expert = install_expert(env, SCENARIOS[scenario].get("expert_speed"))
     route = list(expert.route or [])  # commands lead along the expert's route
     driver = None  # the expert and constant velocity need none: zero actions, for a car that ignores them or holds on
-    if policy == "model":
+    if make_driver is not None:
+        driver = make_driver(env, route)
+    elif policy == "model":
         driver = ModelDriver(engine, route)
     elif policy == "expert_plans":
         driver = ExpertPlans(env, route, expert.target_speed)
-    camera = policy == "model" or observer is not None
-    warmup = warmup_steps(engine.cfg)
+    camera = policy == "model" or observer is not None or make_driver is not None
+    warmup = warmup_steps(cfg)
     crashed = offroad = False
     dist, speeds, steps = 0.0, [], int(min(seconds, config["duration"]) / 0.1)
     for step in range(steps):
-        if step == warmup and policy != "expert":
+        if step == warmup and (policy != "expert" or make_driver is not None):
             take_over(env, steered)
         v = u.vehicle
         frame = ego_frame_image(env.render(), v.heading) if camera and step % 5 == 0 else None

@@ -1,0 +1,115 @@
+"""GRPO's states (``training.grpo``): scenes to plan from, each with the scorer's view of its next
+4 s and the expert's plan there.
+
+Closed-loop states come from ``dagger``'s fork logs: the model drives a training seed and every
+second the simulator is forked; the fork's scene (context frames, ego motion, command) is the
+state, and the expert driving the copy on for 4 s (the other cars driving on as they do) gives the
+scorer's future: the other cars' boxes, the drivable raster and the expert's path, against which
+progress is measured. That path, as action tokens, is the expert's plan (``State.expert``), which
+``--expert`` puts among a group's candidates. Logged scenes can be states too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model_core import Scene, WorldActionModel
+
+from . import dagger
+from .logs import Episode, SceneRecord, episodes, scene_at, split_seeds
+from .scoring import ScoringScene
+from .sim.driver import resized
+from .sim.env import SCENARIOS
+from .sim.record import log_meta
+
+
+@dataclass
+class State:
+    """A scene to plan from, with the scorer's view of its next 4 s."""
+
+    name: str
+    scene: Scene  # frame tokens
+    scoring: ScoringScene
+    velocity: np.ndarray  # (2,) m/s, ego frame
+    expert: np.ndarray | None = None  # (40,) action tokens of the expert's path (``expert_tokens``)
+
+
+def expert_tokens(engine: WorldActionModel, rec: SceneRecord) -> np.ndarray:
+    """The action tokens (40,) nearest the record's future (the expert's path): its accelerations
+    within the grid (``trajectory_to_accelerations``), rounded with the error carried on
+    (``hard_ids``)."""
+    tok = engine.tokenizer
+    return tok.hard_ids(tok.trajectory_to_accelerations(rec.future, rec.velocity))
+
+
+def state_from_record(engine: WorldActionModel, ep: Episode, rec: SceneRecord) -> State:
+    """Frames tokenised one at a time, as the closed loop does (``sim.driver.ModelDriver``)."""
+    frames = resized(ep.frames[rec.context_frames], engine.cfg)
+    tokens = np.concatenate([engine.encode_frames(f[None]) for f in frames])
+    scene = Scene(
+        velocity=tuple(rec.velocity),
+        acceleration=tuple(rec.acceleration),
+        yaw_rate=rec.yaw_rate,
+        command=rec.command,
+        frame_tokens=tokens,
+    )
+    return State(
+        f"{rec.episode}@{rec.frame}",
+        scene,
+        ScoringScene.from_record(rec),
+        np.asarray(rec.velocity),
+        expert_tokens(engine, rec),
+    )
+
+
+def fork_states(engine: WorldActionModel, root: str | Path) -> list[State]:
+    """One state per fork log under ``root`` (``dagger``'s layout): the scene where the expert takes over."""
+    out = []
+    for path in sorted(Path(root).glob("*/*.npz")):
+        if (rec := _first_record(ep := Episode.load(path), engine.cfg)) is not None:
+            out.append(state_from_record(engine, ep, rec))
+    return out
+
+
+def log_states(engine: WorldActionModel, root: str | Path, split: str = "train", every: int = 4) -> list[State]:
+    """Every ``every``-th scene of the clean logs of a split."""
+    out = []
+    for path in episodes(root, split):
+        ep = Episode.load(path)
+        if ep.meta.get("perturbed"):
+            continue
+        for f in range(0, len(ep.frame_steps), every):
+            if (rec := _record(ep, f, engine.cfg)) is not None:
+                out.append(state_from_record(engine, ep, rec))
+    return out
+
+
+def _record(ep: Episode, f: int, cfg) -> SceneRecord | None:
+    every = round(cfg.future_frame_interval_s / 0.5)
+    return scene_at(ep, f, cfg.n_context_frames, every, cfg.n_future_frames, cfg.n_action_tokens)
+
+
+def _first_record(ep: Episode, cfg) -> SceneRecord | None:
+    """A fork's scene: its first with a history and a future of the expert's."""
+    return next((r for f in range(len(ep.frame_steps)) if (r := _record(ep, f, cfg)) is not None), None)
+
+
+def refresh_states(engine: WorldActionModel, round_: int, episodes_per_scenario: int) -> list[State]:
+    """The current policy drives new training seeds in every scenario (``dagger.run_episode``,
+    a fork every second); its forks as states."""
+    out = []
+    seeds = split_seeds("train", episodes_per_scenario, 5000 + 100 * round_)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        for sc in SCENARIOS:
+            for seed in seeds:
+                forks, _ = dagger.run_episode(engine, sc, seed, 20.0, 1.0)
+                for fork in forks:
+                    fork.pop("step")
+                    ep = Episode(Path(f"{sc}-{seed:05d}"), log_meta(sc, seed), **fork)
+                    if (rec := _first_record(ep, engine.cfg)) is not None:
+                        out.append(state_from_record(engine, ep, rec))
+    return out
