@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from model_core import ModelConfig, PlanOptions, Scene, WorldActionModel, build_model, save_checkpoint
+from model_core.action_tokens import ActionTokenizer
 from model_core.checkpoint import load_model
 from model_core.layouts import policy_layout
 from model_core.runtime import generator
@@ -28,7 +29,9 @@ def toy_states(cfg, n: int = 4) -> list[grpo_states.State]:
     for i in range(n):
         v = np.array([8.0 + i, 0.0])
         tokens = rng.integers(0, cfg.codebook_size, (cfg.n_context_frames, cfg.tokens_per_frame))
-        out.append(grpo_states.State(f"toy{i}", Scene(velocity=tuple(v), command="straight", frame_tokens=tokens), None, v))
+        scene = Scene(velocity=tuple(v), command="straight", frame_tokens=tokens)
+        expert = ActionTokenizer(cfg).hard_ids(np.zeros((cfg.n_action_tokens, 2)))  # holds speed and lane
+        out.append(grpo_states.State(f"toy{i}", scene, None, v, expert))
     return out
 
 
@@ -159,3 +162,36 @@ def test_resuming_continues_the_same_run(checkpoint, tmp_path):
     assert resumed.step == a.step == 4
     for k, v in a.trainable_state().items():
         assert torch.allclose(v, resumed.trainable_state()[k], atol=1e-6), k
+
+
+def test_hard_ids_carry_the_rounding_error_on():
+    """Accelerations between grid points: each step's nearest prototype alone drifts by a whole
+    grid step's worth of speed per step; with the error carried on, the integrated path stays
+    within millimetres of the exact one, and grid points come back as themselves."""
+    cfg = ModelConfig.from_name("test")
+    tok = ActionTokenizer(cfg)
+    half = tok.step * 0.4  # rounds down every step when rounded alone
+    acc = np.tile([[half, -half]], (cfg.n_action_tokens, 1))
+    ids = tok.hard_ids(acc)
+    v0 = torch.tensor([[10.0, 0.0]], dtype=torch.float64)
+    exact = tok.integrate(torch.from_numpy(acc)[None], v0)[0, :, :2]
+    carried = tok.integrate(tok.prototypes[torch.from_numpy(ids)][None], v0)[0, :, :2]
+    alone = tok.integrate(tok.prototypes[torch.from_numpy(tok.hard_ids(acc[:, None])[:, 0])][None], v0)[0, :, :2]
+    assert (carried - exact).norm(dim=-1).max() < 0.01 < (alone - exact).norm(dim=-1).max()
+    grid = tok.prototypes[[5, 77, 1000]].numpy()[None]
+    assert tok.hard_ids(grid).tolist() == [[5, 77, 1000]]
+
+
+def test_the_expert_takes_the_last_place_of_each_group(checkpoint):
+    """With ``expert``, each group's last plan is the state's expert tokens (under the group's
+    decision), the others the policy's samples; its poses integrate those tokens."""
+    cfg = ModelConfig.from_name("test")
+    c = grpo.GRPOConfig(group=4, rounds=1, expert=True)
+    trainer = grpo.PostTrainer(checkpoint, c)
+    states = toy_states(cfg, 2)
+    decisions, tokens, poses = grpo.plan_groups(trainer.engine, states, [False, False], c, 0)
+    for i, s in enumerate(states):
+        assert tokens[i, -1].tolist() == s.expert.tolist() and tokens[i, :-1].tolist() != [s.expert.tolist()] * 3
+        assert len(set(decisions[i].tolist())) == 1
+    hold = np.asarray(poses[:, -1, :, :2])
+    assert np.abs(hold[:, :, 1]).max() < 0.05 and np.allclose(hold[:, -1, 0], [8.0 * 4, 9.0 * 4], atol=0.1)
