@@ -12,34 +12,15 @@ from pathlib import Path
 
 import numpy as np
 
+from . import recipe
 from .train import export
 
-_MIX = "--mix 0.5 0.2 0.1 0.2 --full-noise 0.5"
-COMMANDS = [  # the recipe from nothing, as ``make data train evaluate`` runs it
-    "python -m training.collect --out data/logs --episodes 80",
-    "python -m training.collect --out data/logs --episodes 20 --first-seed 80 --perturb",
-    "python -m training.collect --out data/logs --episodes 20 --first-seed 100 --perturb --push-scale 0.3",
-    "python -m training.offsets --out data/offsets --episodes 24 --first-seed 400 --every 1.0",
-    "python -m training.collect --out data/leadbrake --episodes 48 --first-seed 600 --lead-brake --headway 0.6 1.5 "
-    "--scenarios highway-sparse highway-dense highway-3lane merge",
-    "python -m training.collect --out data/speeds --episodes 48 --first-seed 700 --speed-range 3.5 8.5 "
-    "--scenarios roundabout",
-    "python -m training.collect --out data/speeds --episodes 48 --first-seed 700 --speed-range 3.5 7.5 "
-    "--scenarios racetrack",
-    "python -m training.vq --logs data/logs --run runs/default --steps 1500 --batch 16",
-    "python -m training.dataset --logs data/logs data/offsets data/leadbrake data/speeds --run runs/default",
-    "python -m training.train --run runs/default --stage 1 --steps 300 3000 1500 --mix 1 0 0 0",
-    "mkdir -p runs/default/logs-only && ln -sf ../scenes_train.npz ../stage1.safetensors ../vq.safetensors "
-    "runs/default/logs-only/",
-    "python -m training.train --run runs/default/logs-only --stage 2 --steps 300 3000 1500 --mix 1 0 0 0",
-    "python -m training.train --run runs/default --stage 2 --steps 300 3000 1500 "
-    f"--init runs/default/logs-only/stage2.safetensors {_MIX}",
-    f"python -m training.train --run runs/default --stage 3 --steps 300 3000 1500 {_MIX} --out runs/default/checkpoint",
-    "python -m training.evaluate --checkpoint runs/default/checkpoint --logs data/logs --run runs/default "
-    "--out runs/default/eval",
-    "python -m training.card --run runs/default --logs data/logs data/offsets data/leadbrake data/speeds "
-    "--out checkpoints/default",
-]
+DEFAULT_RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "default.toml"
+
+
+def recipe_commands(path: Path = DEFAULT_RECIPE) -> list[str]:
+    """A recipe's commands from nothing, as ``make data train evaluate`` runs them, then the card."""
+    return recipe.commands(recipe.load(path), ["data", "train", "evaluate", "card"])
 
 
 def describe_logs(*roots: Path) -> str:
@@ -354,7 +335,8 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="checkpoints/default")
     ap.add_argument("--logs", nargs="+", default=["data/logs"], help="the log roots the model was trained on")
     ap.add_argument("--preset", default="tiny")
-    ap.add_argument("--commands", default=None, help="JSON list of the commands as run (default: the recipe)")
+    ap.add_argument("--commands", default=None, help="JSON list of the commands as run (default: the recipe's)")
+    ap.add_argument("--recipe", default=str(DEFAULT_RECIPE), help="the recipe the model was made by")
     ap.add_argument("--limitations", default=None, help="JSON list of sentences: the card's limitations")
     ap.add_argument("--render", default=None, help="only write MODEL_CARD.md beside this saved checkpoint")
     ap.add_argument("--closed-loop", default=None, help="with --render: a report whose closed loop to show")
@@ -368,7 +350,7 @@ def main(argv=None) -> None:
     from model_core import ModelConfig
 
     run = Path(args.run)
-    commands = json.loads(Path(args.commands).read_text()) if args.commands else COMMANDS
+    commands = json.loads(Path(args.commands).read_text()) if args.commands else recipe_commands(Path(args.recipe))
     card = build_card(run, [Path(x) for x in args.logs], commands)
     if args.limitations:
         card["limitations"] = json.loads(Path(args.limitations).read_text())

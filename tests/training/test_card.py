@@ -73,29 +73,51 @@ def test_describe_logs_tells_the_drawn_logs_from_the_clean_ones(tmp_path):
     assert "drawn time gaps: 1 episodes (seeds 801-801, highway-sparse; the expert's time gap 0.90-0.90 s)" in text
 
 
-def test_the_card_recipe_is_the_one_the_makefile_runs():
-    """``card.COMMANDS`` (the recipe a card names when it is given no commands) is what ``make
-    data train evaluate`` runs, in that order, and then the card itself."""
+def test_every_recipe_command_is_one_its_module_takes(capsys):
+    """Each command of every recipe under recipes/ names a training module and only flags that
+    module's parser has (a renamed or dropped flag fails here, not hours into a run); the default's
+    card lists the default recipe's commands; the Makefile's targets run the recipes."""
+    import importlib
     import re
-    import shutil
-    import subprocess
+    import shlex
     from pathlib import Path
 
     import pytest
 
-    from training.card import COMMANDS
+    from training import recipe
+    from training.card import recipe_commands
 
-    if shutil.which("make") is None:
-        pytest.skip("make is not installed")
     root = Path(__file__).resolve().parents[2]
-    out = subprocess.run(
-        ["make", "-n", "--no-print-directory", "data", "train", "evaluate", "RUN=runs/default", "PY=python"],
-        cwd=root,
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
-    lines = [re.sub(r"\s+", " ", x).strip() for x in out.replace("\\\n", " ").splitlines()]
-    recipe = [x for x in lines if x.startswith(("python -m training.", "mkdir -p runs/default"))]
-    assert recipe == COMMANDS[:-1]
-    assert COMMANDS[-1].startswith("python -m training.card --run runs/default")
+    helps: dict[str, str] = {}
+    for path in sorted((root / "recipes").glob("*.toml")):
+        r = recipe.load(path)
+        parts = ["grpo"] if "grpo" in r else ["data", "train", "evaluate", "card"]
+        for cmd in recipe.commands(r, parts):
+            for piece in cmd.split(" && "):
+                argv = shlex.split(piece)
+                if argv[0] != "python":
+                    continue
+                module = argv[2]
+                if module not in helps:
+                    with pytest.raises(SystemExit):
+                        importlib.import_module(module).main(["--help"])
+                    helps[module] = capsys.readouterr().out
+                for flag in (a for a in argv[3:] if a.startswith("--")):
+                    assert re.search(rf"{re.escape(flag)}\b", helps[module]), (path.name, module, flag)
+    assert recipe_commands()[0] == "python -m training.collect --out data/logs --episodes 80"
+    assert recipe_commands()[-1].startswith("python -m training.card --run runs/default --logs data/logs")
+    makefile = (root / "Makefile").read_text()
+    for part in ("data", "train", "evaluate"):
+        assert re.search(rf"^{part}: .*\n\t\$\(PY\) -m training.recipe \$\(RECIPE\) {part}", makefile, re.M), part
+    assert "-m training.recipe $(GRPO_RECIPE) grpo" in makefile
+
+
+def test_mix_shares_are_named_by_source():
+    from training.recipe import mix_args
+
+    sources = {"logs": "data/logs", "offsets": "data/offsets", "speeds": "data/speeds"}
+    assert mix_args({"speeds": 0.25, "logs": 0.75}, sources) == ["--mix", "0.75", "0", "0.25"]
+    import pytest
+
+    with pytest.raises(ValueError, match="dagger"):
+        mix_args({"dagger": 1}, sources)
