@@ -27,9 +27,10 @@ from .convert import FieldError
 from .metrics import Metrics
 from .openapi import install_openapi
 from .routes import router
-from .runner import KINDS, ModelRunner
+from .runner import ModelRunner
 from .settings import Settings
 from .state import ServiceState
+from .work import KINDS
 
 log = logging.getLogger("dwam.service")
 

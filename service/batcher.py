@@ -17,7 +17,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from .runner import KINDS, ModelRunner, WorkItem
+from .runner import ModelRunner
+from .work import KINDS, WorkItem
 
 
 class QueueFull(Exception):

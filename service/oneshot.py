@@ -14,10 +14,10 @@ from model_core import InputError, WorldActionModel
 
 from . import convert, pictures
 from .client import Client
+from .handlers import HANDLERS, Limits
 from .images import ImageError, decode_image
-from .schemas import ImagineRequest, PlanRequest, SurpriseRequest
+from .settings import Settings
 
-SCHEMAS: dict[str, type[BaseModel]] = {"plan": PlanRequest, "imagine": ImagineRequest, "surprise": SurpriseRequest}
 MAX_PIXELS = 1 << 24
 
 
@@ -29,7 +29,7 @@ def read_body(path: str, route: str) -> tuple[dict, BaseModel]:
     """The file's JSON and its validated body, or ``BodyError`` naming the first bad field."""
     try:
         raw = json.loads(Path(path).read_text())
-        return raw, SCHEMAS[route].model_validate(raw)
+        return raw, HANDLERS[route].request.model_validate(raw)
     except (OSError, json.JSONDecodeError) as e:
         raise BodyError(f"{path}: {e}") from None
     except ValidationError as e:
@@ -42,29 +42,15 @@ def read_body(path: str, route: str) -> tuple[dict, BaseModel]:
 
 
 def local_answer(engine: WorldActionModel, route: str, body: BaseModel) -> dict:
-    """The route's answer from this engine, as the server gives it (without its timings)."""
-    model = {"name": engine.name, "checkpoint": engine.checkpoint_id}
+    """The route's answer from this engine, as the server gives it (without its timings): the
+    same handler, with the default settings' limits."""
+    handler = HANDLERS[route]
     try:
-        if route == "plan":
-            pairs = zip(body.all_scenes(), body.scene_fields(), strict=True)
-            scenes = [convert.to_scene(s, f, engine, MAX_PIXELS) for s, f in pairs]
-            opts = convert.checked_plan_options(body.options, body.include, "body.options", engine)
-            res = engine.plan(scenes, opts)
-            return {"model": model, "results": [convert.plan_result_out(engine, r, body.include) for r in res]}
-        scene = convert.to_scene(body.scene, "body.scene", engine, MAX_PIXELS)
-        if route == "imagine":
-            (r,) = engine.imagine([scene], [convert.to_actions(body.actions)], convert.edit_options(body.options))
-            return {"model": model, **convert.imagine_out(engine, r, body.return_frames, body.return_tokens)}
-        cfs = convert.counterfactual_list(
-            body.counterfactuals, body.lateral_offsets, "body.counterfactuals", engine, scene
-        )
-        (r,) = engine.surprise(
-            [scene], [convert.to_actions(body.factual)], [cfs], convert.edit_options(body.options), body.pixel_l1
-        )
-        out = convert.surprise_out(engine, r, len(body.counterfactuals), list(body.lateral_offsets))
-        return {"model": model, **out}
+        works = handler.decode(body, engine, Limits.of(Settings()))
     except (InputError, convert.FieldError) as e:
         raise BodyError(str(e)) from None
+    results = handler.predict(engine, works)
+    return {"model": {"name": engine.name, "checkpoint": engine.checkpoint_id}, **handler.encode(engine, body, results)}
 
 
 def remote_answer(client: Client, route: str, raw: dict) -> dict:

@@ -53,13 +53,19 @@ def integer_bounds(node) -> None:
 
 
 EXAMPLE = ROOT / "examples" / "highway-dense"  # a real scene of the test split (examples/README.md)
+EXAMPLE_FRAME_PIXELS = 256 * 128  # its frames' size
 
 
-def real_examples(c: dict, cfg: ModelConfig) -> None:
-    """The request bodies' examples: a real scene (``EXAMPLE``), where its frames fit the model."""
+def real_examples(c: dict, cfg: ModelConfig, s: Settings) -> None:
+    """The request bodies' examples: a real scene (``EXAMPLE``), where its frames fit the model
+    and the settings' limits (else the schemas' own examples stay)."""
+    if EXAMPLE_FRAME_PIXELS > s.max_image_pixels:
+        return
     for schema, route in (("PlanRequest", "plan"), ("ImagineRequest", "imagine"), ("SurpriseRequest", "surprise")):
         path = EXAMPLE / f"{route}.json"
-        if path.exists() and len((body := json.loads(path.read_text()))["scene"]["frames"]) == cfg.n_context_frames:
+        if not path.exists() or path.stat().st_size > s.max_body_bytes:
+            continue
+        if len((body := json.loads(path.read_text()))["scene"]["frames"]) == cfg.n_context_frames:
             c[schema]["examples"] = [body]
 
 
@@ -81,7 +87,7 @@ def tell_the_truth(schema: dict, cfg: ModelConfig, s: Settings) -> None:
     c = schema["components"]["schemas"]
     F, N, A = cfg.n_context_frames, cfg.tokens_per_frame, cfg.n_action_tokens
 
-    real_examples(c, cfg)
+    real_examples(c, cfg, s)
     frames = c["SceneIn"]["properties"]["frames"]
     frames.update(minItems=F, maxItems=F, description=camera_contract(cfg))
     frames["items"].update(

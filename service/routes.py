@@ -1,4 +1,4 @@
-"""HTTP routes: thin. Decode -> queue -> encode; the work is in convert.py and the engine."""
+"""HTTP routes: thin. Decode -> queue -> encode, by each call kind's handler (``handlers``)."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ from schedulers import DEFAULT_SCHEDULER, REGISTRY
 from . import convert
 from .auth import key_accepted
 from .batcher import DeadlineExceeded
+from .handlers import HANDLERS, Limits
 from .responses import (
     ErrorResponse,
     HealthResponse,
@@ -27,9 +28,9 @@ from .responses import (
     ReadyResponse,
     SurpriseResponse,
 )
-from .runner import KINDS, ImagineWork, PlanWork, SurpriseWork, WorkItem
 from .schemas import ImagineRequest, PlanRequest, SurpriseRequest
 from .state import ServiceState
+from .work import KINDS, WorkItem
 
 # every status a route can answer besides 200, and when (the OpenAPI's "responses")
 ERRORS = {
@@ -130,12 +131,16 @@ def _model_id(state: ServiceState) -> dict:
     return {"name": state.engine.name, "checkpoint": state.engine.checkpoint_id}
 
 
-async def _scenes(state: ServiceState, scenes: list, fields: list[str]) -> list:
-    max_px = state.settings.max_image_pixels
-    engine = state.engine
-    return await asyncio.to_thread(
-        lambda: [convert.to_scene(s, f, engine, max_px) for s, f in zip(scenes, fields, strict=True)]
-    )
+async def _answer(kind: str, body: Any, request: Request, state: ServiceState) -> JSONResponse:
+    """Decode (checks naming the field, images decoded off the event loop), queue, encode."""
+    handler, engine = HANDLERS[kind], state.engine
+    works = await asyncio.to_thread(handler.decode, body, engine, Limits.of(state.settings))
+    results = await _run_items(request, state, [WorkItem(w) for w in works], body.deadline_ms)
+    for r, _ in results:
+        for rounds in handler.round_stats(r):
+            state.metrics.observe_rounds(kind, rounds)
+    out = await asyncio.to_thread(handler.encode, engine, body, [r for r, _ in results])
+    return JSONResponse({"model": _model_id(state), **out, "timings": results[0][1]})
 
 
 # ----------------------------------------------------------------------------- routes
@@ -144,35 +149,14 @@ async def plan(body: PlanRequest, request: Request, state: State) -> Any:
     """Plan a 4 s ego trajectory for each scene: a decision token, then 40 action tokens edited
     in parallel for up to ``options.rounds`` rounds. Poses are ego-frame (x forward, y left,
     metres; heading in radians) at 0.1 .. 4.0 s, and NAVSIM's 8 poses at 0.5 .. 4.0 s."""
-    scenes_in = body.all_scenes()
-    fields = body.scene_fields()
-    if len(scenes_in) > state.settings.max_scenes:
-        raise convert.FieldError("body.scenes", f"at most {state.settings.max_scenes} scenes per request")
-    if body.options.n_samples > state.settings.max_samples:
-        raise convert.FieldError("body.options.n_samples", f"at most {state.settings.max_samples}")
-    opts = convert.checked_plan_options(body.options, body.include, "body.options", state.engine)
-    scenes = await _scenes(state, scenes_in, fields)
-    items = [WorkItem(PlanWork(s, opts)) for s in scenes]
-    results = await _run_items(request, state, items, body.deadline_ms)
-    out = []
-    for r, _ in results:
-        for smp in r.samples:
-            state.metrics.observe_rounds("plan", smp.rounds)
-        out.append(convert.plan_result_out(state.engine, r, body.include))
-    return JSONResponse({"model": _model_id(state), "results": out, "timings": results[0][1]})
+    return await _answer("plan", body, request, state)
 
 
 @v1.post("/imagine", response_model=ImagineResponse, responses=MODEL_ERRORS)
 async def imagine(body: ImagineRequest, request: Request, state: State) -> Any:
     """Imagine the future camera frames (``n_future_frames``, at ``frame_times_s``) that the
     given actions would lead to, or the model's own plan when ``actions`` is omitted."""
-    (scene,) = await _scenes(state, [body.scene], ["body.scene"])
-    actions = convert.checked_actions(body.actions, "body.actions", state.engine, scene)
-    item = WorkItem(ImagineWork(scene, actions, convert.edit_options(body.options), body.return_frames))
-    ((r, timings),) = await _run_items(request, state, [item], body.deadline_ms)
-    state.metrics.observe_rounds("imagine", r.rounds)
-    out = await asyncio.to_thread(convert.imagine_out, state.engine, r, body.return_frames, body.return_tokens)
-    return JSONResponse({"model": _model_id(state), **out, "timings": timings})
+    return await _answer("imagine", body, request, state)
 
 
 @v1.post("/surprise", response_model=SurpriseResponse, responses=MODEL_ERRORS)
@@ -180,18 +164,7 @@ async def surprise(body: SurpriseRequest, request: Request, state: State) -> Any
     """Surprise S = KL(p(V_future | A, C) || p(V_future | A~, C)) of each counterfactual action
     sequence (and each lateral offset of the factual trajectory), in nats, per future frame and
     overall; riskiest first."""
-    limit = state.settings.max_counterfactuals
-    for name in ("counterfactuals", "lateral_offsets"):
-        if len(getattr(body, name)) > limit:
-            raise convert.FieldError(f"body.{name}", f"at most {limit}")
-    (scene,) = await _scenes(state, [body.scene], ["body.scene"])
-    eng = state.engine
-    cfs = convert.counterfactual_list(body.counterfactuals, body.lateral_offsets, "body.counterfactuals", eng, scene)
-    factual = convert.checked_actions(body.factual, "body.factual", eng, scene)
-    item = WorkItem(SurpriseWork(scene, factual, cfs, convert.edit_options(body.options), body.pixel_l1))
-    ((r, timings),) = await _run_items(request, state, [item], body.deadline_ms)
-    out = convert.surprise_out(state.engine, r, len(body.counterfactuals), list(body.lateral_offsets))
-    return JSONResponse({"model": _model_id(state), **out, "timings": timings})
+    return await _answer("surprise", body, request, state)
 
 
 @v1.get("/model", response_model=ModelInfoResponse, responses=INFO_ERRORS)

@@ -5,73 +5,15 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
-from model_core import (
-    Actions,
-    EditOptions,
-    LateralShift,
-    PlanOptions,
-    Scene,
-    WorldActionModel,
-    load_checkpoint,
-)
+from model_core import WorldActionModel, load_checkpoint
 from model_core.calls import Cancelled
 
+from .handlers import HANDLERS
+from .work import KIND_OF, WorkItem
+
 log = logging.getLogger("dwam.runner")
-
-
-@dataclass
-class PlanWork:
-    scene: Scene
-    options: PlanOptions
-
-
-@dataclass
-class ImagineWork:
-    scene: Scene
-    actions: Actions | None  # None: the model's own plan
-    options: EditOptions
-    decode: bool  # decode the imagined frames to pixels
-
-
-@dataclass
-class SurpriseWork:
-    scene: Scene
-    factual: Actions | None  # None: the model's own plan
-    counterfactuals: list[Actions | LateralShift]
-    options: EditOptions
-    pixel_l1: bool
-
-
-Work = PlanWork | ImagineWork | SurpriseWork
-KIND_OF: dict[type, str] = {PlanWork: "plan", ImagineWork: "imagine", SurpriseWork: "surprise"}
-KINDS = tuple(KIND_OF.values())
-
-
-@dataclass
-class WorkItem:
-    """One scene's work, as queued: batches hold items of one kind."""
-
-    work: Work
-    deadline: float = float("inf")  # time.monotonic() by which it must start
-    enqueued: float = field(default_factory=time.monotonic)
-
-    @property
-    def kind(self) -> str:
-        return KIND_OF[type(self.work)]
-
-    @property
-    def rows(self) -> int:
-        """The sequences the model runs for it: a plan's samples, a surprise's factual and
-        counterfactuals, one imagined future."""
-        w = self.work
-        if isinstance(w, PlanWork):
-            return w.options.n_samples
-        if isinstance(w, SurpriseWork):
-            return 1 + len(w.counterfactuals)
-        return 1
 
 
 class ModelRunner:
@@ -111,29 +53,11 @@ class ModelRunner:
         return out
 
     def _run(self, kind: str, items: list[WorkItem], cancelled: Cancelled | None) -> list[Any]:
-        eng = self.engine
-        assert eng is not None, "runner not loaded"
+        assert self.engine is not None, "runner not loaded"
         works = [it.work for it in items]
         if any(KIND_OF[type(w)] != kind for w in works):
             raise ValueError(f"a {kind} batch holds other work")
-        if kind == "plan":
-            return eng.plan([w.scene for w in works], [w.options for w in works], cancelled=cancelled)
-        if kind == "imagine":
-            return eng.imagine(
-                [w.scene for w in works],
-                [w.actions for w in works],
-                [w.options for w in works],
-                decode=any(w.decode for w in works),
-                cancelled=cancelled,
-            )
-        return eng.surprise(
-            [w.scene for w in works],
-            [w.factual for w in works],
-            [w.counterfactuals for w in works],
-            [w.options for w in works],
-            pixel_l1=any(w.pixel_l1 for w in works),
-            cancelled=cancelled,
-        )
+        return HANDLERS[kind].predict(self.engine, works, cancelled)
 
 
-__all__ = ["KINDS", "ImagineWork", "ModelRunner", "PlanWork", "SurpriseWork", "WorkItem"]
+__all__ = ["ModelRunner"]

@@ -167,3 +167,14 @@ def test_the_one_shot_without_a_server_matches_the_example(tmp_path):
     want = json.loads((ROOT / "examples/roundabout/plan.answer.json").read_text())
     assert np.allclose(got["results"][0]["samples"][0]["poses"], want["results"][0]["samples"][0]["poses"], atol=1e-3)
     assert png.stat().st_size > 0
+
+
+def test_the_openapi_examples_are_a_real_scene_and_frames_say_what_to_send(default_server):
+    import httpx
+
+    spec = httpx.get(default_server.url + "/openapi.json").json()
+    c = spec["components"]["schemas"]
+    want = json.loads((ROOT / "examples/highway-dense/plan.json").read_text())
+    assert c["PlanRequest"]["examples"] == [want]
+    desc = c["SceneIn"]["properties"]["frames"]["description"]
+    assert "48 m ahead, 16 m behind, 16 m to each side" in desc and "0.5 s apart" in desc

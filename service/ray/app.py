@@ -29,9 +29,10 @@ from ray.serve.handle import DeploymentHandle
 
 from ..app import create_app
 from ..batcher import DeadlineExceeded, QueueFull
-from ..runner import KINDS, ModelRunner, Work, WorkItem
+from ..runner import ModelRunner
 from ..settings import Settings
 from ..state import ServiceState
+from ..work import KINDS, Work, WorkItem
 
 log = logging.getLogger("dwam.ray")
 

@@ -1,0 +1,122 @@
+"""One handler per call kind, in LitServe's shape: ``decode`` (a validated request body -> checked,
+typed work items, errors naming the request's field, before anything is queued), ``predict`` (a
+batch of one kind's work -> the engine's results), ``encode`` (the results -> the answer's JSON,
+the response model's fields). The HTTP routes, the model runner (and so the Ray replicas) and the
+one-shot CLI all go through these, so a call kind's rules live here once."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from pydantic import BaseModel
+
+from model_core import WorldActionModel
+from model_core.calls import Cancelled
+
+from . import convert
+from .schemas import ImagineRequest, PlanRequest, SurpriseRequest
+from .settings import Settings
+from .work import ImagineWork, PlanWork, SurpriseWork, Work
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The settings' limits that decoding applies."""
+
+    max_scenes: int
+    max_samples: int
+    max_counterfactuals: int
+    max_image_pixels: int
+
+    @classmethod
+    def of(cls, s: Settings) -> Limits:
+        return cls(s.max_scenes, s.max_samples, s.max_counterfactuals, s.max_image_pixels)
+
+
+class PlanHandler:
+    kind: ClassVar[str] = "plan"
+    request: ClassVar[type[BaseModel]] = PlanRequest
+
+    def decode(self, body: PlanRequest, engine: WorldActionModel, limits: Limits) -> list[Work]:
+        scenes_in = body.all_scenes()
+        if len(scenes_in) > limits.max_scenes:
+            raise convert.FieldError("body.scenes", f"at most {limits.max_scenes} scenes per request")
+        if body.options.n_samples > limits.max_samples:
+            raise convert.FieldError("body.options.n_samples", f"at most {limits.max_samples}")
+        opts = convert.checked_plan_options(body.options, body.include, "body.options", engine)
+        pairs = zip(scenes_in, body.scene_fields(), strict=True)
+        return [PlanWork(convert.to_scene(s, f, engine, limits.max_image_pixels), opts) for s, f in pairs]
+
+    def predict(self, engine: WorldActionModel, works: list[PlanWork], cancelled: Cancelled | None = None) -> list:
+        return engine.plan([w.scene for w in works], [w.options for w in works], cancelled=cancelled)
+
+    def encode(self, engine: WorldActionModel, body: PlanRequest, results: list) -> dict[str, Any]:
+        return {"results": [convert.plan_result_out(engine, r, body.include) for r in results]}
+
+    def round_stats(self, result) -> list:
+        """Each editing run's per-round stats (the rounds metrics): one per sample."""
+        return [s.rounds for s in result.samples]
+
+
+class ImagineHandler:
+    kind: ClassVar[str] = "imagine"
+    request: ClassVar[type[BaseModel]] = ImagineRequest
+
+    def decode(self, body: ImagineRequest, engine: WorldActionModel, limits: Limits) -> list[Work]:
+        scene = convert.to_scene(body.scene, "body.scene", engine, limits.max_image_pixels)
+        actions = convert.checked_actions(body.actions, "body.actions", engine, scene)
+        return [ImagineWork(scene, actions, convert.edit_options(body.options), body.return_frames)]
+
+    def predict(self, engine: WorldActionModel, works: list[ImagineWork], cancelled: Cancelled | None = None) -> list:
+        return engine.imagine(
+            [w.scene for w in works],
+            [w.actions for w in works],
+            [w.options for w in works],
+            decode=any(w.decode for w in works),
+            cancelled=cancelled,
+        )
+
+    def encode(self, engine: WorldActionModel, body: ImagineRequest, results: list) -> dict[str, Any]:
+        (r,) = results
+        return convert.imagine_out(engine, r, body.return_frames, body.return_tokens)
+
+    def round_stats(self, result) -> list:
+        return [result.rounds]
+
+
+class SurpriseHandler:
+    kind: ClassVar[str] = "surprise"
+    request: ClassVar[type[BaseModel]] = SurpriseRequest
+
+    def decode(self, body: SurpriseRequest, engine: WorldActionModel, limits: Limits) -> list[Work]:
+        for name in ("counterfactuals", "lateral_offsets"):
+            if len(getattr(body, name)) > limits.max_counterfactuals:
+                raise convert.FieldError(f"body.{name}", f"at most {limits.max_counterfactuals}")
+        scene = convert.to_scene(body.scene, "body.scene", engine, limits.max_image_pixels)
+        cfs = convert.counterfactual_list(
+            body.counterfactuals, body.lateral_offsets, "body.counterfactuals", engine, scene
+        )
+        factual = convert.checked_actions(body.factual, "body.factual", engine, scene)
+        return [SurpriseWork(scene, factual, cfs, convert.edit_options(body.options), body.pixel_l1)]
+
+    def predict(self, engine: WorldActionModel, works: list[SurpriseWork], cancelled: Cancelled | None = None) -> list:
+        return engine.surprise(
+            [w.scene for w in works],
+            [w.factual for w in works],
+            [w.counterfactuals for w in works],
+            [w.options for w in works],
+            pixel_l1=any(w.pixel_l1 for w in works),
+            cancelled=cancelled,
+        )
+
+    def encode(self, engine: WorldActionModel, body: SurpriseRequest, results: list) -> dict[str, Any]:
+        (r,) = results
+        return convert.surprise_out(engine, r, len(body.counterfactuals), list(body.lateral_offsets))
+
+    def round_stats(self, result) -> list:
+        return []  # the rounds metrics count plans' and imagined futures' edits
+
+
+Handler = PlanHandler | ImagineHandler | SurpriseHandler
+HANDLERS: dict[str, Handler] = {h.kind: h for h in (PlanHandler(), ImagineHandler(), SurpriseHandler())}
