@@ -1,0 +1,225 @@
+"""The world model's calls (``WorldActionModel.imagine`` and ``.surprise`` delegate here):
+action-conditioned future frames and counterfactual surprise, both one rollout of the future
+visual block over the world context's cache, expanded over a request's action sequences.
+Functions of the engine (``eng``: a ``WorldActionModel``, not imported here so that the engine can
+import this module), which keeps the context (``ctx``), the caches' prefill and the heads."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .calls import (
+    Actions,
+    Cancelled,
+    EditOptions,
+    ImagineResult,
+    InputError,
+    LateralShift,
+    PlanOptions,
+    Scene,
+    SurpriseResult,
+    check_edit,
+    finite,
+    per_request,
+)
+from .editing import edit, edit_groups
+from .layouts import Kind
+from .runtime import generator
+
+
+def action_payload(
+    eng, where: str, a: Actions | None, req: int, ctx, plans: dict[int, Tensor]
+) -> tuple[Tensor, Tensor]:
+    """Soft action tokens (ids (40, 4), weights (40, 4)) on the device; None = the own plan."""
+    if a is None:
+        ids, w = eng.tokenizer.soft_labels(plans[req])
+    else:
+        ids, w = eng._actions(where, a, ctx.velocity[req])
+    return ids.to(eng.device), w.to(eng.device)
+
+
+def shifted(eng, where: str, factual: tuple[Tensor, Tensor], offset_m: float, velocity: Tensor):
+    """Soft tokens of the factual trajectory shifted sideways by ``offset_m``."""
+    offset = finite(offset_m, f"{where}.offset_m")
+    ids, w = factual
+    dense = torch.zeros(ids.shape[0], eng.cfg.action_vocab, dtype=torch.float64)
+    dense.scatter_add_(-1, ids.cpu(), w.cpu().double())
+    poses = eng.tokenizer.integrate(eng.tokenizer.expectation(dense)[None], velocity[None])[0].numpy()
+    si, sw = eng.tokenizer.encode(eng.tokenizer.shift_laterally(poses, offset), velocity.numpy())
+    return si.to(eng.device), sw.to(eng.device)
+
+
+def own_plans(eng, scenes: list[Scene], need: list[int], seed_of, cancelled=None) -> dict[int, Tensor]:
+    if not need:
+        return {}
+    res = eng.plan([scenes[i] for i in need], [PlanOptions(seed=seed_of(i)) for i in need], cancelled=cancelled)
+    return {i: torch.from_numpy(r.samples[0].accelerations) for i, r in zip(need, res, strict=True)}
+
+
+def rollout(
+    eng,
+    ctx,
+    rows: Tensor,
+    ids: Tensor,
+    ws: Tensor,
+    opts: list[EditOptions],
+    noise_keys: list[tuple],
+    cancelled: Cancelled | None = None,
+):
+    """Prefill the world context once per request, expand over ``rows`` (row j belongs to
+    request ``rows[j]``), append the clean action blocks and edit the future visual block with
+    each request's options. Returns (tokens, committed probs, stats)."""
+    L, cfg = eng.world, eng.cfg
+    cache, _ = eng._prefill(L, eng._segment_embeds(L, ctx), "nav")
+    cache = cache.select(rows)
+    eng._run(L, eng.model.embed(Kind.ACTION, (ids, ws)), "actions", "actions", cache)
+    n = cfg.n_future_frames * cfg.tokens_per_frame
+    init = torch.stack([torch.randint(0, cfg.codebook_size, (n,), generator=generator(*k)) for k in noise_keys])
+
+    def step(tokens: Tensor) -> Tensor:
+        h = eng._run(L, eng.model.embed(Kind.VISION, tokens), "future", "future", cache)
+        return eng._probs(eng.model.vision_head, h)
+
+    return edit(step, init.to(eng.device), edit_groups(rows.tolist(), opts, eng.device), cancelled)
+
+
+def imagine(
+    eng,
+    scenes: list[Scene],
+    actions: list[Actions | None],
+    options=None,
+    decode: bool = True,
+    cancelled: Cancelled | None = None,
+) -> list[ImagineResult]:
+    """Action-conditioned future frames: p(V_future | C, A). ``actions[i]`` None means the
+    model's own plan (default plan options, the request's seed). The future block starts
+    from seeded uniform noise and is edited for ``rounds`` rounds; ``decode`` also returns
+    the frames as uint8 RGB through the VQ decoder."""
+    if len(actions) != len(scenes):
+        raise InputError("actions", f"one action sequence per scene: {len(scenes)} scenes, {len(actions)} actions")
+    opts = per_request(options, len(scenes), EditOptions)
+    ctx = eng._context(scenes)
+    for i, o in enumerate(opts):
+        check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
+    with torch.inference_mode():
+        rows = torch.arange(len(scenes), device=eng.device)
+        need = [i for i, a in enumerate(actions) if a is None]
+        plans = own_plans(eng, scenes, need, lambda i: opts[i].seed, cancelled)
+        pay = [action_payload(eng, f"actions[{i}]", a, i, ctx, plans) for i, a in enumerate(actions)]
+        ids, ws = torch.stack([p[0] for p in pay]), torch.stack([p[1] for p in pay])
+        keys = [(o.seed, "imagine-noise") for o in opts]
+        tokens, _, stats = rollout(eng, ctx, rows, ids, ws, opts, keys, cancelled)
+        frames = None
+        if decode:
+            F, N = eng.cfg.n_future_frames, eng.cfg.tokens_per_frame
+            frames = eng.model.vq.decode(tokens.reshape(-1, N)).reshape(
+                len(scenes), F, eng.cfg.image_height, eng.cfg.image_width, 3
+            )
+    out = []
+    for i in range(len(scenes)):
+        nearest = ids[i].gather(-1, ws[i].argmax(-1, keepdim=True)).squeeze(-1)
+        out.append(
+            ImagineResult(
+                future_tokens=tokens[i].reshape(eng.cfg.n_future_frames, -1).cpu().numpy(),
+                frames=None if frames is None else frames[i].numpy(),
+                rounds=stats[i],
+                action_tokens=nearest.cpu().numpy(),
+            )
+        )
+    return out
+
+
+def surprise(
+    eng,
+    scenes: list[Scene],
+    factual: list[Actions | None],
+    counterfactuals: list[list[Actions | LateralShift]],
+    options=None,
+    pixel_l1: bool = False,
+    cancelled: Cancelled | None = None,
+) -> list[SurpriseResult]:
+    """Surprise of counterfactual action sequences, S = KL(p(V_future | A, C) || p(V_future | A~, C)).
+
+    Precisely: for each request one seeded uniform-noise future visual block V~ is drawn; the
+    factual actions A and every counterfactual A~ each condition an edit of that same block
+    over the shared context cache for ``rounds`` rounds (default 1: the one-step predictions
+    from V~). At every future visual position the final committed distributions are compared
+    with KL(p_A || p_A~) in nats (fp32); a frame's surprise is the mean over its tokens and
+    the overall surprise the mean over frames. S(A, A) = 0 exactly (identical sequences share
+    one computation), S >= 0, and it is deterministic for a seed and independent of batch.
+    ``pixel_l1`` adds the mean absolute difference of the decoded futures, in [0, 1].
+    ``factual[i]`` None means the model's own plan; a ``LateralShift`` counterfactual is the
+    factual trajectory moved sideways.
+    """
+    if len(factual) != len(scenes) or len(counterfactuals) != len(scenes):
+        raise InputError("factual", "one factual sequence and one list of counterfactuals per scene")
+    opts = per_request(options, len(scenes), EditOptions)
+    ctx = eng._context(scenes)
+    for i, o in enumerate(opts):
+        check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
+    for i, cfs in enumerate(counterfactuals):
+        if not cfs:
+            raise InputError(f"counterfactuals[{i}]", "at least one counterfactual is required")
+    with torch.inference_mode():
+        need = [i for i, a in enumerate(factual) if a is None]
+        plans = own_plans(eng, scenes, need, lambda i: opts[i].seed, cancelled)
+        # unique action sequences per request: row 0 of each request is the factual
+        row_req: list[int] = []
+        ids_rows, ws_rows = [], []
+        alias: list[list[int]] = []  # per request, per counterfactual: its row
+        for i in range(len(scenes)):
+            seqs = [action_payload(eng, f"factual[{i}]", factual[i], i, ctx, plans)]
+            alias.append([])
+            for k, a in enumerate(counterfactuals[i]):
+                if isinstance(a, LateralShift):
+                    ci, cw = shifted(eng, f"counterfactuals[{i}][{k}]", seqs[0], a.offset_m, ctx.velocity[i])
+                else:
+                    ci, cw = action_payload(eng, f"counterfactuals[{i}][{k}]", a, i, ctx, plans)
+                found = next(
+                    (j for j, (si, sw) in enumerate(seqs) if torch.equal(si, ci) and torch.equal(sw, cw)), None
+                )
+                if found is None:
+                    seqs.append((ci, cw))
+                    found = len(seqs) - 1
+                alias[i].append(found)
+            row_req += [i] * len(seqs)
+            ids_rows += [si for si, _ in seqs]
+            ws_rows += [sw for _, sw in seqs]
+        rows = torch.tensor(row_req, device=eng.device)
+        first_row = [row_req.index(i) for i in range(len(scenes))]
+        # rows of one request share its options and its noise
+        tokens, committed, _ = rollout(
+            eng,
+            ctx,
+            rows,
+            torch.stack(ids_rows),
+            torch.stack(ws_rows),
+            opts,
+            [(opts[r].seed, "surprise-noise") for r in row_req],
+            cancelled,
+        )
+        F, N = eng.cfg.n_future_frames, eng.cfg.tokens_per_frame
+        logp = committed.clamp_min(1e-30).log()
+        images = None
+        if pixel_l1:
+            images = eng.model.vq.decode(tokens.reshape(-1, N)).reshape(len(row_req), F, -1).float()
+        results = []
+        for i in range(len(scenes)):
+            f = first_row[i]
+            per_frame, l1 = [], []
+            for k in alias[i]:
+                j = f + k
+                if k == 0:
+                    kl = torch.zeros(F)
+                else:
+                    kl = (committed[f] * (logp[f] - logp[j])).sum(-1).clamp_min(0).view(F, N).mean(-1).cpu()
+                per_frame.append(kl)
+                if images is not None:
+                    l1.append(float((images[f] - images[j]).abs().mean() / 255.0))
+            pf = torch.stack(per_frame).double().numpy()
+            results.append(
+                SurpriseResult(per_frame=pf, overall=pf.mean(-1), pixel_l1=np.array(l1) if images is not None else None)
+            )
+    return results
