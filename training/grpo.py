@@ -18,6 +18,11 @@ group: an off-policy candidate, scored and weighted like the others, so that a g
 holds a plan that follows it even where the policy samples none (its ratio is taken against the
 sampling policy's probability of those tokens, as for the others).
 
+Estimator. The action tokens' log-probabilities come from one forward pass over a corrupted
+input (``grpo_objective.estimator_inputs``): a causal suffix of uniform length replaced by noise,
+and for a share ``--estimator-full`` of the rows every token, as d1 masks the whole completion and
+as the planner's first round starts (a clean prefix teaches continuations the planner rarely asks).
+
 Reward. PDMS of each plan against its state's future (``scoring.score``: NC, DAC, TTC, EP,
 comfort), minus ``--penalty`` for each of a collision and leaving the drivable area.
 
@@ -100,6 +105,7 @@ class GRPOConfig:
     refresh_every: int = 0  # 0: the given states only
     refresh_episodes: int = 1  # per scenario
     expert: bool = False  # the expert's plan replaces a group's last sample (an off-policy candidate)
+    estimator_full: float = 0.0  # share of the estimator's rows with every action token corrupted
 
 
 # ----------------------------------------------------------------------------- sampling and reward
@@ -216,7 +222,7 @@ class PostTrainer:
         rows = torch.arange(n).repeat_interleave(tokens.shape[1])  # a group per state
         adv = group_advantages(R.flatten(), rows, c.normalise)
         b = Batch(frames[rows], ego[rows], nav[rows], decisions.flatten(), tokens.flatten(0, 1))
-        inputs, mask = estimator_inputs(b.tokens, self.cfg.action_vocab, self.gen)
+        inputs, mask = estimator_inputs(b.tokens, self.cfg.action_vocab, self.gen, c.estimator_full)
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
             old = policy_logprobs(self.model, self.layout, b, inputs)
             ref = policy_logprobs(self.ref, self.layout, b, inputs)

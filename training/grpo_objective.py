@@ -74,11 +74,14 @@ def scene_tensors(scenes: list[Scene], cfg) -> tuple[Tensor, Tensor, Tensor]:
     return frames, ego[:, : cfg.ego_state_dim], nav
 
 
-def estimator_inputs(tokens: Tensor, vocab: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
+def estimator_inputs(tokens: Tensor, vocab: int, gen: torch.Generator, full: float = 0.0) -> tuple[Tensor, Tensor]:
     """The one-step reconstruction estimator's input: per row a causal suffix from a uniform
-    position k in [0, H) replaced by uniform noise; returns (input tokens, corrupted mask)."""
+    position k in [0, H) replaced by uniform noise, and for a share ``full`` of the rows every
+    token (k = 0: d1's whole completion masked, and the input of the planner's first round);
+    returns (input tokens, corrupted mask)."""
     R, H = tokens.shape
     keep = torch.randint(0, H, (R, 1), generator=gen)
+    keep = torch.where(torch.rand(R, 1, generator=gen) < full, 0, keep) if full > 0 else keep
     hit = torch.arange(H)[None] >= keep
     noise = torch.randint(0, vocab, (R, H), generator=gen)
     return torch.where(hit, noise, tokens), hit

@@ -93,6 +93,10 @@ def test_estimator_corrupts_a_causal_suffix():
     assert torch.equal(inputs[~mask], tokens[~mask])  # the prefix is the sampled tokens
     assert all(bool(mask[i, k:].all()) and not bool(mask[i, :k].any()) for i, k in enumerate(keep.tolist()))
     assert keep.min() == 0 and keep.max() < 40 and mask.any(-1).all()
+    inputs, mask = objective.estimator_inputs(tokens, 3600, torch.Generator().manual_seed(0), full=1.0)
+    assert mask.all()  # d1's estimator: the whole completion corrupted
+    _, mask = objective.estimator_inputs(tokens.repeat(20, 1), 3600, torch.Generator().manual_seed(0), full=0.5)
+    assert 0.35 < float(mask.all(-1).float().mean()) < 0.65
 
 
 def _final_lateral(trainer, states, seed=0):
