@@ -37,6 +37,7 @@ class Limits:
 class PlanHandler:
     kind: ClassVar[str] = "plan"
     request: ClassVar[type[BaseModel]] = PlanRequest
+    heavy_encode: ClassVar[bool] = False  # encode off the event loop (PNG encoding)
 
     def decode(self, body: PlanRequest, engine: WorldActionModel, limits: Limits) -> list[Work]:
         scenes_in = body.all_scenes()
@@ -62,6 +63,7 @@ class PlanHandler:
 class ImagineHandler:
     kind: ClassVar[str] = "imagine"
     request: ClassVar[type[BaseModel]] = ImagineRequest
+    heavy_encode: ClassVar[bool] = True
 
     def decode(self, body: ImagineRequest, engine: WorldActionModel, limits: Limits) -> list[Work]:
         scene = convert.to_scene(body.scene, "body.scene", engine, limits.max_image_pixels)
@@ -88,6 +90,7 @@ class ImagineHandler:
 class SurpriseHandler:
     kind: ClassVar[str] = "surprise"
     request: ClassVar[type[BaseModel]] = SurpriseRequest
+    heavy_encode: ClassVar[bool] = False
 
     def decode(self, body: SurpriseRequest, engine: WorldActionModel, limits: Limits) -> list[Work]:
         for name in ("counterfactuals", "lateral_offsets"):

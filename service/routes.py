@@ -139,7 +139,12 @@ async def _answer(kind: str, body: Any, request: Request, state: ServiceState) -
     for r, _ in results:
         for rounds in handler.round_stats(r):
             state.metrics.observe_rounds(kind, rounds)
-    out = await asyncio.to_thread(handler.encode, engine, body, [r for r, _ in results])
+    plain = [r for r, _ in results]
+    out = (
+        await asyncio.to_thread(handler.encode, engine, body, plain)
+        if handler.heavy_encode
+        else handler.encode(engine, body, plain)
+    )
     return JSONResponse({"model": _model_id(state), **out, "timings": results[0][1]})
 
 

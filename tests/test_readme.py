@@ -92,7 +92,7 @@ def test_the_readmes_python_snippet(default_server, user_dir, monkeypatch):
 @pytest.mark.parametrize("name", EXAMPLES)
 def test_the_examples_answers_are_the_defaults(default_server, name):
     """Each example's stored plan and surprise answers are what the default answers in fp32 (the
-    server of these tests), and its imagine answer's tokens; its bodies validate."""
+    server of these tests), and its imagine answer's action tokens and per-round entropies."""
     from service.client import Client
 
     folder = ROOT / "examples" / name
@@ -105,6 +105,8 @@ def test_the_examples_answers_are_the_defaults(default_server, name):
                 assert np.allclose(g["poses"], w["poses"], atol=1e-3) and g["decision"] == w["decision"]
             elif route == "imagine":
                 assert got["action_tokens"] == want["action_tokens"] and len(got["frames_png"]) == 4
+                for g, w in zip(got["round_stats"], want["round_stats"], strict=True):  # the model's distributions
+                    assert abs(g["mean_normalized_entropy"] - w["mean_normalized_entropy"]) < 1e-4
             else:
                 assert [i["index"] for i in got["items"]] == [i["index"] for i in want["items"]]
                 assert np.allclose([i["surprise"] for i in got["items"]], [i["surprise"] for i in want["items"]])

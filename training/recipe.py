@@ -122,6 +122,11 @@ def commands(recipe: dict, parts: list[str], run: str | None = None) -> list[str
     return out
 
 
+def whole(recipe: dict) -> list[str]:
+    """The parts ``all`` runs: a model from nothing (data to card), or a post-training run."""
+    return ["data", "train", "evaluate", "card"] if "train" in recipe else ["grpo"]
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("recipe", help="a recipes/*.toml file")
@@ -130,9 +135,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--print", action="store_true", help="print the commands instead of running them")
     args = ap.parse_args(argv)
     recipe = load(args.recipe)
-    parts = [p for p in PARTS if p in recipe or p == "card"] if "all" in args.parts else args.parts
-    if "all" in args.parts:
-        parts = [p for p in parts if p != "grpo"] if "train" in recipe else ["grpo"]
+    parts = whole(recipe) if "all" in args.parts else args.parts
     for cmd in commands(recipe, parts, args.run):
         if args.print:
             print(cmd)

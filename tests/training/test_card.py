@@ -91,8 +91,7 @@ def test_every_recipe_command_is_one_its_module_takes(capsys):
     helps: dict[str, str] = {}
     for path in sorted((root / "recipes").glob("*.toml")):
         r = recipe.load(path)
-        parts = ["grpo"] if "grpo" in r else ["data", "train", "evaluate", "card"]
-        for cmd in recipe.commands(r, parts):
+        for cmd in recipe.commands(r, recipe.whole(r)):
             for piece in cmd.split(" && "):
                 argv = shlex.split(piece)
                 if argv[0] != "python":
