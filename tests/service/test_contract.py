@@ -250,7 +250,7 @@ def test_a_full_queue_refuses_before_reading_the_body(checkpoint):
         with concurrent.futures.ThreadPoolExecutor(2) as pool:
             post = partial(httpx.post, srv.url + "/v1/plan", timeout=60)
             held = [pool.submit(post, json={"scene": scene_body(CFG, k)}) for k in range(2)]
-            time.sleep(0.5)  # one batch held on the model thread, one item queued: the queue is full
+            time.sleep(1.5)  # one batch held on the model thread, one item queued: the queue is full
             s = _connect(srv)
             t = time.monotonic()
             s.sendall(
