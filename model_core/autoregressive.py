@@ -8,28 +8,28 @@ import torch
 
 from schedulers import decode_autoregressive
 
+from . import inputs
 from .calls import Scene
 from .engine import WorldActionModel
-from .layouts import Kind, Special
+from .layouts import Kind
+from .policy import decision_prefix
 
 
 def plan_autoregressive(engine: WorldActionModel, scenes: list[Scene], use_cache: bool = True) -> list[np.ndarray]:
     """The paper's AR latency baseline: argmax decision, then 40 action tokens one at a time
     under a causal action mask; with the KV cache (one token per step) or without it (the
     whole sequence rerun every step, as the paper times it). Returns poses (40, 3) per scene."""
-    ctx = engine._context(scenes)
+    ctx = inputs.context(engine, scenes)
     L = engine.policy_ar
-    B = len(scenes)
     with torch.inference_mode():
-        x_ctx = torch.cat([engine._segment_embeds(L, ctx), engine._special(B, Special.DECISION_QUERY)], dim=1)
-        cache, h = engine._prefill(L, x_ctx, "decision_query")
-        dec = engine._probs(engine.model.decision_head, h[:, -1]).argmax(-1)
+        x_ctx, cache, dprobs = decision_prefix(engine, L, ctx)
+        dec = dprobs.argmax(-1)
         x_dec = engine.model.embed(Kind.DECISION, dec[:, None])
         a0 = L.starts["actions"]
 
         class Cached:
             def first_logits(self):
-                hd = engine._run(L, x_dec, "decision", "decision", cache)
+                hd = engine.run(L, x_dec, "decision", "decision", cache)
                 return engine.model.logits(engine.model.action_head, hd[:, -1])
 
             def next_logits(self, toks):
@@ -41,7 +41,7 @@ def plan_autoregressive(engine: WorldActionModel, scenes: list[Scene], use_cache
 
         class Uncached:
             def first_logits(self):
-                hd = engine._run(L, torch.cat([x_ctx, x_dec], 1), "task", "decision", None)
+                hd = engine.run(L, torch.cat([x_ctx, x_dec], 1), "task", "decision", None)
                 return engine.model.logits(engine.model.action_head, hd[:, -1])
 
             def next_logits(self, toks):

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from . import inputs
 from .calls import (
     Actions,
     Cancelled,
@@ -36,7 +37,7 @@ def action_payload(
     if a is None:
         ids, w = eng.tokenizer.soft_labels(plans[req])
     else:
-        ids, w = eng._actions(where, a, ctx.velocity[req])
+        ids, w = inputs.action_tokens(eng, where, a, ctx.velocity[req])
     return ids.to(eng.device), w.to(eng.device)
 
 
@@ -72,15 +73,15 @@ def rollout(
     request ``rows[j]``), append the clean action blocks and edit the future visual block with
     each request's options. Returns (tokens, committed probs, stats)."""
     L, cfg = eng.world, eng.cfg
-    cache, _ = eng._prefill(L, eng._segment_embeds(L, ctx), "nav")
+    cache, _ = eng.prefill(L, eng.segment_embeds(L, ctx), "nav")
     cache = cache.select(rows)
-    eng._run(L, eng.model.embed(Kind.ACTION, (ids, ws)), "actions", "actions", cache)
+    eng.run(L, eng.model.embed(Kind.ACTION, (ids, ws)), "actions", "actions", cache)
     n = cfg.n_future_frames * cfg.tokens_per_frame
     init = torch.stack([torch.randint(0, cfg.codebook_size, (n,), generator=generator(*k)) for k in noise_keys])
 
     def step(tokens: Tensor) -> Tensor:
-        h = eng._run(L, eng.model.embed(Kind.VISION, tokens), "future", "future", cache)
-        return eng._probs(eng.model.vision_head, h)
+        h = eng.run(L, eng.model.embed(Kind.VISION, tokens), "future", "future", cache)
+        return eng.probs(eng.model.vision_head, h)
 
     return edit(step, init.to(eng.device), edit_groups(rows.tolist(), opts, eng.device), cancelled)
 
@@ -100,7 +101,7 @@ def imagine(
     if len(actions) != len(scenes):
         raise InputError("actions", f"one action sequence per scene: {len(scenes)} scenes, {len(actions)} actions")
     opts = per_request(options, len(scenes), EditOptions)
-    ctx = eng._context(scenes)
+    ctx = inputs.context(eng, scenes)
     for i, o in enumerate(opts):
         check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
     with torch.inference_mode():
@@ -156,7 +157,7 @@ def surprise(
     if len(factual) != len(scenes) or len(counterfactuals) != len(scenes):
         raise InputError("factual", "one factual sequence and one list of counterfactuals per scene")
     opts = per_request(options, len(scenes), EditOptions)
-    ctx = eng._context(scenes)
+    ctx = inputs.context(eng, scenes)
     for i, o in enumerate(opts):
         check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
     for i, cfs in enumerate(counterfactuals):

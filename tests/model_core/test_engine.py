@@ -2,7 +2,17 @@ import numpy as np
 import pytest
 import torch
 
-from model_core import Actions, EditOptions, InputError, ModelConfig, PlanOptions, Scene, WorldActionModel, build_model
+from model_core import (
+    Actions,
+    EditOptions,
+    InputError,
+    ModelConfig,
+    PlanOptions,
+    Scene,
+    WorldActionModel,
+    build_model,
+    inputs,
+)
 from model_core.autoregressive import plan_autoregressive
 from tests.conftest import make_scene
 
@@ -237,6 +247,6 @@ def test_frame_tokens_do_not_depend_on_the_batch():
     assert np.array_equal(eng.encode_frames(frames[3:]), alone[3:])
     F = cfg.n_context_frames
     scenes = [Scene(velocity=(5.0, 0.0), frames=frames[k : k + F]) for k in range(8 - F + 1)]
-    ctx = eng._context(scenes)
+    ctx = inputs.context(eng, scenes)
     for k in range(len(scenes)):
         assert np.array_equal(ctx.frame_tokens[k].cpu().numpy(), alone[k : k + F].reshape(-1))

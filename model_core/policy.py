@@ -1,0 +1,142 @@
+"""The policy's call (``WorldActionModel.plan`` delegates here): the hierarchical decision, then
+the 40 action tokens edited in parallel from seeded noise, decoded into a trajectory.
+Functions of the engine (``eng``: a ``WorldActionModel``, not imported here so that the engine can
+import this module), which keeps the model, the layouts and the prefill."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from schedulers.base import normalized_entropy
+
+from . import inputs
+from .calls import Cancelled, PlanOptions, PlanResult, PlanSample, Scene, per_request
+from .editing import edit, edit_groups
+from .inputs import Context
+from .layouts import Kind, Layout, Special
+from .runtime import generator
+from .transformer import KVCache
+
+TOPK_DECISIONS = 5  # the most probable decisions every answer reports
+
+
+def decision_prefix(eng, L: Layout, ctx: Context, use_cache: bool = True) -> tuple[Tensor, KVCache | None, Tensor]:
+    """The policy prefix [task, frames, ego, nav, decision query] of layout ``L`` and the decision
+    head on it: (prefix embeddings, its KV cache or None, p(D | C) (B, n_decisions) fp32)."""
+    B = ctx.nav.shape[0]
+    x_ctx = torch.cat([eng.segment_embeds(L, ctx), eng.special(B, Special.DECISION_QUERY)], dim=1)
+    cache = None
+    if use_cache:
+        cache, h = eng.prefill(L, x_ctx, "decision_query")
+    else:
+        h = eng.run(L, x_ctx, "task", "decision_query", None)
+    return x_ctx, cache, eng.probs(eng.model.decision_head, h[:, -1])
+
+
+def plan(
+    eng,
+    scenes: list[Scene],
+    options: list[PlanOptions] | PlanOptions | None = None,
+    use_cache: bool = True,
+    cancelled: Cancelled | None = None,
+) -> list[PlanResult]:
+    """``WorldActionModel.plan``: a 4 s trajectory per scene (see there)."""
+    opts = per_request(options, len(scenes), PlanOptions)
+    ctx = inputs.context(eng, scenes)
+    cfg, L = eng.cfg, eng.policy
+    for i, o in enumerate(opts):
+        eng.check_plan_options(o, f"options[{i}]")
+    with torch.inference_mode():
+        x_ctx, cache, dprobs = decision_prefix(eng, L, ctx, use_cache)
+        # choose decisions per sample; expand rows over samples
+        row_req, row_sample, decisions = [], [], []
+        for i, o in enumerate(opts):
+            for s, d in enumerate(choose_decisions(eng, dprobs[i].cpu(), o)):
+                row_req.append(i)
+                row_sample.append(s)
+                decisions.append(d)
+        rows = torch.tensor(row_req, device=eng.device)
+        dec = torch.tensor(decisions, dtype=torch.long, device=eng.device)
+        x_dec = eng.model.embed(Kind.DECISION, dec[:, None])
+        if cache is not None:
+            cache = cache.select(rows)
+            eng.run(L, x_dec, "decision", "decision", cache)
+            step_fn = _action_step_cached(eng, L, cache)
+        else:
+            step_fn = _action_step_full(eng, L, torch.cat([x_ctx.index_select(0, rows), x_dec], dim=1))
+        n, V = cfg.n_action_tokens, cfg.action_vocab
+        init = torch.stack(
+            [
+                torch.randint(0, V, (n,), generator=generator(opts[i].seed, "plan-noise", s))
+                for i, s in zip(row_req, row_sample, strict=True)
+            ]
+        ).to(eng.device)
+        tokens, committed, stats = edit(step_fn, init, edit_groups(row_req, opts, eng.device), cancelled)
+        return _results(eng, opts, ctx, dprobs, rows, row_req, decisions, tokens, committed, stats)
+
+
+def choose_decisions(eng, probs: Tensor, o: PlanOptions) -> list[int]:
+    """A request's decision per sample: the given one, the argmax, or drawn from the top-D."""
+    if isinstance(o.decision, int) and not isinstance(o.decision, bool):
+        return [o.decision] * o.n_samples
+    if o.decision == "argmax":
+        return [int(probs.argmax())] * o.n_samples
+    top = torch.as_tensor(eng.decisions.top_d(probs.numpy(), o.top_d))
+    p = probs[top].double()
+    draws = torch.multinomial(p / p.sum(), o.n_samples, replacement=True, generator=generator(o.seed, "decision"))
+    return top[draws].tolist()
+
+
+def _action_step_cached(eng, L: Layout, cache: KVCache):
+    def step(tokens: Tensor) -> Tensor:
+        h = eng.run(L, eng.model.embed(Kind.ACTION, tokens), "actions", "actions", cache)
+        return eng.probs(eng.model.action_head, h)
+
+    return step
+
+
+def _action_step_full(eng, L: Layout, prefix: Tensor):
+    def step(tokens: Tensor) -> Tensor:
+        x = torch.cat([prefix, eng.model.embed(Kind.ACTION, tokens)], dim=1)
+        h = eng.run(L, x, "task", "actions", None)
+        return eng.probs(eng.model.action_head, h[:, L.starts["actions"] :])
+
+    return step
+
+
+def _results(eng, opts, ctx, dprobs, rows, row_req, decisions, tokens, committed, stats) -> list[PlanResult]:
+    o_mode = [o.decoding for o in opts]
+    vel = ctx.velocity.index_select(0, rows.cpu())
+    accel = torch.empty(tokens.shape[0], tokens.shape[1], 2, dtype=torch.float64)
+    poses = torch.empty(tokens.shape[0], tokens.shape[1], 3, dtype=torch.float64)
+    for mode in set(o_mode):
+        sel = torch.tensor([j for j, i in enumerate(row_req) if o_mode[i] == mode])
+        decoded = eng.tokenizer.decode(committed[sel.to(eng.device)].cpu(), vel[sel], mode=mode)
+        accel[sel], poses[sel] = decoded["accelerations"], decoded["poses"]
+    navsim = eng.tokenizer.navsim_poses(poses)
+    conf = committed.gather(-1, tokens[..., None]).squeeze(-1).cpu()
+    ent = normalized_entropy(committed).cpu()
+    dprobs = dprobs.cpu()
+    results = []
+    for i, o in enumerate(opts):
+        top = dprobs[i].topk(TOPK_DECISIONS)
+        samples = []
+        for j in (j for j, r in enumerate(row_req) if r == i):
+            samples.append(
+                PlanSample(
+                    decision_index=decisions[j],
+                    decision_probability=float(dprobs[i, decisions[j]]),
+                    poses=poses[j].numpy(),
+                    navsim_poses=navsim[j].numpy(),
+                    accelerations=accel[j].numpy(),
+                    action_tokens=tokens[j].cpu().numpy(),
+                    confidence=conf[j].numpy(),
+                    entropy=ent[j].numpy(),
+                    rounds=stats[j],
+                    probabilities=committed[j].cpu().numpy() if o.return_probabilities else None,
+                )
+            )
+        topk = [(int(k), float(v)) for v, k in zip(top.values, top.indices, strict=True)]
+        results.append(PlanResult(samples, topk))
+    return results
