@@ -34,6 +34,20 @@ def tune_allocator() -> bool:
         return False
 
 
+def release_memory() -> bool:
+    """Hand the heap's free memory back to the OS (glibc ``malloc_trim``): ``tune_allocator`` keeps
+    it for speed, so after one heavy batch the process would hold that batch's peak for good. Call it
+    when the model is idle; the next batch faults its pages in again. Returns whether it ran."""
+    name = ctypes.util.find_library("c")
+    if not name:
+        return False
+    try:
+        ctypes.CDLL(name).malloc_trim(0)
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
 def derive_seed(seed: int, *keys: Any) -> int:
     digest = hashlib.blake2b(repr((int(seed),) + keys).encode(), digest_size=8).digest()
     return int.from_bytes(digest, "little") & ((1 << 63) - 1)

@@ -39,6 +39,7 @@ def local_batcher(state: ServiceState) -> Batcher:
         queue_size=s.queue_size,
         on_batch=state.metrics.observe_batch,
         max_batch_rows=s.max_batch_rows,
+        idle_trim_s=s.idle_trim_s,
     )
 
 

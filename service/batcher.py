@@ -6,7 +6,9 @@ behind it, up to ``max_batch_size`` items and ``max_batch_rows`` model sequences
 apart). While the model thread is busy it also waits up to ``max_wait_ms`` for more; while it is
 idle it starts at once, so a lone request pays no batching delay. It drops items whose caller has
 gone or whose deadline has passed (answering them) and runs the batch on the single model thread.
-A full queue refuses at once (``QueueFull``), so overload is answered quickly.
+A full queue refuses at once (``QueueFull``), so overload is answered quickly. Once the model has
+been idle for ``idle_trim_s`` after a batch, the heap's free memory goes back to the OS
+(``release_memory``): a heavy batch's peak is not held for good, and steady load is not slowed.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import concurrent.futures
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+
+from model_core.runtime import release_memory
 
 from .runner import ModelRunner
 from .work import KINDS, WorkItem
@@ -56,6 +60,7 @@ class Batcher:
         queue_size: int,
         on_batch: Callable[[str, int, float, list], None] | None = None,
         max_batch_rows: int = 1 << 30,
+        idle_trim_s: float = 0.0,
     ) -> None:
         self.runner = runner
         self.max_batch_size, self.max_wait_s, self.queue_size = max_batch_size, max_wait_ms / 1e3, queue_size
@@ -69,12 +74,17 @@ class Batcher:
         self.running = 0  # batches on the model thread or waiting for it
         self.batch_seconds = 0.05  # running estimate of one batch's compute time, for Retry-After
         self.pending: set[asyncio.Future] = set()  # every submitted item's future until answered
+        self.idle_trim_s = idle_trim_s  # 0: never trim
+        self.last_batch_end, self.trimmed = time.monotonic(), True
+        self.trims = 0
 
     def start(self) -> None:
         for kind in KINDS:
             self.queues[kind] = asyncio.Queue(maxsize=self.queue_size)
             self.arrived[kind] = asyncio.Event()
             self.tasks.append(asyncio.get_running_loop().create_task(self._collect(kind), name=f"batch-{kind}"))
+        if self.idle_trim_s > 0:
+            self.tasks.append(asyncio.get_running_loop().create_task(self._trim_when_idle(), name="trim"))
 
     async def stop(self) -> None:
         for t in self.tasks:
@@ -114,6 +124,18 @@ class Batcher:
         for fut in list(self.pending):
             if not fut.done():
                 fut.set_exception(exc)
+
+    def idle(self) -> bool:
+        return self.running == 0 and not self.held and all(q.empty() for q in self.queues.values())
+
+    async def _trim_when_idle(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(self.idle_trim_s / 4)
+            if not self.trimmed and self.idle() and time.monotonic() - self.last_batch_end >= self.idle_trim_s:
+                self.trimmed = True
+                await loop.run_in_executor(self.executor, release_memory)
+                self.trims += 1
 
     async def _collect(self, kind: str) -> None:
         q = self.queues[kind]
@@ -166,6 +188,7 @@ class Batcher:
                 results = [exc] * len(live)
             finally:
                 self.running -= 1
+                self.last_batch_end, self.trimmed = time.monotonic(), False
             compute = time.monotonic() - started
             self.batch_seconds = 0.8 * self.batch_seconds + 0.2 * compute
             for e, r in zip(live, results, strict=True):

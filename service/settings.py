@@ -29,6 +29,7 @@ class Settings(BaseSettings):
     max_wait_ms: float = Field(5.0, ge=0, le=1000)
     queue_size: int = Field(64, ge=1, le=100_000)
     batching: bool = True  # False: every scene runs alone (for comparison)
+    idle_trim_s: float = Field(2.0, ge=0, le=3600)  # idle this long after a batch: free memory back to the OS; 0 never
     # limits
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)
     max_image_pixels: int = Field(1024 * 1024, ge=1)
@@ -48,6 +49,17 @@ class Settings(BaseSettings):
     open_metrics: bool = False  # with an API key set: /metrics answers without it
     open_docs: bool = False  # with an API key set: /docs, /redoc and /openapi.json answer without it
     warmup: bool = True
+
+    @model_validator(mode="after")
+    def _every_request_fits_a_batch(self) -> Settings:
+        # the row budget bounds a batch's memory only if no single scene's work is larger
+        need = max(self.max_samples, self.max_counterfactuals + 1)
+        if self.max_batch_rows < need:
+            raise ValueError(
+                f"max_batch_rows ({self.max_batch_rows}) must be at least {need}: max_samples ({self.max_samples}) "
+                f"and max_counterfactuals + 1 ({self.max_counterfactuals + 1}) rows are one scene's work"
+            )
+        return self
 
     @model_validator(mode="after")
     def _refuse_unsafe(self) -> Settings:

@@ -1,5 +1,6 @@
 """Overload, deadlines, readiness, errors, auth and graceful shutdown, against real servers."""
 
+import asyncio
 import concurrent.futures
 import os
 import signal
@@ -12,8 +13,10 @@ from pathlib import Path
 import httpx
 import pytest
 
-from model_core import ModelConfig
+from model_core import ModelConfig, PlanOptions, Scene
+from service import batcher as batcher_module
 from service.runner import ModelRunner
+from service.work import PlanWork, WorkItem
 
 from .conftest import free_port, scene_body, start_server
 
@@ -178,6 +181,44 @@ def test_settings_refuse_remote_binding_without_a_key():
         Settings(api_key="short")
 
 
+def test_settings_make_every_scene_fit_a_batch():
+    """The row budget bounds a batch only if one scene's work fits it: a surprise of
+    max_counterfactuals + 1 rows, a plan of max_samples."""
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    with pytest.raises(ValidationError, match="max_batch_rows \\(16\\) must be at least 33"):
+        Settings(max_batch_rows=16)
+    assert Settings(max_batch_rows=16, max_counterfactuals=15).max_batch_rows == 16
+
+
+def test_free_memory_goes_back_when_idle_not_under_load(monkeypatch):
+    """The heap is trimmed once the model has been idle for idle_trim_s after a batch: never while
+    batches keep coming closer together than that, once after the last, not again while idle."""
+    calls = []
+    monkeypatch.setattr(batcher_module, "release_memory", lambda: calls.append(time.monotonic()) or True)
+
+    class Stub:
+        def run(self, kind, items, cancelled=None):
+            time.sleep(0.02)
+            return [None] * len(items)
+
+    async def main():
+        b = batcher_module.Batcher(Stub(), max_batch_size=4, max_wait_ms=0, queue_size=8, idle_trim_s=0.4)
+        b.start()
+        for _ in range(10):  # a batch every 0.1 s
+            await b.submit(WorkItem(PlanWork(Scene(velocity=(1.0, 0.0)), PlanOptions())))
+            await asyncio.sleep(0.08)
+        during = len(calls)
+        await asyncio.sleep(1.2)
+        after = len(calls)
+        await b.stop()
+        return during, after
+
+    assert asyncio.run(main()) == (0, 1)
+
+
 @pytest.mark.slow
 def _serve_subprocess(checkpoint, grace_s: float):
     port = free_port()
@@ -275,7 +316,15 @@ def test_batches_are_bounded_by_rows(checkpoint):
     """max_batch_rows bounds the model sequences of a batch: plans of 8 samples go two at a time
     under a budget of 16 rows, and every one is answered."""
     RecordingRunner.batches = []
-    srv = start_server(checkpoint, RecordingRunner, warmup=False, max_batch_size=8, max_batch_rows=16, max_wait_ms=50)
+    srv = start_server(
+        checkpoint,
+        RecordingRunner,
+        warmup=False,
+        max_batch_size=8,
+        max_batch_rows=16,
+        max_counterfactuals=8,
+        max_wait_ms=50,
+    )
     try:
         body = {"scenes": [scene_body(CFG, k) for k in range(4)], "options": {"n_samples": 8}}
         with concurrent.futures.ThreadPoolExecutor(2) as ex:
