@@ -73,6 +73,7 @@ class WorldActionModel:
         self.policy = policy_layout(self.cfg)
         self.policy_ar = policy_layout(self.cfg, causal_actions=True)
         self.world = world_layout(self.cfg)
+        self.pass_rows: int | None = None  # the most rows of one world-model pass (None: a call's all)
 
     @property
     def device(self) -> torch.device:

@@ -12,6 +12,7 @@ from torch import Tensor
 
 from . import inputs
 from .calls import (
+    Abandoned,
     Actions,
     Cancelled,
     EditOptions,
@@ -71,19 +72,34 @@ def rollout(
 ):
     """Prefill the world context once per request, expand over ``rows`` (row j belongs to
     request ``rows[j]``), append the clean action blocks and edit the future visual block with
-    each request's options. Returns (tokens, committed probs, stats)."""
+    each request's options. Returns (tokens, committed probs, stats). The rows run in passes of
+    at most ``eng.pass_rows`` (a heavy surprise's KV cache and activations are then those of
+    one pass, and ``cancelled()`` is also asked between passes); a row's answer does not depend
+    on its pass (its noise is its own, the world model's edits draw no random candidates)."""
     L, cfg = eng.world, eng.cfg
-    cache, _ = eng.prefill(L, eng.segment_embeds(L, ctx), "nav")
-    cache = cache.select(rows)
-    eng.run(L, eng.model.embed(Kind.ACTION, (ids, ws)), "actions", "actions", cache)
+    context, _ = eng.prefill(L, eng.segment_embeds(L, ctx), "nav")
     n = cfg.n_future_frames * cfg.tokens_per_frame
     init = torch.stack([torch.randint(0, cfg.codebook_size, (n,), generator=generator(*k)) for k in noise_keys])
+    R = len(rows)
+    size = R if eng.pass_rows is None else eng.pass_rows
+    tokens, committed, stats = [], [], []
+    for start in range(0, R, size):
+        part = slice(start, min(start + size, R))
+        if start and cancelled is not None and cancelled():
+            raise Abandoned()
+        cache = context.select(rows[part])
+        eng.run(L, eng.model.embed(Kind.ACTION, (ids[part], ws[part])), "actions", "actions", cache)
 
-    def step(tokens: Tensor) -> Tensor:
-        h = eng.run(L, eng.model.embed(Kind.VISION, tokens), "future", "future", cache)
-        return eng.probs(eng.model.vision_head, h)
+        def step(tok: Tensor, cache=cache) -> Tensor:
+            h = eng.run(L, eng.model.embed(Kind.VISION, tok), "future", "future", cache)
+            return eng.probs(eng.model.vision_head, h)
 
-    return edit(step, init.to(eng.device), edit_groups(rows.tolist(), opts, eng.device), cancelled)
+        groups = edit_groups(rows[part].tolist(), opts, eng.device)
+        t, c, st = edit(step, init[part].to(eng.device), groups, cancelled)
+        tokens.append(t)
+        committed.append(c)
+        stats += st
+    return torch.cat(tokens), torch.cat(committed), stats
 
 
 def imagine(

@@ -56,7 +56,7 @@ def create_app(
     proxy that answers with ``X-Request-Id`` itself (Ray Serve's, which hands the app the client's
     id or its own) ``proxy_sets_request_id`` leaves that header to the proxy."""
     settings = settings or Settings()
-    runner = runner or ModelRunner(str(settings.checkpoint), settings.device, settings.dtype)
+    runner = runner or ModelRunner(str(settings.checkpoint), settings.device, settings.dtype, settings.max_pass_rows)
     state = ServiceState(settings, runner, Metrics())
     make_batcher = batcher
 

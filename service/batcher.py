@@ -1,11 +1,14 @@
-"""Dynamic batching per call kind on an asyncio loop, model work on one worker thread.
+"""Dynamic batching per call kind on an asyncio loop, model work on one model thread.
 
 Each kind has a bounded queue. A collector takes the first waiting item and everything queued
 behind it, up to ``max_batch_size`` items and ``max_batch_rows`` model sequences (a surprise with
 32 counterfactuals is 33 rows, so heavy requests are not batched into one slower than running them
 apart). While the model thread is busy it also waits up to ``max_wait_ms`` for more; while it is
 idle it starts at once, so a lone request pays no batching delay. It drops items whose caller has
-gone or whose deadline has passed (answering them) and runs the batch on the single model thread.
+gone or whose deadline has passed (answering them) and runs the batch on the single model thread
+(``ModelThread``): plans before imagined futures before surprises, and a running batch yields to the
+more urgent ones waiting between its editing rounds and its passes (the engine's ``pass_rows``), so
+light plans behind a heavy surprise wait one pass of it, not all of it.
 A full queue refuses at once (``QueueFull``), so overload is answered quickly. Once the model has
 been idle for ``idle_trim_s`` after a batch, the heap's free memory goes back to the OS
 (``release_memory``): a heavy batch's peak is not held for good, and steady load is not slowed.
@@ -14,15 +17,17 @@ been idle for ``idle_trim_s`` after a batch, the heap's free memory goes back to
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 from model_core.runtime import release_memory
 
+from .model_thread import ModelThread
 from .runner import ModelRunner
 from .work import KINDS, WorkItem
+
+PRIORITY = {"plan": 1, "imagine": 2, "surprise": 3}  # on the model thread; 0 is loading and upkeep
 
 
 class QueueFull(Exception):
@@ -69,7 +74,7 @@ class Batcher:
         self.on_batch = on_batch
         self.queues: dict[str, asyncio.Queue[_Entry]] = {}
         self.arrived: dict[str, asyncio.Event] = {}
-        self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dwam-model")
+        self.executor = ModelThread()
         self.tasks: list[asyncio.Task] = []
         self.running = 0  # batches on the model thread or waiting for it
         self.batch_seconds = 0.05  # running estimate of one batch's compute time, for Retry-After
@@ -125,6 +130,19 @@ class Batcher:
             if not fut.done():
                 fut.set_exception(exc)
 
+    def _between(self, kind: str, live: list[_Entry]):
+        """What the engine asks between editing rounds and passes: first the more urgent batches
+        waiting for the model thread run (a yield point), then whether to stop (every caller of
+        the batch has its answer: a 504, a client gone, the drain; the model moves on within one
+        round or pass)."""
+        answered = _all_answered(live)
+
+        def between() -> bool:
+            self.executor.run_waiting(PRIORITY[kind])
+            return answered()
+
+        return between
+
     def idle(self) -> bool:
         return self.running == 0 and not self.held and all(q.empty() for q in self.queues.values())
 
@@ -139,7 +157,6 @@ class Batcher:
 
     async def _collect(self, kind: str) -> None:
         q = self.queues[kind]
-        loop = asyncio.get_running_loop()
         while True:
             first = self.held.pop(kind, None) or await q.get()
             batch, rows = [first], first.item.rows
@@ -179,10 +196,10 @@ class Batcher:
             started = time.monotonic()
             self.running += 1
             try:
-                # between editing rounds: stop once every caller of the batch has its answer (a
-                # 504, a client gone, the drain) -- the model moves on within one round
-                results = await loop.run_in_executor(
-                    self.executor, self.runner.run, kind, [e.item for e in live], _all_answered(live)
+                results = await asyncio.wrap_future(
+                    self.executor.submit_at(
+                        PRIORITY[kind], self.runner.run, kind, [e.item for e in live], self._between(kind, live)
+                    )
                 )
             except Exception as exc:  # noqa: BLE001 - every caller of the batch gets the error
                 results = [exc] * len(live)

@@ -17,13 +17,15 @@ log = logging.getLogger("dwam.runner")
 
 
 class ModelRunner:
-    def __init__(self, checkpoint: str, device: str = "cpu", dtype: str = "auto") -> None:
+    def __init__(self, checkpoint: str, device: str = "cpu", dtype: str = "auto", pass_rows: int | None = None) -> None:
         self.checkpoint, self.device, self.dtype = checkpoint, device, dtype
+        self.pass_rows = pass_rows  # the engine's world-model passes (``WorldActionModel.pass_rows``)
         self.engine: WorldActionModel | None = None
 
     def load(self) -> WorldActionModel:
         t = time.perf_counter()
         self.engine = load_checkpoint(self.checkpoint, device=self.device, dtype=self.dtype)
+        self.engine.pass_rows = self.pass_rows
         log.info("loaded %s (%s) in %.2f s", self.checkpoint, self.engine.checkpoint_id, time.perf_counter() - t)
         return self.engine
 

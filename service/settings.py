@@ -27,6 +27,7 @@ class Settings(BaseSettings):
     max_batch_size: int = Field(16, ge=1, le=256)
     max_batch_rows: int = Field(64, ge=1, le=4096)  # model sequences per batch: samples, counterfactuals
     max_wait_ms: float = Field(5.0, ge=0, le=1000)
+    max_pass_rows: int = Field(8, ge=1, le=4096)  # rows of one world-model pass; heavy work yields between passes
     queue_size: int = Field(64, ge=1, le=100_000)
     batching: bool = True  # False: every scene runs alone (for comparison)
     idle_trim_s: float = Field(2.0, ge=0, le=3600)  # idle this long after a batch: free memory back to the OS; 0 never

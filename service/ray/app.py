@@ -65,7 +65,7 @@ class ModelReplica:
     def __init__(self, settings: dict, threads: int) -> None:
         s = Settings(**settings)
         torch.set_num_threads(threads)
-        self.runner = ModelRunner(str(s.checkpoint), s.device, s.dtype)
+        self.runner = ModelRunner(str(s.checkpoint), s.device, s.dtype, s.max_pass_rows)
         self.runner.load()
         if s.warmup:
             self.runner.warmup()

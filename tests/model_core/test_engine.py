@@ -169,6 +169,43 @@ def test_surprise_properties(engine, test_cfg):
     assert np.allclose(batch[1].overall, a.overall, atol=1e-6)
 
 
+def test_world_model_passes_give_the_same_answers_and_can_be_stopped(engine, test_cfg):
+    """With pass_rows the rollout runs in passes of at most that many rows: the same surprise and
+    imagined futures as in one pass, cancelled() asked between the passes as between rounds."""
+    from model_core import LateralShift
+    from model_core.calls import Abandoned
+
+    scenes = [make_scene(test_cfg, 6), make_scene(test_cfg, 7)]
+    fact = [Actions(trajectory=_straight()), None]
+    cfs = [[LateralShift(float(x)) for x in (-2.0, -1.0, 1.0, 2.0)], [LateralShift(1.5)]]
+    opts = [EditOptions(seed=3, rounds=2), EditOptions(seed=5)]
+    whole = engine.surprise(scenes, fact, cfs, opts)
+    futures = engine.imagine(scenes, [None, None], opts, decode=False)
+    asked = []
+    try:
+        engine.pass_rows = 2
+        parts = engine.surprise(scenes, fact, cfs, opts, cancelled=lambda: asked.append(1) and False)
+        futures_parts = engine.imagine(scenes, [None, None], opts, decode=False)
+        calls = []
+        with pytest.raises(Abandoned):  # one round a pass: the second question comes between passes
+            engine.surprise(
+                scenes[:1],
+                fact[:1],
+                cfs[:1],
+                [EditOptions(rounds=1)],
+                cancelled=lambda: calls.append(1) or len(calls) > 1,
+            )
+        assert len(calls) == 2
+    finally:
+        engine.pass_rows = None
+    for a, b in zip(whole, parts, strict=True):
+        assert np.allclose(a.per_frame, b.per_frame, atol=1e-6)
+    for a, b in zip(futures, futures_parts, strict=True):
+        assert np.array_equal(a.future_tokens, b.future_tokens)
+    # 7 unique rows in passes of 2: 4 passes, every round and every pass after the first asked
+    assert len(asked) >= 4 + 3
+
+
 @pytest.mark.parametrize(
     "bad, field",
     [

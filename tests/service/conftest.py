@@ -66,7 +66,7 @@ class LiveServer:
 
 def start_server(checkpoint, runner_cls=ModelRunner, wait_ready=True, **settings):
     s = Settings(checkpoint=checkpoint, dtype="fp32", **settings)
-    runner = runner_cls(str(checkpoint), "cpu", "fp32")
+    runner = runner_cls(str(checkpoint), "cpu", "fp32", s.max_pass_rows)
     return LiveServer(create_app(s, runner), s).start(wait_ready)
 
 

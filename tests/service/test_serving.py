@@ -13,10 +13,11 @@ from pathlib import Path
 import httpx
 import pytest
 
-from model_core import ModelConfig, PlanOptions, Scene
+from model_core import EditOptions, LateralShift, ModelConfig, PlanOptions, Scene
 from service import batcher as batcher_module
+from service.model_thread import ModelThread
 from service.runner import ModelRunner
-from service.work import PlanWork, WorkItem
+from service.work import PlanWork, SurpriseWork, WorkItem
 
 from .conftest import free_port, scene_body, start_server
 
@@ -217,6 +218,56 @@ def test_free_memory_goes_back_when_idle_not_under_load(monkeypatch):
         return during, after
 
     assert asyncio.run(main()) == (0, 1)
+
+
+def test_the_model_thread_runs_the_most_urgent_first():
+    """Waiting tasks run by priority, then arrival; run_waiting is only for the model thread."""
+    t = ModelThread()
+    gate, order = threading.Event(), []
+    try:
+        first = t.submit_at(5, gate.wait)
+        futures = [t.submit_at(p, order.append, name) for p, name in ((3, "c"), (1, "a"), (2, "b"), (1, "a2"))]
+        gate.set()
+        first.result(5)
+        for f in futures:
+            f.result(5)
+        assert order == ["a", "a2", "b", "c"]
+        with pytest.raises(RuntimeError, match="model thread"):
+            t.run_waiting(9)
+    finally:
+        t.shutdown()
+
+
+def test_plans_run_between_the_passes_of_a_heavy_batch():
+    """A plan that arrives while a surprise runs is answered at the surprise's next pass, not
+    after all of it: the engine's question between passes lets the more urgent batches run."""
+    order: list[str] = []
+
+    class Stub:
+        def run(self, kind, items, cancelled=None):
+            if kind == "surprise":
+                for k in range(10):
+                    time.sleep(0.05)
+                    order.append(f"pass {k}")
+                    cancelled()
+            else:
+                order.append("plan")
+            return [None] * len(items)
+
+    async def main():
+        b = batcher_module.Batcher(Stub(), max_batch_size=4, max_wait_ms=0, queue_size=8)
+        b.start()
+        scene = Scene(velocity=(1.0, 0.0))
+        heavy = asyncio.create_task(
+            b.submit(WorkItem(SurpriseWork(scene, None, [LateralShift(1.0)], EditOptions(), False)))
+        )
+        await asyncio.sleep(0.12)
+        await b.submit(WorkItem(PlanWork(scene, PlanOptions())))
+        await heavy
+        await b.stop()
+
+    asyncio.run(main())
+    assert order.count("plan") == 1 and order.index("plan") <= 4, order
 
 
 @pytest.mark.slow

@@ -1,0 +1,144 @@
+"""Memory and heavy work under load, against a real server on 127.0.0.1 (the default settings):
+
+- the heavy burst: ``--heavy`` surprise requests with ``--counterfactuals`` each arrive together,
+  and light plans with a 2 s deadline arrive every 0.25 s behind them; how many plans meet their
+  deadline, what the surprises get, the server's RSS at its peak and once idle again;
+- the soak: ``--soak`` seconds of mixed plan / imagine / surprise load at concurrency 4, the RSS
+  sampled every second, its mean over the last minute against the first.
+
+    python benchmarks/memory.py [--checkpoint checkpoints/default] [--soak 600]
+
+Prints tables and writes benchmarks/results/memory.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.service import Server, sample_rss  # noqa: E402
+from service.loadtest import run_load, synthetic_bodies  # noqa: E402
+
+
+async def heavy_burst(url: str, heavy: int, counterfactuals: int, plans: int) -> dict:
+    """``heavy`` surprises at once, then a light plan (deadline 2 s) every 0.25 s."""
+    async with httpx.AsyncClient(base_url=url, timeout=120) as c:
+        bodies = synthetic_bodies((await c.get("/v1/model")).json())
+        offsets = np.linspace(-3.0, 3.0, counterfactuals).round(3).tolist()
+        surprise = {**bodies["surprise"], "lateral_offsets": offsets}
+        plan = {**bodies["plan"], "deadline_ms": 2000}
+
+        async def timed(route: str, body: dict) -> tuple[int, float]:
+            t = time.perf_counter()
+            r = await c.post(f"/v1/{route}", json=body)
+            return r.status_code, time.perf_counter() - t
+
+        heavy_tasks = [asyncio.create_task(timed("surprise", surprise)) for _ in range(heavy)]
+        plan_tasks = []
+        for _ in range(plans):
+            await asyncio.sleep(0.25)
+            plan_tasks.append(asyncio.create_task(timed("plan", plan)))
+        h = await asyncio.gather(*heavy_tasks)
+        p = await asyncio.gather(*plan_tasks)
+    return {
+        "heavy": heavy,
+        "counterfactuals": counterfactuals,
+        "heavy_status": {str(s): sum(1 for x, _ in h if x == s) for s in sorted({x for x, _ in h})},
+        "heavy_seconds_max": max(t for _, t in h),
+        "plans": plans,
+        "plans_ok": sum(1 for s, _ in p if s == 200),
+        "plan_status": {str(s): sum(1 for x, _ in p if x == s) for s in sorted({x for x, _ in p})},
+        "plan_p50_ms": float(np.median([t for _, t in p]) * 1e3),
+        "plan_max_ms": float(max(t for _, t in p) * 1e3),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", default=str(ROOT / "checkpoints" / "default"))
+    ap.add_argument("--heavy", type=int, default=8, help="surprise requests in the burst")
+    ap.add_argument("--counterfactuals", type=int, default=32, help="lateral offsets per surprise")
+    ap.add_argument("--plans", type=int, default=40, help="light plans behind the burst, one every 0.25 s")
+    ap.add_argument("--soak", type=float, default=300.0, help="seconds of mixed load at concurrency 4")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "memory.json"))
+    args = ap.parse_args()
+    result: dict = {
+        "hardware": {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version()},
+        "checkpoint": args.checkpoint,
+    }
+    srv = Server(args.checkpoint)
+    rss: list = []
+    stop = threading.Event()
+    sampler = threading.Thread(target=sample_rss, args=(srv, stop, rss, 0.25), daemon=True)
+    sampler.start()
+    try:
+        time.sleep(3.0)
+        idle_before = srv.rss_mib()
+        t0 = len(rss)
+        burst = asyncio.run(heavy_burst(srv.url, args.heavy, args.counterfactuals, args.plans))
+        burst["rss_peak_mib"] = max(r for _, r in rss[t0:])
+        time.sleep(5.0)  # idle: past idle_trim_s
+        burst["rss_idle_before_mib"], burst["rss_idle_after_mib"] = idle_before, srv.rss_mib()
+        result["burst"] = burst
+        if args.soak > 0:
+            t0 = len(rss)
+            res = asyncio.run(run_load(srv.url, "mixed", args.soak, concurrency=4))
+            per_s = [r for _, r in rss[t0:]][::4]
+            result["soak"] = {
+                "seconds": args.soak,
+                "routes": res["routes"],
+                "rss_first_min_mib": float(np.mean(per_s[:60])),
+                "rss_last_min_mib": float(np.mean(per_s[-60:])),
+                "rss_max_mib": float(max(per_s)),
+                "rss_every_minute_mib": [float(np.mean(per_s[k : k + 60])) for k in range(0, len(per_s), 60)],
+            }
+            result["soak"]["last_over_first"] = result["soak"]["rss_last_min_mib"] / result["soak"]["rss_first_min_mib"]
+    finally:
+        stop.set()
+        sampler.join()
+        srv.stop()
+    b = result["burst"]
+    print(f"\nheavy burst: {b['heavy']} surprises x {b['counterfactuals']} counterfactuals, {b['plans']} plans behind")
+    print(f"  surprises: {b['heavy_status']}, the last answered after {b['heavy_seconds_max']:.1f} s")
+    print(
+        f"  plans (2 s deadline): {b['plans_ok']} of {b['plans']} answered ({b['plan_status']}), "
+        f"p50 {b['plan_p50_ms']:.0f} ms, max {b['plan_max_ms']:.0f} ms"
+    )
+    print(
+        f"  RSS idle {b['rss_idle_before_mib']:.0f} MiB, peak {b['rss_peak_mib']:.0f} MiB, "
+        f"idle again {b['rss_idle_after_mib']:.0f} MiB"
+    )
+    if "soak" in result:
+        s = result["soak"]
+        print(f"\nmixed soak {s['seconds']:.0f} s at concurrency 4:")
+        print(f"{'route':9} {'ok':>6} {'req/s':>7} {'p50 ms':>8} {'p99 ms':>8}  errors")
+        for route, v in s["routes"].items():
+            print(
+                f"{route:9} {v['ok']:6d} {v['throughput_rps']:7.2f} {v['p50_ms'] or 0:8.0f} "
+                f"{v['p99_ms'] or 0:8.0f}  {v['errors'] or '-'}"
+            )
+        minutes = ", ".join(f"{m:.0f}" for m in s["rss_every_minute_mib"])
+        print(
+            f"  RSS per minute (MiB): {minutes}; last / first minute {s['last_over_first']:.3f}, "
+            f"max {s['rss_max_mib']:.0f} MiB"
+        )
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=1))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
