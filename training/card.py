@@ -234,12 +234,13 @@ def markdown(card: dict, config: dict | None = None, n_parameters: int | None = 
             f"Closed loop ({n} episodes of 20 s on the test seeds; the policy replans every 0.5 s and the "
             "project's controller follows each plan; off-road: off every lane):",
             "",
-            "| policy | collisions | off-road | mean speed m/s |",
-            "|---|---|---|---|",
+            "| policy | collisions | off-road | either | mean speed m/s |",
+            "|---|---|---|---|---|",
         ]
         for k, r in cl.items():
+            either = _pct(r["failure_rate"]) if "failure_rate" in r else "-"
             lines.append(
-                f"| {k.replace('_', ' ')} | {_pct(r['collision_rate'])} | {_pct(r['offroad_rate'])} | "
+                f"| {k.replace('_', ' ')} | {_pct(r['collision_rate'])} | {_pct(r['offroad_rate'])} | {either} | "
                 f"{r['mean_speed']:.1f} |"
             )
         by = {k: r["by_scenario"] for k, r in cl.items() if "by_scenario" in r}

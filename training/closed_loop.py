@@ -1,5 +1,6 @@
 """Closed loop: every policy drives the split's seeds in every scenario (``sim.driver.drive``),
-in one process or a pool; collisions, off-road, progress and mean speed per policy and scenario."""
+in one process or a pool; collisions, off-road, either of them (failure), progress and mean speed
+per policy and scenario, and every episode's outcome."""
 
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ def closed_loop(
             **_closed_summary([runs[policy, sc, seed] for sc in SCENARIOS for seed in seeds]),
             "by_scenario": {sc: _closed_summary([runs[policy, sc, seed] for seed in seeds]) for sc in SCENARIOS},
             "seeds": seeds,
+            "per_episode": {sc: [runs[policy, sc, seed] for seed in seeds] for sc in SCENARIOS},
         }
     return out
 
@@ -59,6 +61,7 @@ def _closed_summary(runs: list[dict]) -> dict:
         "episodes": len(runs),
         "collision_rate": float(np.mean([r["collision"] for r in runs])),
         "offroad_rate": float(np.mean([r["offroad"] for r in runs])),
+        "failure_rate": float(np.mean([r["collision"] or r["offroad"] for r in runs])),
         "progress_m": float(np.mean([r["progress_m"] for r in runs])),
         "mean_speed": float(np.mean([r["mean_speed"] for r in runs])),
     }

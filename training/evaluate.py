@@ -274,7 +274,7 @@ def main(argv=None) -> None:
         report["closed_loop"] = closed_loop(
             engine, args.closed_loop_seeds, args.split, args.policies, args.checkpoint, args.workers
         )
-        cols = ["episodes", "collision_rate", "offroad_rate", "progress_m", "mean_speed"]
+        cols = ["episodes", "collision_rate", "offroad_rate", "failure_rate", "progress_m", "mean_speed"]
         _print_rows("closed loop", [{"policy": k, **v} for k, v in report["closed_loop"].items()], ["policy", *cols])
         _print_rows(
             "closed loop by scenario",

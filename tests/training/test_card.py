@@ -8,7 +8,8 @@ def test_the_card_has_the_model_card_sections_and_rounded_tables():
     percent, by policy and scenario), limitations, how to load, and the commands last."""
     from model_core import ModelConfig
 
-    row = {"episodes": 2, "collision_rate": 0.5, "offroad_rate": 0.0, "progress_m": 100.0, "mean_speed": 10.0}
+    row = {"episodes": 2, "collision_rate": 0.5, "offroad_rate": 0.0, "failure_rate": 0.5, "progress_m": 100.0}
+    row["mean_speed"] = 10.0
     by = {"merge": {**row, "collision_rate": 1.0}, "racetrack": {**row, "offroad_rate": 1.0}}
     card = {
         "name": "m",
@@ -33,7 +34,7 @@ def test_the_card_has_the_model_card_sections_and_rounded_tables():
     ]
     assert "1.2 M parameters" in text and "stage1 3 steps (2 min" in text
     assert "- logs (seeds 1-2; two kinds)\n- split by seed" in text  # bullets split outside parentheses
-    assert "| model | 50% | 0% | 10.0 |" in text and "| constant velocity | 50% | 0% | 10.0 |" in text
+    assert "| model | 50% | 0% | 50% | 10.0 |" in text and "| constant velocity | 50% | 0% | 50% | 10.0 |" in text
     assert "| scenario | model | constant velocity |" in text
     assert "| merge | 100% / 0% | 100% / 0% |" in text and "| racetrack | 50% / 100% | 50% / 100% |" in text
     assert "- it collides" in text and text.rstrip().endswith("</details>")
