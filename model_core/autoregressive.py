@@ -20,7 +20,7 @@ def plan_autoregressive(engine: WorldActionModel, scenes: list[Scene], use_cache
     under a causal action mask; with the KV cache (one token per step) or without it (the
     whole sequence rerun every step, as the paper times it). Returns poses (40, 3) per scene."""
     ctx = inputs.context(engine, scenes)
-    L = engine.policy_ar
+    L = engine.policy_ar_layout
     with torch.inference_mode():
         x_ctx, cache, dprobs = decision_prefix(engine, L, ctx)
         dec = dprobs.argmax(-1)

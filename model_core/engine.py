@@ -70,9 +70,9 @@ class WorldActionModel:
         self.name, self.checkpoint_id, self.card = name, checkpoint_id, card or {}
         self.tokenizer = ActionTokenizer(self.cfg)
         self.decisions = DecisionVocabulary(self.cfg)
-        self.policy = policy_layout(self.cfg)
-        self.policy_ar = policy_layout(self.cfg, causal_actions=True)
-        self.world = world_layout(self.cfg)
+        self.policy_layout = policy_layout(self.cfg)
+        self.policy_ar_layout = policy_layout(self.cfg, causal_actions=True)
+        self.world_layout = world_layout(self.cfg)
         self.pass_rows: int | None = None  # the most rows of one world-model pass (None: a call's all)
 
     @property

@@ -44,7 +44,7 @@ def plan(
     """``WorldActionModel.plan``: a 4 s trajectory per scene (see there)."""
     opts = per_request(options, len(scenes), PlanOptions)
     ctx = inputs.context(eng, scenes)
-    cfg, L = eng.cfg, eng.policy
+    cfg, L = eng.cfg, eng.policy_layout
     for i, o in enumerate(opts):
         eng.check_plan_options(o, f"options[{i}]")
     with torch.inference_mode():

@@ -76,7 +76,7 @@ def rollout(
     at most ``eng.pass_rows`` (a heavy surprise's KV cache and activations are then those of
     one pass, and ``cancelled()`` is also asked between passes); a row's answer does not depend
     on its pass (its noise is its own, the world model's edits draw no random candidates)."""
-    L, cfg = eng.world, eng.cfg
+    L, cfg = eng.world_layout, eng.cfg
     context, _ = eng.prefill(L, eng.segment_embeds(L, ctx), "nav")
     n = cfg.n_future_frames * cfg.tokens_per_frame
     init = torch.stack([torch.randint(0, cfg.codebook_size, (n,), generator=generator(*k)) for k in noise_keys])
