@@ -1,4 +1,7 @@
-"""Memory and heavy work under load, against a real server on 127.0.0.1 (the default settings):
+"""Overload, heavy work and memory, against real servers on 127.0.0.1 (the default settings):
+
+- admission: with the plan queue kept full (``--queue-size 4``, slow plans from 16 clients), how
+  fast a plan with PNG frames (``examples/highway-dense``) gets its 429;
 
 - the heavy burst: ``--heavy`` surprise requests with ``--counterfactuals`` each arrive together,
   and light plans with a 2 s deadline arrive every 0.25 s behind them; how many plans meet their
@@ -6,9 +9,9 @@
 - the soak: ``--soak`` seconds of mixed plan / imagine / surprise load at concurrency 4, the RSS
   sampled every second, its mean over the last minute against the first.
 
-    python benchmarks/memory.py [--checkpoint checkpoints/default] [--soak 600]
+    python benchmarks/overload.py [--checkpoint checkpoints/default] [--soak 600]
 
-Prints tables and writes benchmarks/results/memory.json.
+Prints tables and writes benchmarks/results/overload.json.
 """
 
 from __future__ import annotations
@@ -31,6 +34,42 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.service import Server, sample_rss  # noqa: E402
 from service.loadtest import run_load, synthetic_bodies  # noqa: E402
+
+
+async def admission(url: str, probes: int) -> dict:
+    """Keep the plan queue full with slow plans from 16 clients; time ``probes`` PNG-frame plans."""
+    body = json.loads((ROOT / "examples" / "highway-dense" / "plan.json").read_text())
+    slow = {**body, "options": {"rounds": 10, "n_samples": 16}}
+    stop = asyncio.Event()
+    limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
+    async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as c:
+
+        async def filler():
+            while not stop.is_set():
+                await c.post("/v1/plan", json=slow)
+
+        fillers = [asyncio.create_task(filler()) for _ in range(16)]
+        await asyncio.sleep(3.0)
+        refused, answered = [], 0
+        async with httpx.AsyncClient(base_url=url, timeout=120) as probe:
+            for _ in range(probes):
+                t = time.perf_counter()
+                r = await probe.post("/v1/plan", json=body)
+                if r.status_code == 429:
+                    refused.append(time.perf_counter() - t)
+                else:
+                    answered += 1
+                await asyncio.sleep(0.02)
+        stop.set()
+        await asyncio.gather(*fillers, return_exceptions=True)
+    ms = np.array(refused) * 1e3
+    return {
+        "probes": probes,
+        "refused": len(refused),
+        "answered": answered,
+        "p50_ms": float(np.percentile(ms, 50)) if len(ms) else None,
+        "p99_ms": float(np.percentile(ms, 99)) if len(ms) else None,
+    }
 
 
 async def heavy_burst(url: str, heavy: int, counterfactuals: int, plans: int) -> dict:
@@ -73,12 +112,18 @@ def main() -> None:
     ap.add_argument("--counterfactuals", type=int, default=32, help="lateral offsets per surprise")
     ap.add_argument("--plans", type=int, default=40, help="light plans behind the burst, one every 0.25 s")
     ap.add_argument("--soak", type=float, default=300.0, help="seconds of mixed load at concurrency 4")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "memory.json"))
+    ap.add_argument("--probes", type=int, default=200, help="plans sent to the full queue")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "overload.json"))
     args = ap.parse_args()
     result: dict = {
         "hardware": {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version()},
         "checkpoint": args.checkpoint,
     }
+    full = Server(args.checkpoint, "--queue-size", "4")
+    try:
+        result["admission"] = asyncio.run(admission(full.url, args.probes))
+    finally:
+        full.stop()
     srv = Server(args.checkpoint)
     rss: list = []
     stop = threading.Event()
@@ -110,6 +155,11 @@ def main() -> None:
         stop.set()
         sampler.join()
         srv.stop()
+    a = result["admission"]
+    print(
+        f"\nadmission, the plan queue full: {a['refused']} of {a['probes']} PNG-frame plans refused (429), "
+        f"p50 {a['p50_ms']:.1f} ms, p99 {a['p99_ms']:.1f} ms; {a['answered']} answered"
+    )
     b = result["burst"]
     print(f"\nheavy burst: {b['heavy']} surprises x {b['counterfactuals']} counterfactuals, {b['plans']} plans behind")
     print(f"  surprises: {b['heavy_status']}, the last answered after {b['heavy_seconds_max']:.1f} s")
