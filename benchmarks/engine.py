@@ -37,6 +37,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks import write_results  # noqa: E402
 from model_core import ModelConfig, PlanOptions, Scene, WorldActionModel, build_model  # noqa: E402
 from model_core.autoregressive import plan_autoregressive  # noqa: E402
 from model_core.layouts import policy_layout  # noqa: E402
@@ -323,9 +324,7 @@ def main() -> None:
                 ],
             ],
         )
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1))
-    print(f"\nwrote {args.out}")
+    write_results(args.out, result)
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks import write_results  # noqa: E402
 from benchmarks.service import Server, sample_rss  # noqa: E402
 from service.loadtest import run_load, synthetic_bodies  # noqa: E402
 
@@ -185,9 +186,7 @@ def main() -> None:
             f"  RSS per minute (MiB): {minutes}; last / first minute {s['last_over_first']:.3f}, "
             f"max {s['rss_max_mib']:.0f} MiB"
         )
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.out}")
+    write_results(args.out, result)
 
 
 if __name__ == "__main__":

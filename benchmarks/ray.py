@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import platform
 import sys
@@ -21,6 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks import write_results  # noqa: E402
 from benchmarks.service import Server  # noqa: E402
 from service.loadtest import run_load  # noqa: E402
 
@@ -75,9 +75,7 @@ def main() -> None:
         f"2 replicas / 1: {result['ray_2_over_ray_1_at_32']:.2f}x; "
         f"Ray adds {result['ray_added_p50_ms_at_1']:.1f} ms p50 at concurrency 1"
     )
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.out}")
+    write_results(args.out, result)
 
 
 if __name__ == "__main__":

@@ -1,8 +1,8 @@
 """Service benchmark: direct engine call against HTTP at batch 1, and dynamic batching on against
 off at concurrency 1, 8 and 32, all in one run against real servers on 127.0.0.1; the server's
-RSS is sampled throughout. ``--soak SECONDS`` adds a long load run that reports RSS over time.
+RSS is sampled throughout (a long mixed soak is ``benchmarks/overload.py``).
 
-    python benchmarks/service.py [--checkpoint checkpoints/default] [--seconds 15] [--soak 600]
+    python benchmarks/service.py [--checkpoint checkpoints/default] [--seconds 15] [--peer]
 
 Prints tables and writes benchmarks/results/service.json.
 """
@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import platform
 import signal
@@ -28,6 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks import write_results  # noqa: E402
 from model_core.checkpoint import read_config  # noqa: E402
 from service.loadtest import run_load, synthetic_bodies  # noqa: E402
 
@@ -107,6 +107,11 @@ def direct_vs_http(checkpoint: str, server: Server, n: int) -> dict:
         t = time.perf_counter()
         eng.plan([scene], opts)
         direct.append(time.perf_counter() - t)
+    batch32 = []  # the engine's own throughput on the same request at the batch the server forms at 32
+    for _ in range(5):
+        t = time.perf_counter()
+        eng.plan([scene] * 32, [opts] * 32)
+        batch32.append(32 / (time.perf_counter() - t))
     del eng
     http = []
     with httpx.Client(base_url=server.url, timeout=60) as c:
@@ -118,7 +123,13 @@ def direct_vs_http(checkpoint: str, server: Server, n: int) -> dict:
             http.append(time.perf_counter() - t)
             assert r.status_code == 200
     d, h = 1e3 * np.median(direct), 1e3 * np.median(http)
-    return {"direct_p50_ms": d, "http_p50_ms": h, "http_overhead_ms": h - d, "requests": n}
+    return {
+        "direct_p50_ms": d,
+        "http_p50_ms": h,
+        "http_overhead_ms": h - d,
+        "requests": n,
+        "engine_batch32_rps": float(np.median(batch32)),
+    }
 
 
 def sample_rss(server: Server, stop: threading.Event, out: list, every: float = 1.0) -> None:
@@ -132,7 +143,6 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=str(ROOT / "checkpoints" / "default"))
     ap.add_argument("--seconds", type=float, default=15.0, help="per load point")
     ap.add_argument("--requests", type=int, default=40, help="sequential requests for direct vs HTTP")
-    ap.add_argument("--soak", type=float, default=0.0, help="seconds of extra load at concurrency 8, for RSS")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "service.json"))
     ap.add_argument("--peer", action="store_true", help="also the LitServe wrapper (the bench extra)")
     args = ap.parse_args()
@@ -166,19 +176,6 @@ def main() -> None:
             for conc in (1, 8, 32):
                 res = asyncio.run(run_load(srv.url, "plan", args.seconds, concurrency=conc))
                 load[f"{mode}-{conc}"] = res["routes"]["plan"]
-            if mode == "on" and args.soak > 0:
-                t0 = len(rss)
-                res = asyncio.run(run_load(srv.url, "plan", args.soak, concurrency=8))
-                soak = [r for _, r in rss[t0:]]
-                result["soak"] = {
-                    "seconds": args.soak,
-                    "requests": res["routes"]["plan"]["ok"],
-                    "rss_first_min_mib": float(np.mean(soak[:60])),
-                    "rss_last_min_mib": float(np.mean(soak[-60:])),
-                    "rss_max_mib": float(max(soak)),
-                    "p50_ms": res["routes"]["plan"]["p50_ms"],
-                    "p99_ms": res["routes"]["plan"]["p99_ms"],
-                }
         finally:
             stop.set()
             sampler.join()
@@ -193,9 +190,11 @@ def main() -> None:
         }
     result["p99_over_p50_at_8"] = load["on-8"]["p99_ms"] / load["on-8"]["p50_ms"]
     d = result["direct_vs_http"]
+    result["service_over_engine_at_32"] = on32 / d["engine_batch32_rps"]
     print(
         f"\ndirect engine p50 {d['direct_p50_ms']:.1f} ms, HTTP p50 {d['http_p50_ms']:.1f} ms, "
-        f"HTTP adds {d['http_overhead_ms']:.1f} ms"
+        f"HTTP adds {d['http_overhead_ms']:.1f} ms; the engine at batch 32 {d['engine_batch32_rps']:.1f} plans/s, "
+        f"the service at concurrency 32 {result['service_over_engine_at_32']:.2f}x of it"
     )
     print(f"\n{'batching':9} {'conc':>5} {'req/s':>8} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8}  errors")
     for key, v in load.items():
@@ -215,15 +214,7 @@ def main() -> None:
         f"server RSS max: batching on {result['rss_batching_on_max_mib']:.0f} MiB, "
         f"off {result['rss_batching_off_max_mib']:.0f} MiB"
     )
-    if "soak" in result:
-        s = result["soak"]
-        print(
-            f"soak {s['seconds']:.0f} s: {s['requests']} requests, RSS first minute {s['rss_first_min_mib']:.0f} MiB,"
-            f" last minute {s['rss_last_min_mib']:.0f} MiB, max {s['rss_max_mib']:.0f} MiB"
-        )
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.out}")
+    write_results(args.out, result)
 
 
 if __name__ == "__main__":
