@@ -172,6 +172,7 @@ class PostTrainer:
         self.engine = WorldActionModel(self.model)  # samples with the current weights
         self.gen = torch.Generator().manual_seed(c.seed)
         self.step = 0
+        self.last_rewards: Tensor | None = None  # (S, G) of the last step's groups
 
     # -- state
     def trainable_state(self) -> dict[str, Tensor]:
@@ -219,6 +220,7 @@ class PostTrainer:
         decision_level = [bool(x >= c.argmax_share) for x in torch.rand(n, generator=self.gen)]
         decisions, tokens, poses = plan_groups(self.engine, states, decision_level, c, self.step + c.seed * 7919)
         R = self.reward(states, poses)  # (S, G)
+        self.last_rewards = R
         rows = torch.arange(n).repeat_interleave(tokens.shape[1])  # a group per state
         adv = group_advantages(R.flatten(), rows, c.normalise)
         b = Batch(frames[rows], ego[rows], nav[rows], decisions.flatten(), tokens.flatten(0, 1))
@@ -328,22 +330,31 @@ def plot(run: Path) -> None:
     fig.savefig(run / "grpo.png", dpi=90)
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def config_arguments(ap: argparse.ArgumentParser) -> None:
+    """``--init``, ``--states`` and a flag per ``GRPOConfig`` field (``config_of`` reads them back)."""
     ap.add_argument("--init", default="checkpoints/default", help="the stage-3 checkpoint: start and reference")
     ap.add_argument("--states", nargs="*", default=[], help="fork-log directories (dagger's --out)")
-    ap.add_argument("--logs", default=None, help="also logged scenes of this log directory's training split")
-    ap.add_argument("--run", default="runs/grpo")
-    ap.add_argument("--out", default=None, help="write the post-trained checkpoint here")
-    ap.add_argument("--held-out", type=float, default=0.05, help="share of the states held out for the reward curve")
     for f, v in asdict(GRPOConfig()).items():
         flag = "--" + f.replace("_", "-")
         if isinstance(v, bool):
             ap.add_argument(flag, action="store_true", default=v)
         else:
             ap.add_argument(flag, type=type(v), default=v)
+
+
+def config_of(args: argparse.Namespace) -> GRPOConfig:
+    return GRPOConfig(**{f: getattr(args, f) for f in asdict(GRPOConfig())})
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    config_arguments(ap)
+    ap.add_argument("--logs", default=None, help="also logged scenes of this log directory's training split")
+    ap.add_argument("--run", default="runs/grpo")
+    ap.add_argument("--out", default=None, help="write the post-trained checkpoint here")
+    ap.add_argument("--held-out", type=float, default=0.05, help="share of the states held out for the reward curve")
     args = ap.parse_args(argv)
-    c = GRPOConfig(**{f: getattr(args, f) for f in asdict(GRPOConfig())})
+    c = config_of(args)
     run = Path(args.run)
     run.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(max(1, torch.get_num_threads()))
