@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import mmap
+import shutil
 import struct
 from pathlib import Path
 
@@ -105,9 +106,33 @@ def save_checkpoint(
         save_file({k: v.contiguous().cpu() for k, v in adapter.items()}, str(path / ADAPTER_WEIGHTS))
         (path / ADAPTER_CONFIG).write_text(json.dumps(adapter_config or {}, indent=1))
         files += [ADAPTER_WEIGHTS, ADAPTER_CONFIG]
+    write_manifest(path, files)
+    return path
+
+
+def write_manifest(path: Path, files: list[str]) -> None:
+    """The checkpoint's manifest: the sha256 of each of its files (its identity, ``checkpoint_hash``)."""
     manifest = {"files": {f: sha256_file(path / f) for f in sorted(files)}}
     (path / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1))
-    return path
+
+
+def copy_with_card(src: str | Path, dst: str | Path, card: dict) -> Path:
+    """A saved checkpoint copied to ``dst`` (replaced where it exists) with another card in its
+    config.json, its manifest made anew; the weights are the same files."""
+    src, dst = Path(src), Path(dst)
+    if src.resolve() == dst.resolve():
+        raise ValueError("copy_with_card needs another directory to write")
+    files = list(json.loads((src / MANIFEST_FILE).read_text())["files"])
+    if dst.exists():
+        shutil.rmtree(dst)
+    dst.mkdir(parents=True)
+    for f in files:
+        if f != CONFIG_FILE:
+            shutil.copy2(src / f, dst / f)
+    raw = json.loads((src / CONFIG_FILE).read_text())
+    (dst / CONFIG_FILE).write_text(json.dumps({**raw, "card": card}, indent=1))
+    write_manifest(dst, files)
+    return dst
 
 
 def checkpoint_hash(path: str | Path) -> str:

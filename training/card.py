@@ -1,7 +1,9 @@
-"""Write the default checkpoint with its model card (data, commands, seeds, training time and every
-evaluation figure) into config.json, and the same card as Markdown beside it.
+"""Write a checkpoint with its model card (data, commands, seeds, training time and every evaluation
+figure) into config.json, and the same card as Markdown in it (``MODEL_CARD.md``): from a training
+run, or from a post-training run on top of its initial model's card.
 
-    python -m training.card --run runs/default --logs data/logs --out checkpoints/default
+    python -m training.card --run runs/default --logs data/logs --out checkpoints/stage3
+    python -m training.card --post-trained runs/grpo --base checkpoints/stage3 --out checkpoints/default
 """
 
 from __future__ import annotations
@@ -12,15 +14,33 @@ from pathlib import Path
 
 import numpy as np
 
+from model_core.checkpoint import copy_with_card, read_config
+
 from . import recipe
 from .train import export
 
-DEFAULT_RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "default.toml"
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_RECIPE = ROOT / "recipes" / "default.toml"
 
 
 def recipe_commands(path: Path = DEFAULT_RECIPE) -> list[str]:
-    """A recipe's commands from nothing, as ``make data train evaluate`` runs them, then the card."""
-    return recipe.commands(recipe.load(path), ["data", "train", "evaluate", "card"])
+    """A recipe's commands, as ``make`` runs the whole of it (``recipe.whole``)."""
+    r = recipe.load(path)
+    return recipe.commands(r, recipe.whole(r), path=str(path.relative_to(ROOT) if path.is_absolute() else path))
+
+
+def post_trained_card(run: Path, base: Path, commands: list[str]) -> dict:
+    """The card of ``run``'s post-trained checkpoint: its initial model's card (data, its training,
+    its commands first), the post-training's settings, and the evaluation of ``run/eval``."""
+    base_card = read_config(base)[1]["card"]
+    own = read_config(run / "checkpoint")[1]["card"]
+    return {
+        **base_card,
+        "name": own.get("name", base_card.get("name")),
+        "post_training": own["post_training"],
+        "evaluation": json.loads((run / "eval" / "report.json").read_text()),
+        "commands": [*base_card.get("commands", []), *commands],
+    }
 
 
 def describe_logs(*roots: Path) -> str:
@@ -333,7 +353,7 @@ def render(checkpoint: Path, closed_loop: Path | None, limitations: Path | None)
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--run", default="runs/default")
-    ap.add_argument("--out", default="checkpoints/default")
+    ap.add_argument("--out", default="checkpoints/stage3")
     ap.add_argument("--logs", nargs="+", default=["data/logs"], help="the log roots the model was trained on")
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--commands", default=None, help="JSON list of the commands as run (default: the recipe's)")
@@ -341,12 +361,26 @@ def main(argv=None) -> None:
     ap.add_argument("--limitations", default=None, help="JSON list of sentences: the card's limitations")
     ap.add_argument("--render", default=None, help="only write MODEL_CARD.md beside this saved checkpoint")
     ap.add_argument("--closed-loop", default=None, help="with --render: a report whose closed loop to show")
+    ap.add_argument("--post-trained", default=None, help="a post-training run: its checkpoint and eval/report.json")
+    ap.add_argument("--base", default=None, help="with --post-trained: its initial checkpoint, whose card it extends")
     args = ap.parse_args(argv)
     if args.render:
         ck = Path(args.render)
         opt = lambda x: Path(x) if x else None  # noqa: E731
-        (ck.parent / "MODEL_CARD.md").write_text(render(ck, opt(args.closed_loop), opt(args.limitations)))
-        print(f"wrote {ck.parent / 'MODEL_CARD.md'}")
+        (ck / "MODEL_CARD.md").write_text(render(ck, opt(args.closed_loop), opt(args.limitations)))
+        print(f"wrote {ck / 'MODEL_CARD.md'}")
+        return
+    if args.post_trained:
+        if not args.base:
+            raise SystemExit("--post-trained needs --base (the initial checkpoint)")
+        run, out = Path(args.post_trained), Path(args.out)
+        commands = json.loads(Path(args.commands).read_text()) if args.commands else []
+        card = post_trained_card(run, Path(args.base), commands or recipe_commands(Path(args.recipe)))
+        if args.limitations:
+            card["limitations"] = json.loads(Path(args.limitations).read_text())
+        copy_with_card(run / "checkpoint", out, card)
+        (out / "MODEL_CARD.md").write_text(render(out, None, None))
+        print(f"wrote {out} and {out / 'MODEL_CARD.md'}")
         return
     from model_core import ModelConfig
 
@@ -356,8 +390,8 @@ def main(argv=None) -> None:
     if args.limitations:
         card["limitations"] = json.loads(Path(args.limitations).read_text())
     export(ModelConfig.from_name(args.preset), run, Path(args.out), card)
-    (Path(args.out).parent / "MODEL_CARD.md").write_text(render(Path(args.out), None, None))
-    print(f"wrote {args.out} and {Path(args.out).parent / 'MODEL_CARD.md'}")
+    (Path(args.out) / "MODEL_CARD.md").write_text(render(Path(args.out), None, None))
+    print(f"wrote {args.out} and {Path(args.out) / 'MODEL_CARD.md'}")
 
 
 if __name__ == "__main__":

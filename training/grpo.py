@@ -1,7 +1,7 @@
 """Reward-guided post-training (paper section 3.2, "Post Training"): GRPO over the engine's own
 token-edit plans, rewarded by the scorer's PDMS, with decisions that steer the plans.
 
-    python -m training.grpo --init checkpoints/default --states data/grpo/states0 --run runs/grpo \\
+    python -m training.grpo --init checkpoints/stage3 --states data/grpo/states0 --run runs/grpo \\
         --out runs/grpo/checkpoint
 
 States (``grpo_states``): the forks of the current model's closed-loop drives, each with the
@@ -332,7 +332,7 @@ def plot(run: Path) -> None:
 
 def config_arguments(ap: argparse.ArgumentParser) -> None:
     """``--init``, ``--states`` and a flag per ``GRPOConfig`` field (``config_of`` reads them back)."""
-    ap.add_argument("--init", default="checkpoints/default", help="the stage-3 checkpoint: start and reference")
+    ap.add_argument("--init", default="checkpoints/stage3", help="the stage-3 checkpoint: start and reference")
     ap.add_argument("--states", nargs="*", default=[], help="fork-log directories (dagger's --out)")
     for f, v in asdict(GRPOConfig()).items():
         flag = "--" + f.replace("_", "-")

@@ -4,7 +4,7 @@ plans as served (argmax decision, temperature 0, the request's seed) are scored 
 states, beside the best of the groups the run has sampled there. A planner that the objective
 reaches climbs toward that best; one that it does not, stays where it started.
 
-    python -m training.grpo_probe --init checkpoints/default --states data/grpo/states0 --count 6 \\
+    python -m training.grpo_probe --init checkpoints/stage3 --states data/grpo/states0 --count 6 \\
         --steps 30 [the GRPO flags of the run under test]
 """
 

@@ -5,7 +5,7 @@ the same file, so a variant is a file of its own, not a copy of a shell script.
 
     python -m training.recipe recipes/default.toml data train evaluate [--run runs/default]
     python -m training.recipe recipes/default.toml all --print      # the commands, not run
-    python -m training.recipe recipes/grpo.toml grpo
+    python -m training.recipe recipes/grpo.toml all   # the default: GRPO, its evaluation, its card
 
 Parts: ``data`` (``[[data]]``: a ``training.<module>`` command each), ``train`` (``[train]``: VQ-VAE,
 dataset over ``[train.sources]``, ``[[train.stages]]``), ``evaluate``, ``card``, ``grpo`` (``[grpo]``:
@@ -78,8 +78,9 @@ def train_commands(t: dict, run: str) -> list[str]:
     return out
 
 
-def commands(recipe: dict, parts: list[str], run: str | None = None) -> list[str]:
-    """The shell command lines of these parts of the recipe, in order (``python`` for the interpreter)."""
+def commands(recipe: dict, parts: list[str], run: str | None = None, path: str | None = None) -> list[str]:
+    """The shell command lines of these parts of the recipe, in order (``python`` for the interpreter);
+    ``path``, the recipe's file, for a post-trained card to list the recipe's own commands."""
     run = run or recipe.get("run", "runs/default")
     out: list[str] = []
     for part in parts:
@@ -98,8 +99,17 @@ def commands(recipe: dict, parts: list[str], run: str | None = None) -> list[str
                 )
             )
         elif part == "card":
-            logs = recipe.get("card", {}).get("logs", list(recipe["train"]["sources"].values()))
-            out.append(_module("card", ["--run", run, "--logs", *logs, "--out", "checkpoints/default"]))
+            card = recipe.get("card", {})
+            dest = card.get("out", "checkpoints/default")
+            if "grpo" in recipe:  # the post-trained checkpoint, with its initial model's card and its own figures
+                args = ["--post-trained", run, "--base", recipe["grpo"]["init"], "--out", dest]
+                args += ["--recipe", path] if path else []
+            else:
+                args = ["--run", run, "--logs", *card.get("logs", list(recipe["train"]["sources"].values()))]
+                args += ["--out", dest]
+            if limits := card.get("limitations"):
+                args += ["--limitations", limits]
+            out.append(_module("card", args))
         else:  # grpo
             g = recipe["grpo"]
             out.append(_module("dagger", ["--checkpoint", g["init"], "--out", g["states"], *g["states_args"]]))
@@ -123,8 +133,11 @@ def commands(recipe: dict, parts: list[str], run: str | None = None) -> list[str
 
 
 def whole(recipe: dict) -> list[str]:
-    """The parts ``all`` runs: a model from nothing (data to card), or a post-training run."""
-    return ["data", "train", "evaluate", "card"] if "train" in recipe else ["grpo"]
+    """The parts ``all`` runs: a model from nothing (data to card), or a post-training run (then its
+    evaluation and card where the recipe has them)."""
+    if "train" in recipe:
+        return ["data", "train", "evaluate", "card"]
+    return ["grpo", *[p for p in ("evaluate", "card") if p in recipe]]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -136,7 +149,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     recipe = load(args.recipe)
     parts = whole(recipe) if "all" in args.parts else args.parts
-    for cmd in commands(recipe, parts, args.run):
+    for cmd in commands(recipe, parts, args.run, args.recipe):
         if args.print:
             print(cmd)
             continue

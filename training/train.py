@@ -3,7 +3,7 @@
     python -m training.train --run runs/default --stage 1   # visual pretraining
     python -m training.train --run runs/default --stage 2   # joint vision + action
     python -m training.train --run runs/default --stage 3   # policy fine-tuning with LoRA
-    python -m training.train --run runs/default --stage all --out checkpoints/default
+    python -m training.train --run runs/default --stage all --out checkpoints/stage3
 
 Stage 1: world and world-policy tasks, actions teacher-forced, vision loss only.
 Stage 2: world, world-policy (now with its action loss) and policy tasks, every loss.

@@ -92,7 +92,7 @@ def test_every_recipe_command_is_one_its_module_takes(capsys):
     helps: dict[str, str] = {}
     for path in sorted((root / "recipes").glob("*.toml")):
         r = recipe.load(path)
-        for cmd in recipe.commands(r, recipe.whole(r)):
+        for cmd in recipe.commands(r, recipe.whole(r), path=str(path)):
             for piece in cmd.split(" && "):
                 argv = shlex.split(piece)
                 if argv[0] != "python":
@@ -109,7 +109,7 @@ def test_every_recipe_command_is_one_its_module_takes(capsys):
     makefile = (root / "Makefile").read_text()
     for part in ("data", "train", "evaluate"):
         assert re.search(rf"^{part}: .*\n\t\$\(PY\) -m training.recipe \$\(RECIPE\) {part}", makefile, re.M), part
-    assert "-m training.recipe $(GRPO_RECIPE) grpo" in makefile
+    assert "-m training.recipe $(GRPO_RECIPE) all" in makefile
 
 
 def test_mix_shares_are_named_by_source():
@@ -121,3 +121,34 @@ def test_mix_shares_are_named_by_source():
 
     with pytest.raises(ValueError, match="dagger"):
         mix_args({"dagger": 1}, sources)
+
+
+def test_a_post_trained_checkpoint_gets_its_initial_models_card_and_its_own_figures(tmp_path):
+    """card --post-trained: the run's weights under the initial model's card (data, its commands
+    first), the post-training's settings and the run's evaluation; the copy loads (its manifest
+    made anew) and carries MODEL_CARD.md."""
+    import json
+
+    from model_core import ModelConfig, build_model, load_checkpoint, save_checkpoint
+    from training import card as card_module
+
+    model = build_model(ModelConfig.from_name("test"), seed=0)
+    base_card = {"name": "base", "trained": True, "data": "logs; split by seed", "commands": ["python -m a"]}
+    save_checkpoint(model, tmp_path / "base", card=base_card)
+    run = tmp_path / "run"
+    post = {"method": "grpo", "steps": 3, "states_per_step": 2, "group": 4, "init": str(tmp_path / "base")}
+    save_checkpoint(model, run / "checkpoint", card={"name": "post", "post_training": post})
+    (run / "eval").mkdir()
+    (run / "eval" / "report.json").write_text(json.dumps({"split": "test", "scenes": 7}))
+    (tmp_path / "commands.json").write_text(json.dumps(["python -m training.grpo"]))
+    out = tmp_path / "default"
+    card_module.main(
+        ["--post-trained", str(run), "--base", str(tmp_path / "base"), "--out", str(out)]
+        + ["--commands", str(tmp_path / "commands.json")]
+    )
+    card = load_checkpoint(out).card
+    assert card["name"] == "post" and card["data"] == base_card["data"] and card["post_training"] == post
+    assert card["evaluation"] == {"split": "test", "scenes": 7}
+    assert card["commands"] == ["python -m a", "python -m training.grpo"]
+    text = (out / "MODEL_CARD.md").read_text()
+    assert "Post-training: GRPO" in text and "    python -m training.grpo" in text
