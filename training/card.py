@@ -37,7 +37,7 @@ def post_trained_card(run: Path, base: Path, commands: list[str]) -> dict:
     return {
         **base_card,
         "name": own.get("name", base_card.get("name")),
-        "post_training": own["post_training"],
+        "post_training": {**own["post_training"], "init": str(base)},  # the same model, where it now lies
         "evaluation": json.loads((run / "eval" / "report.json").read_text()),
         "commands": [*base_card.get("commands", []), *commands],
     }

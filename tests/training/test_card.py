@@ -147,7 +147,7 @@ def test_a_post_trained_checkpoint_gets_its_initial_models_card_and_its_own_figu
         + ["--commands", str(tmp_path / "commands.json")]
     )
     card = load_checkpoint(out).card
-    assert card["name"] == "post" and card["data"] == base_card["data"] and card["post_training"] == post
+    assert card["name"] == "post" and card["data"] == base_card["data"] and card["post_training"] == post  # init: base
     assert card["evaluation"] == {"split": "test", "scenes": 7}
     assert card["commands"] == ["python -m a", "python -m training.grpo"]
     text = (out / "MODEL_CARD.md").read_text()
