@@ -29,6 +29,15 @@ def recipe_commands(path: Path = DEFAULT_RECIPE) -> list[str]:
     return recipe.commands(r, recipe.whole(r), path=str(path.relative_to(ROOT) if path.is_absolute() else path))
 
 
+def card_evaluation(report: dict | None) -> dict | None:
+    """An evaluation report as a card holds it: every figure, without the closed loop's episode by
+    episode outcomes (they stay in the report; the card travels in config.json and /v1/model)."""
+    if not report or "closed_loop" not in report:
+        return report
+    closed = {k: {f: v for f, v in r.items() if f != "per_episode"} for k, r in report["closed_loop"].items()}
+    return {**report, "closed_loop": closed}
+
+
 def post_trained_card(run: Path, base: Path, commands: list[str]) -> dict:
     """The card of ``run``'s post-trained checkpoint: its initial model's card (data, its training,
     its commands first), the post-training's settings, and the evaluation of ``run/eval``."""
@@ -38,7 +47,7 @@ def post_trained_card(run: Path, base: Path, commands: list[str]) -> dict:
         **base_card,
         "name": own.get("name", base_card.get("name")),
         "post_training": {**own["post_training"], "init": str(base)},  # the same model, where it now lies
-        "evaluation": json.loads((run / "eval" / "report.json").read_text()),
+        "evaluation": card_evaluation(json.loads((run / "eval" / "report.json").read_text())),
         "commands": [*base_card.get("commands", []), *commands],
     }
 
@@ -142,7 +151,7 @@ def build_card(run: Path, logs: list[Path], commands: list[str]) -> dict:
         },
         "training_steps": {k: v["steps"] for k, v in train.items() if isinstance(v, dict) and "steps" in v},
         "vq_eval": read("vq_eval.json"),
-        "evaluation": read("eval/report.json"),
+        "evaluation": card_evaluation(read("eval/report.json")),
     }
 
 
@@ -340,7 +349,8 @@ def render(checkpoint: Path, closed_loop: Path | None, limitations: Path | None)
     raw = json.loads((checkpoint / "config.json").read_text())
     card = dict(raw["card"])
     if closed_loop is not None:
-        card["evaluation"] = {**card["evaluation"], "closed_loop": json.loads(closed_loop.read_text())["closed_loop"]}
+        report = card_evaluation(json.loads(closed_loop.read_text()))
+        card["evaluation"] = {**card["evaluation"], "closed_loop": report["closed_loop"]}
     if limitations is not None:
         card["limitations"] = json.loads(limitations.read_text())
     n = 0

@@ -139,7 +139,9 @@ def test_a_post_trained_checkpoint_gets_its_initial_models_card_and_its_own_figu
     post = {"method": "grpo", "steps": 3, "states_per_step": 2, "group": 4, "init": str(tmp_path / "base")}
     save_checkpoint(model, run / "checkpoint", card={"name": "post", "post_training": post})
     (run / "eval").mkdir()
-    (run / "eval" / "report.json").write_text(json.dumps({"split": "test", "scenes": 7}))
+    row = {"episodes": 1, "collision_rate": 1.0, "offroad_rate": 0.0, "progress_m": 9.0, "mean_speed": 9.0}
+    closed = {"model": {**row, "per_episode": {"merge": [{"collision": True}]}}}
+    (run / "eval" / "report.json").write_text(json.dumps({"split": "test", "scenes": 7, "closed_loop": closed}))
     (tmp_path / "commands.json").write_text(json.dumps(["python -m training.grpo"]))
     out = tmp_path / "default"
     card_module.main(
@@ -148,7 +150,8 @@ def test_a_post_trained_checkpoint_gets_its_initial_models_card_and_its_own_figu
     )
     card = load_checkpoint(out).card
     assert card["name"] == "post" and card["data"] == base_card["data"] and card["post_training"] == post  # init: base
-    assert card["evaluation"] == {"split": "test", "scenes": 7}
+    # every figure, not the episode by episode outcomes
+    assert card["evaluation"] == {"split": "test", "scenes": 7, "closed_loop": {"model": row}}
     assert card["commands"] == ["python -m a", "python -m training.grpo"]
     text = (out / "MODEL_CARD.md").read_text()
     assert "Post-training: GRPO" in text and "    python -m training.grpo" in text
