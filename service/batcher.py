@@ -81,7 +81,6 @@ class Batcher:
         self.pending: set[asyncio.Future] = set()  # every submitted item's future until answered
         self.idle_trim_s = idle_trim_s  # 0: never trim
         self.last_batch_end, self.trimmed = time.monotonic(), True
-        self.trims = 0
 
     def start(self) -> None:
         for kind in KINDS:
@@ -153,7 +152,6 @@ class Batcher:
             if not self.trimmed and self.idle() and time.monotonic() - self.last_batch_end >= self.idle_trim_s:
                 self.trimmed = True
                 await loop.run_in_executor(self.executor, release_memory)
-                self.trims += 1
 
     async def _collect(self, kind: str) -> None:
         q = self.queues[kind]

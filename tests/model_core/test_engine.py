@@ -181,10 +181,10 @@ def test_world_model_passes_give_the_same_answers_and_can_be_stopped(engine, tes
     opts = [EditOptions(seed=3, rounds=2), EditOptions(seed=5)]
     whole = engine.surprise(scenes, fact, cfs, opts)
     futures = engine.imagine(scenes, [None, None], opts, decode=False)
-    asked = []
+    asked: list[int] = []
     try:
         engine.pass_rows = 2
-        parts = engine.surprise(scenes, fact, cfs, opts, cancelled=lambda: asked.append(1) and False)
+        parts = engine.surprise(scenes, fact, cfs, opts)
         futures_parts = engine.imagine(scenes, [None, None], opts, decode=False)
         calls = []
         with pytest.raises(Abandoned):  # one round a pass: the second question comes between passes
@@ -196,14 +196,17 @@ def test_world_model_passes_give_the_same_answers_and_can_be_stopped(engine, tes
                 cancelled=lambda: calls.append(1) or len(calls) > 1,
             )
         assert len(calls) == 2
+        # 5 rows (the factual and 4 offsets) in passes of 2, one round each: 3 passes' rounds, 2 between
+        engine.surprise(
+            scenes[:1], fact[:1], cfs[:1], [EditOptions(rounds=1)], cancelled=lambda: asked.append(1) and False
+        )
     finally:
         engine.pass_rows = None
     for a, b in zip(whole, parts, strict=True):
         assert np.allclose(a.per_frame, b.per_frame, atol=1e-6)
     for a, b in zip(futures, futures_parts, strict=True):
         assert np.array_equal(a.future_tokens, b.future_tokens)
-    # 7 unique rows in passes of 2: 4 passes, every round and every pass after the first asked
-    assert len(asked) >= 4 + 3
+    assert len(asked) == 3 + 2
 
 
 @pytest.mark.parametrize(
