@@ -312,6 +312,21 @@ def markdown(card: dict, config: dict | None = None, n_parameters: int | None = 
             f"{cs['ratio']:.2f} (1: same path; {cs['ratio_same_sideways_acceleration']:.2f}: same sideways "
             "acceleration) |"
         )
+    if de := ev.get("decisions"):
+        brake = (
+            f"; braking decisions (mean {de['braking_decision_accel']:.1f} m/s^2): plans "
+            f"{de['braking_plan_accel']:.2f}, "
+            f"{_pct(de['braking_plans_share'])} of them braking"
+            if de.get("braking_decisions")
+            else ""
+        )
+        probes.append(
+            f"| decision following ({de['scenes']} scenes x top-{de['top_d']} decisions forced, at 4 s) | plans "
+            f"spread {de['plan_spread_4s_m']:.1f} m where the decisions ask {de['reachable_spread_4s_m']:.1f} m "
+            f"within the grid (coarse {de['coarse_spread_4s_m']:.1f} m); following error "
+            f"{de['following_error_4s_m']:.1f} m; plan to its decision's coarse end point "
+            f"{de['to_own_coarse_4s_m']:.1f} m, to the argmax plan {de['to_argmax_plan_4s_m']:.1f} m{brake} |"
+        )
     if probes:
         lines += ["", "World model, surprise and response probes:", "", "| probe | result |", "|---|---|", *probes]
     if card.get("limitations"):

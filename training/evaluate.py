@@ -19,10 +19,12 @@ tables printed, JSON and PNG plots written.
 - braking response: the plans' mean acceleration against the log's where the log brakes;
 - curve speed: the scenes in curves planned again with 70% of the car's velocity in the ego state
   (frames as they are), the plans' curvature against the one at its speed (1: the same path,
-  slower; 2: the same sideways acceleration).
+  slower; 2: the same sideways acceleration);
+- decisions: 40 scenes planned under each of their top-16 decisions forced, the plans' spread and
+  following error at 4 s against what those decisions ask for (``probes.decision_following``).
 Everything goes through the engine's public calls, pixels through the checkpoint's tokenizer.
 To screen checkpoints closed loop: ``--split val --skip open_loop schedulers world surprise lane_response
-braking curve_speed --policies model --closed-loop-seeds 20``.
+braking curve_speed decisions --policies model --closed-loop-seeds 20``.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ from model_core import Actions, EditOptions, LateralShift, PlanOptions, load_che
 from .closed_loop import closed_loop
 from .eval_scenes import plan_all, test_scenes, to_scene
 from .logs import split_seeds
-from .probes import braking_response, curve_speed_response, lane_response
+from .probes import braking_response, curve_speed_response, decision_following, lane_response
 from .scoring import ScoringScene, score
 from .sim.driver import POLICIES, resized
 
@@ -57,7 +59,17 @@ SCHEDULER_TABLE = [
     ("replace_js_freeze", 6),
 ]
 HORIZONS = (1, 2, 3, 4)
-SECTIONS = ("open_loop", "closed_loop", "schedulers", "world", "surprise", "lane_response", "braking", "curve_speed")
+SECTIONS = (
+    "open_loop",
+    "closed_loop",
+    "schedulers",
+    "world",
+    "surprise",
+    "lane_response",
+    "braking",
+    "curve_speed",
+    "decisions",
+)
 OFFSETS = (-6.0, -4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0, 6.0)
 
 
@@ -215,16 +227,7 @@ def main(argv=None) -> None:
         "--skip",
         nargs="*",
         default=[],
-        choices=[
-            "open_loop",
-            "closed_loop",
-            "schedulers",
-            "world",
-            "surprise",
-            "lane_response",
-            "braking",
-            "curve_speed",
-        ],
+        choices=SECTIONS,
     )
     ap.add_argument(
         "--policies",
@@ -270,6 +273,9 @@ def main(argv=None) -> None:
     if "curve_speed" not in args.skip:
         report["curve_speed"] = curve_speed_response(engine, data)
         print("curve speed response:", {k: v for k, v in report["curve_speed"].items() if k != "by_scenario"})
+    if "decisions" not in args.skip:
+        report["decisions"] = decision_following(engine, [to_scene(ep, rec) for ep, rec in small])
+        print("decision following:", report["decisions"])
     if "closed_loop" not in args.skip:
         report["closed_loop"] = closed_loop(
             engine, args.closed_loop_seeds, args.split, args.policies, args.checkpoint, args.workers

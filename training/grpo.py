@@ -33,12 +33,15 @@ does, and keep the reference in the KL term), minus beta KL to the frozen initia
 
 Decisions that steer. The stage-3 model ignores its decision token: its decision labels (the best
 coarse trajectory by PDMS) follow from the context, and the actions' target is the log whatever
-the decision, so nothing in training asks the actions to read it (forced decisions move the plans'
-4 s end points by about 1 m where their coarse trajectories spread 11 m). Here each state's
-decisions also get a decision-following term (``--follow``): the actions under a forced decision
-from the top-D, from a corrupted input as in training, against that decision's coarse trajectory
-(its path primitive driven at its speed profile, ``DecisionVocabulary.trajectories``). The first
-``--follow-steps`` steps train this term alone, so that decision-level groups differ from the start.
+the decision, so nothing in training asks the actions to read it (forced top-16 decisions move the
+plans' 4 s end points by about 1.5 m where what those decisions ask for within the action grid
+spreads 10 m). Here each state's decisions also get a decision-following term (``--follow``): the
+actions under a forced decision from the top-D, from a corrupted input as in training, against
+decision-consistent targets (``follow_targets``): the policy's own argmax plan shifted by the
+difference between the forced decision's coarse controls and its argmax decision's. The served
+plan stays the policy's own; another decision moves it by as much as the two skeletons differ, so
+that decision-level groups explore arcs and speed profiles and the decision's clipped surrogate
+can choose among them. The first ``--follow-steps`` steps train this term alone.
 
 LoRA (rank 16, the heads trainable) on the initial weights, bf16 autocast, AdamW, seeded and
 resumable (``<run>/grpo_state.pt``). Curves in ``<run>/grpo.jsonl`` (reward, advantage spread, KL,
@@ -209,7 +212,8 @@ class PostTrainer:
         if following:
             with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
                 dprobs = self._decision_probs(frames, ego, nav)
-            pairs, follow_t = self._follow_rows(states, dprobs)
+                base = self.engine.plan([s.scene for s in states], PlanOptions(rounds=c.rounds))
+            pairs, follow_t = self._follow_rows(states, dprobs, [r.samples[0] for r in base])
             fb = Batch(frames[pairs[:, 0]], ego[pairs[:, 0]], nav[pairs[:, 0]], pairs[:, 1], follow_t.argmax(-1))
         if self.step < c.follow_steps:
             with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -266,16 +270,17 @@ class PostTrainer:
         h = self.model.hidden(x, L.positions()[:, :end], L.mask()[:end, :end])
         return torch.softmax(self.model.logits(self.model.decision_head, h[:, -1]), -1).float()
 
-    def _follow_rows(self, states: list[State], dprobs: Tensor) -> tuple[Tensor, Tensor]:
+    def _follow_rows(self, states: list[State], dprobs: Tensor, base: list) -> tuple[Tensor, Tensor]:
         """(state, decision) rows for the decision-following term: ``follow_decisions`` decisions
-        per state drawn from its top-D without replacement, and their targets."""
+        per state drawn from its top-D without replacement, and their decision-consistent targets
+        around the policy's own argmax plan ``base`` (``follow_targets``)."""
         c = self.c
         rows, targets = [], []
-        for i, s in enumerate(states):
+        for i, (s, b) in enumerate(zip(states, base, strict=True)):
             top = torch.topk(dprobs[i], c.top_d).indices
             pick = top[torch.randperm(c.top_d, generator=self.gen)[: c.follow_decisions]].tolist()
             rows += [(i, d) for d in pick]
-            targets.append(follow_targets(self.engine, s.velocity, pick))
+            targets.append(follow_targets(self.engine, s.velocity, pick, b.accelerations, b.decision_index))
         return torch.tensor(rows), torch.cat(targets)
 
     # -- evaluation and export

@@ -6,7 +6,7 @@ beta KL(pi^k || pi^k_ref), the KL by the k3 estimator per action token and for t
 estimator of the action tokens' log-probability (d1, Zhao et al.: the sampled tokens with a causal
 suffix replaced by uniform noise, scored in one forward pass of the policy sequence), the
 decision's log-probability at the decision query, and the decision-following loss (the actions
-under a forced decision against that decision's coarse trajectory). ``training.grpo`` runs them.
+under a forced decision against decision-consistent targets, ``follow_targets``). ``training.grpo`` runs them.
 """
 
 from __future__ import annotations
@@ -134,11 +134,21 @@ def grpo_loss(
     return -objective.mean(), parts
 
 
-def follow_targets(engine: WorldActionModel, velocity: np.ndarray, decisions: list[int]) -> Tensor:
-    """The controls of ``decisions``' coarse trajectories at this speed (``DecisionVocabulary.
-    accelerations``, clipped to the action grid) as dense action-token targets (n, 40, V)."""
-    acc = engine.decisions.accelerations(float(np.hypot(*velocity)))[decisions]
-    return engine.tokenizer.dense_labels(torch.from_numpy(acc)).float()
+def follow_targets(
+    engine: WorldActionModel, velocity: np.ndarray, decisions: list[int], base: np.ndarray, base_decision: int
+) -> Tensor:
+    """Decision-consistent action-token targets (n, 40, V) of ``decisions`` at one state: the
+    controls ``base`` (40, 2) of a plan made under ``base_decision`` (the policy's own argmax
+    plan), shifted by the difference between each decision's coarse controls and the base
+    decision's, a_t(d) = a_t(base) + a_t(d) - a_t(base_decision). A tighter arc or a harder brake
+    moves the plan by as much as the two skeletons differ, the refinement the context gave the
+    base plan kept; the base decision's own target is the base plan. The coarse controls alone
+    are no target: the decision head's top-D holds arcs far too tight for the speed (a 15 m
+    radius at 17 m/s asks 19 m/s^2 sideways; the grid stops at ``accel_max``). Coarse controls:
+    ``DecisionVocabulary.accelerations``; clipped to the action grid by ``dense_labels``."""
+    acc = engine.decisions.accelerations(float(np.hypot(*velocity)))
+    target = np.asarray(base, dtype=np.float64)[None] + acc[decisions] - acc[base_decision][None]
+    return engine.tokenizer.dense_labels(torch.from_numpy(target)).float()
 
 
 def follow_loss(model, layout, b: Batch, targets: Tensor, gen: torch.Generator) -> Tensor:

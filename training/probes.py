@@ -8,8 +8,10 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from model_core import PlanOptions
+from model_core import PlanOptions, inputs
+from model_core.policy import decision_prefix
 
 from .common import BRAKE_MPS2
 from .eval_scenes import plan_all, test_scenes, to_scene
@@ -159,4 +161,76 @@ def curve_speed_response(engine, data, slower: float = 0.7, min_curvature: float
         "model_ay": ay_fast,
         "model_ay_slower": ay_slow,
         "by_scenario": dict(sorted(Counter(ep.meta["scenario"] for ep, _ in curves).items())),
+    }
+
+
+# ----------------------------------------------------------------------------- decision following
+def reachable_trajectories(engine, speed: float) -> np.ndarray:
+    """What every decision asks for within the action grid (size, 40, 3): its coarse controls
+    (``DecisionVocabulary.accelerations``) clipped to [-accel_max, accel_max] and integrated, as
+    a plan's tokens are. The coarse trajectory itself can lie far outside (a 15 m radius at
+    17 m/s needs 19 m/s^2 sideways)."""
+    tok = engine.tokenizer
+    acc = torch.from_numpy(engine.decisions.accelerations(speed)).clamp(-tok.accel_max, tok.accel_max)
+    vel = torch.tensor([[speed, 0.0]], dtype=torch.float64).expand(len(acc), 2)
+    return tok.integrate(acc, vel).numpy()
+
+
+def decision_following(engine, scenes, top_d: int = 16, brake_mps2: float = 2.0, batch: int = 32) -> dict:
+    """Do the plans follow the decision they are given? Every scene is planned under each of its
+    top-D decisions (by the model's own p(D | C)) forced through ``PlanOptions(decision=)``, and
+    once as served (the argmax). Reported, at 4 s over the forced plans: the spread of their end
+    points (mean distance from their mean, per scene) against the spread of what those decisions
+    ask for within the action grid (``reachable_trajectories``) and of their coarse trajectories;
+    the following error, how far a plan's offset from the argmax plan is from its decision's
+    offset from the argmax decision (both reachable); the mean distance of a plan to its
+    decision's reachable and coarse trajectories and to the argmax plan; and for the forced
+    decisions that brake at least ``brake_mps2``, their plans' mean longitudinal acceleration
+    over 4 s against the decisions' own and the share of those plans that brake (mean a_x below
+    -BRAKE_MPS2). A policy that ignores its decisions has a plan spread near 0 and a following
+    error near the reachable spread."""
+    vocab = engine.decisions
+    with torch.inference_mode():
+        _, _, dprobs = decision_prefix(engine, engine.policy_layout, inputs.context(engine, scenes), use_cache=False)
+    tops = [vocab.top_d(p.float().cpu().numpy(), top_d) for p in dprobs]
+    jobs = [(i, int(d)) for i, top in enumerate(tops) for d in top] + [(i, None) for i in range(len(scenes))]
+    plans = []
+    for k in range(0, len(jobs), batch):
+        part = jobs[k : k + batch]
+        opts = [PlanOptions(rounds=3) if d is None else PlanOptions(rounds=3, decision=d) for _, d in part]
+        plans += [r.samples[0] for r in engine.plan([scenes[i] for i, _ in part], opts)]
+    forced, served = plans[: -len(scenes)], plans[-len(scenes) :]
+    S, D = len(scenes), top_d
+    end = np.stack([p.poses[-1, :2] for p in forced]).reshape(S, D, 2)
+    ax = np.array([p.accelerations[:, 0].mean() for p in forced]).reshape(S, D)
+    speeds = [float(np.hypot(*sc.velocity)) for sc in scenes]
+    reach_all = [reachable_trajectories(engine, v)[:, -1, :2] for v in speeds]
+    reach = np.stack([r[top] for r, top in zip(reach_all, tops, strict=True)])
+    coarse = np.stack([vocab.trajectories(v)[top][:, -1, :2] for v, top in zip(speeds, tops, strict=True)])
+    arg_end = np.stack([p.poses[-1, :2] for p in served])[:, None]
+    arg_reach = np.stack([r[p.decision_index] for r, p in zip(reach_all, served, strict=True)])[:, None]
+    decision_ax = np.stack([vocab.longitudinal_accels[top % vocab.n_lon] for top in tops])
+
+    def spread(points: np.ndarray) -> float:
+        return float(np.linalg.norm(points - points.mean(1, keepdims=True), axis=-1).mean())
+
+    def dist(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.linalg.norm(a - b, axis=-1).mean())
+
+    brakes = decision_ax <= -brake_mps2
+    return {
+        "scenes": S,
+        "top_d": D,
+        "plan_spread_4s_m": spread(end),
+        "reachable_spread_4s_m": spread(reach),
+        "coarse_spread_4s_m": spread(coarse),
+        "following_error_4s_m": dist(end - arg_end, reach - arg_reach),
+        "to_own_reachable_4s_m": dist(end, reach),
+        "to_own_coarse_4s_m": dist(end, coarse),
+        "to_argmax_plan_4s_m": dist(end, arg_end),
+        "braking_decisions": int(brakes.sum()),
+        "braking_decision_accel": float(decision_ax[brakes].mean()) if brakes.any() else None,
+        "braking_plan_accel": float(ax[brakes].mean()) if brakes.any() else None,
+        "braking_plans_share": float((ax[brakes] < -BRAKE_MPS2).mean()) if brakes.any() else None,
+        "accel_slope": float(np.polyfit(decision_ax.ravel(), ax.ravel(), 1)[0]),
     }

@@ -17,7 +17,20 @@ def test_the_card_has_the_model_card_sections_and_rounded_tables():
         "commands": ["python -m training.collect"],
         "training_steps": {"stage1": 3},
         "training_seconds": {"stage1": 120},
-        "evaluation": {"closed_loop": {p: {**row, "by_scenario": by} for p in ("model", "constant_velocity")}},
+        "evaluation": {
+            "closed_loop": {p: {**row, "by_scenario": by} for p in ("model", "constant_velocity")},
+            "decisions": {
+                "scenes": 40,
+                "top_d": 16,
+                "plan_spread_4s_m": 9.04,
+                "reachable_spread_4s_m": 10.1,
+                "coarse_spread_4s_m": 20.0,
+                "following_error_4s_m": 2.26,
+                "to_own_coarse_4s_m": 15.0,
+                "to_argmax_plan_4s_m": 11.0,
+                "braking_decisions": 0,
+            },
+        },
         "limitations": ["it collides"],
     }
     text = markdown(card, ModelConfig.from_name("test").to_dict(), 1_234_567)
@@ -37,6 +50,10 @@ def test_the_card_has_the_model_card_sections_and_rounded_tables():
     assert "| model | 50% | 0% | 50% | 10.0 |" in text and "| constant velocity | 50% | 0% | 50% | 10.0 |" in text
     assert "| scenario | model | constant velocity |" in text
     assert "| merge | 100% / 0% | 100% / 0% |" in text and "| racetrack | 50% / 100% | 50% / 100% |" in text
+    assert (
+        "plans spread 9.0 m where the decisions ask 10.1 m within the grid (coarse 20.0 m); following error 2.3 m"
+        in text
+    )
     assert "- it collides" in text and text.rstrip().endswith("</details>")
     assert text.index("    python -m training.collect") > text.index("## Reproduce")
 

@@ -121,7 +121,8 @@ def test_a_toy_reward_moves_the_sampled_plans(checkpoint):
 
 def test_the_follow_term_makes_forced_decisions_steer(checkpoint):
     """The decision-following term alone: plans under forced decisions (hard right braking to hard
-    left accelerating) move toward those decisions' coarse trajectories."""
+    left accelerating) come nearer their decision-consistent targets, the served plan shifted by
+    the difference between the forced decision's coarse controls and the served decision's."""
     cfg = ModelConfig.from_name("test")
     c = grpo.GRPOConfig(steps=40, follow_steps=40, top_d=4, follow_decisions=4, lr=1e-2, warmup=1)
     trainer = grpo.PostTrainer(checkpoint, c)
@@ -130,20 +131,43 @@ def test_the_follow_term_makes_forced_decisions_steer(checkpoint):
     fixed[decisions] = torch.tensor([0.4, 0.3, 0.2, 0.1])
     trainer._decision_probs = lambda frames, ego, nav: fixed.expand(len(frames), -1)  # these are the top-D
     states = toy_states(cfg)
+    tok = trainer.engine.tokenizer
 
     def distance() -> float:
         errs = []
         for s in states:
-            res = trainer.engine.plan([s.scene] * 4, [PlanOptions(rounds=2, decision=d) for d in decisions])
-            coarse = trainer.engine.decisions.trajectories(float(np.hypot(*s.velocity)))
-            ends = [(r.samples[0].poses[-1, :2], coarse[d][-1, :2]) for r, d in zip(res, decisions, strict=True)]
-            errs += [np.linalg.norm(a - b) for a, b in ends]
+            opts = [PlanOptions(rounds=c.rounds, decision=d) for d in decisions] + [PlanOptions(rounds=c.rounds)]
+            res = [r.samples[0] for r in trainer.engine.plan([s.scene] * 5, opts)]
+            served = res[-1]
+            targets = objective.follow_targets(
+                trainer.engine, s.velocity, decisions, served.accelerations, served.decision_index
+            )
+            vel = torch.tensor(s.velocity, dtype=torch.float64).expand(len(decisions), 2)
+            want = tok.integrate(targets.double() @ tok.prototypes, vel).numpy()[:, -1, :2]
+            errs += [np.linalg.norm(r.poses[-1, :2] - w) for r, w in zip(res, want, strict=False)]
         return float(np.mean(errs))
 
     before = distance()
     for _ in range(c.steps):
         trainer.train_step(states)
-    assert distance() < 0.85 * before
+    assert distance() < 0.7 * before
+
+
+def test_follow_targets_shift_the_served_plan_by_the_decisions_difference():
+    """Decision-consistent targets: the base decision's target is the base plan; another decision
+    adds the difference of the two decisions' coarse controls (clipped to the grid)."""
+    cfg = ModelConfig.from_name("test")
+    engine = WorldActionModel(build_model(cfg, seed=0))
+    v = np.array([10.0, 0.0])
+    base = np.stack([np.full(40, -0.5), np.full(40, 0.3)], axis=-1)
+    acc = engine.decisions.accelerations(10.0)
+    hold, brake = 0 * 20 + 13, 0 * 20 + 6  # the hardest right arc at two speed profiles
+    keep_hold = 10 * 20 + 13
+    t = objective.follow_targets(engine, v, [keep_hold, brake], base, keep_hold).double() @ engine.tokenizer.prototypes
+    assert torch.allclose(t[0], torch.from_numpy(base), atol=1e-9)
+    want = np.clip(base + acc[brake] - acc[keep_hold], -cfg.accel_max, cfg.accel_max)
+    assert torch.allclose(t[1], torch.from_numpy(want), atol=1e-9)
+    assert acc[hold][0, 1] < 0 and t[1][:, 0].mean() < base[:, 0].mean() - 1.0  # brakes harder
 
 
 def test_resuming_continues_the_same_run(checkpoint, tmp_path):
