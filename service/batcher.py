@@ -4,7 +4,9 @@ Each kind has a bounded queue. A collector takes the first waiting item and ever
 behind it, up to ``max_batch_size`` items and ``max_batch_rows`` model sequences (a surprise with
 32 counterfactuals is 33 rows, so heavy requests are not batched into one slower than running them
 apart). While the model thread is busy it also waits up to ``max_wait_ms`` for more; while it is
-idle it starts at once, so a lone request pays no batching delay. It drops items whose caller has
+idle it starts at once, so a lone request pays no batching delay, unless the last batch of its
+kind held more items and ended within ``max_wait_ms`` (callers coming back: it waits for as many,
+at most ``max_wait_ms``). It drops items whose caller has
 gone or whose deadline has passed (answering them) and runs the batch on the single model thread
 (``ModelThread``): plans before imagined futures before surprises, and a running batch yields to the
 more urgent ones waiting between its editing rounds and its passes (the engine's ``pass_rows``), so
@@ -81,6 +83,7 @@ class Batcher:
         self.pending: set[asyncio.Future] = set()  # every submitted item's future until answered
         self.idle_trim_s = idle_trim_s  # 0: never trim
         self.last_batch_end, self.trimmed = time.monotonic(), True
+        self.last_batch: dict[str, tuple[int, float]] = {}  # per kind, (items, when it ended)
 
     def start(self) -> None:
         for kind in KINDS:
@@ -142,6 +145,14 @@ class Batcher:
 
         return between
 
+    def _coming_back(self, kind: str, collected: int) -> bool:
+        """Whether more callers are likely on their way although the model is idle: the last batch
+        of this kind held more items than collected so far and ended within ``max_wait_ms``, as a
+        closed loop's callers come back one after another once their answers went out. Without
+        this wait the first caller back would start a batch of one and the others the next."""
+        size, ended = self.last_batch.get(kind, (0, 0.0))
+        return collected < size and time.monotonic() - ended < self.max_wait_s
+
     def idle(self) -> bool:
         return self.running == 0 and not self.held and all(q.empty() for q in self.queues.values())
 
@@ -172,8 +183,8 @@ class Batcher:
                     rows += e.item.rows
                     continue
                 left = end - time.monotonic()
-                if left <= 0 or self.running == 0:  # an idle model: waiting would only add latency
-                    break
+                if left <= 0 or (self.running == 0 and not self._coming_back(kind, len(batch))):
+                    break  # an idle model and nobody expected: waiting would only add latency
                 # wait on an event, not on q.get(): a cancelled get could drop an item
                 self.arrived[kind].clear()
                 try:
@@ -205,6 +216,7 @@ class Batcher:
                 self.running -= 1
                 self.last_batch_end, self.trimmed = time.monotonic(), False
             compute = time.monotonic() - started
+            self.last_batch[kind] = (len(live), self.last_batch_end)
             self.batch_seconds = 0.8 * self.batch_seconds + 0.2 * compute
             for e, r in zip(live, results, strict=True):
                 if e.future.done():

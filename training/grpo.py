@@ -37,9 +37,11 @@ the decision, so nothing in training asks the actions to read it (forced top-16 
 plans' 4 s end points by about 1.5 m where what those decisions ask for within the action grid
 spreads 10 m). Here each state's decisions also get a decision-following term (``--follow``): the
 actions under a forced decision from the top-D, from a corrupted input as in training, against
-decision-consistent targets (``follow_targets``): the policy's own argmax plan shifted by the
-difference between the forced decision's coarse controls and its argmax decision's. The served
-plan stays the policy's own; another decision moves it by as much as the two skeletons differ, so
+decision-consistent targets (``follow_targets``): the reference's argmax plan shifted by the
+difference between the forced decision's coarse controls and the reference's argmax decision's
+(that decision always among the rows, its target the plan itself: an anchor, where a base taken
+from the moving policy drifts, 0.66 -> 0.28 held-out reward in 20 steps). Another decision moves
+the plan by as much as the two skeletons differ, so
 that decision-level groups explore arcs and speed profiles and the decision's clipped surrogate
 can choose among them. The first ``--follow-steps`` steps train this term alone.
 
@@ -62,7 +64,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import Tensor
+import torch.nn.functional as F
+from torch import Tensor, nn
 
 from model_core import PlanOptions, WorldActionModel, save_checkpoint
 from model_core.checkpoint import load_model
@@ -109,6 +112,8 @@ class GRPOConfig:
     refresh_episodes: int = 1  # per scenario
     expert: bool = False  # the expert's plan replaces a group's last sample (an off-policy candidate)
     estimator_full: float = 0.0  # share of the estimator's rows with every action token corrupted
+    decision_factors: bool = False  # learn a vector per path primitive and per speed profile (``DecisionEmbedding``)
+    decision_factors_lr: float = 10.0  # their learning rate, times ``lr``
 
 
 # ----------------------------------------------------------------------------- sampling and reward
@@ -169,10 +174,20 @@ class PostTrainer:
         # the decision's own embedding learns too: the stage-3 actions never read it, and LoRA
         # alone has to find one key among the context's hundreds
         self.model.decision_embed.weight.requires_grad_(True)
+        groups = []
+        if c.decision_factors:
+            self.model.decision_embed = DecisionEmbedding(self.model.decision_embed, self.cfg)
+            factors = [self.model.decision_embed.lateral, self.model.decision_embed.longitudinal]
+            groups.append({"params": factors, "scale": c.decision_factors_lr})
         self.params = [p for p in self.model.parameters() if p.requires_grad]
-        self.opt = torch.optim.AdamW(self.params, lr=c.lr, betas=(0.9, 0.95), weight_decay=0.0)
+        rest = [p for p in self.params if not any(p is f for g in groups for f in g["params"])]
+        self.opt = torch.optim.AdamW(
+            [{"params": rest, "scale": 1.0}, *groups], lr=c.lr, betas=(0.9, 0.95), weight_decay=0.0
+        )
         self.layout = policy_layout(self.cfg)
         self.engine = WorldActionModel(self.model)  # samples with the current weights
+        self.ref_engine = WorldActionModel(self.ref)
+        self.reference_plans: dict[str, object] = {}  # state name -> the reference's argmax plan
         self.gen = torch.Generator().manual_seed(c.seed)
         self.step = 0
         self.last_rewards: Tensor | None = None  # (S, G) of the last step's groups
@@ -205,19 +220,22 @@ class PostTrainer:
         c, n = self.c, len(states)
         lr = cosine_lr(self.step, c.steps, c.lr, c.warmup)
         for g in self.opt.param_groups:
-            g["lr"] = lr
+            g["lr"] = lr * g["scale"]
         frames, ego, nav = scene_tensors([s.scene for s in states], self.cfg)
         log: dict[str, float] = {"lr": lr}
         following = c.follow > 0 or self.step < c.follow_steps
         if following:
             with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
                 dprobs = self._decision_probs(frames, ego, nav)
-                base = self.engine.plan([s.scene for s in states], PlanOptions(rounds=c.rounds))
-            pairs, follow_t = self._follow_rows(states, dprobs, [r.samples[0] for r in base])
+                ref_dprobs = self._decision_probs(frames, ego, nav, self.ref).clone()  # out of inference mode
+            pairs, follow_t = self._follow_rows(states, dprobs)
             fb = Batch(frames[pairs[:, 0]], ego[pairs[:, 0]], nav[pairs[:, 0]], pairs[:, 1], follow_t.argmax(-1))
+            # the decision held at the reference's while the follow term runs alone; GRPO's own terms after
+            anchor = ref_dprobs[pairs[:, 0]] if self.step < c.follow_steps else None
+            follow = partial(follow_loss, self.model, self.layout, fb, follow_t, self.gen, anchor)
         if self.step < c.follow_steps:
             with torch.autocast("cpu", dtype=torch.bfloat16):
-                fl = follow_loss(self.model, self.layout, fb, follow_t, self.gen)
+                fl = follow()
             self._update(c.follow * fl)
             self.step += 1
             return {**log, "follow": fl.item()}
@@ -238,7 +256,7 @@ class PostTrainer:
                 cur = policy_logprobs(self.model, self.layout, b, inputs)
                 loss, parts = grpo_loss(cur, old, ref, mask, adv, c.clip, c.kl)
                 if c.follow > 0:
-                    fl = follow_loss(self.model, self.layout, fb, follow_t, self.gen)
+                    fl = follow()
                     loss = loss + c.follow * fl
                     parts["follow"] = fl.item()
             self._update(loss)
@@ -260,28 +278,38 @@ class PostTrainer:
         torch.nn.utils.clip_grad_norm_(self.params, 1.0)
         self.opt.step()
 
-    def _decision_probs(self, frames: Tensor, ego: Tensor, nav: Tensor) -> Tensor:
-        """p(D | C) (S, n_decisions) of the current policy."""
-        L = self.layout
+    def _decision_probs(self, frames: Tensor, ego: Tensor, nav: Tensor, model=None) -> Tensor:
+        """p(D | C) (S, n_decisions) of the current policy (or of ``model``)."""
+        L, m = self.layout, model or self.model
         p = context_payloads("policy", frames, ego, nav)
         p["decision_query"] = torch.full((len(frames), 1), int(Special.DECISION_QUERY))
-        x = self.model.embed_segments(L, p, "task", "decision_query")
+        x = m.embed_segments(L, p, "task", "decision_query")
         end = L.end_of("decision_query")
-        h = self.model.hidden(x, L.positions()[:, :end], L.mask()[:end, :end])
-        return torch.softmax(self.model.logits(self.model.decision_head, h[:, -1]), -1).float()
+        h = m.hidden(x, L.positions()[:, :end], L.mask()[:end, :end])
+        return torch.softmax(m.logits(m.decision_head, h[:, -1]), -1).float()
 
-    def _follow_rows(self, states: list[State], dprobs: Tensor, base: list) -> tuple[Tensor, Tensor]:
-        """(state, decision) rows for the decision-following term: ``follow_decisions`` decisions
-        per state drawn from its top-D without replacement, and their decision-consistent targets
-        around the policy's own argmax plan ``base`` (``follow_targets``)."""
+    def _follow_rows(self, states: list[State], dprobs: Tensor) -> tuple[Tensor, Tensor]:
+        """(state, decision) rows for the decision-following term: the reference's argmax decision
+        and ``follow_decisions - 1`` others drawn from the policy's top-D, with their
+        decision-consistent targets around the reference's argmax plan (``follow_targets``)."""
         c = self.c
         rows, targets = [], []
-        for i, (s, b) in enumerate(zip(states, base, strict=True)):
-            top = torch.topk(dprobs[i], c.top_d).indices
-            pick = top[torch.randperm(c.top_d, generator=self.gen)[: c.follow_decisions]].tolist()
+        for i, s in enumerate(states):
+            base = self._reference_plan(s)
+            top = [d for d in torch.topk(dprobs[i], c.top_d).indices.tolist() if d != base.decision_index]
+            order = torch.randperm(len(top), generator=self.gen)[: c.follow_decisions - 1].tolist()
+            pick = [base.decision_index, *(top[k] for k in order)]
             rows += [(i, d) for d in pick]
-            targets.append(follow_targets(self.engine, s.velocity, pick, b.accelerations, b.decision_index))
+            targets.append(follow_targets(self.engine, s.velocity, pick, base.accelerations, base.decision_index))
         return torch.tensor(rows), torch.cat(targets)
+
+    def _reference_plan(self, s: State):
+        """The frozen reference's argmax plan of a state, as served (made once per state)."""
+        if s.name not in self.reference_plans:
+            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+                result = self.ref_engine.plan([s.scene], PlanOptions(rounds=self.c.rounds))[0]
+            self.reference_plans[s.name] = result.samples[0]
+        return self.reference_plans[s.name]
 
     # -- evaluation and export
     def held_out_reward(self, states: list[State]) -> float:
@@ -294,6 +322,9 @@ class PostTrainer:
     def export(self, out: Path, card: dict) -> Path:
         """The post-trained checkpoint: the initial weights and the LoRA adapter (merged at load), bf16."""
         adapter = remove_lora(self.model, self.wrapped)
+        trained_embed = self.model.decision_embed
+        if isinstance(trained_embed, DecisionEmbedding):
+            self.model.decision_embed = trained_embed.materialise()
         try:
             return save_checkpoint(
                 self.model,
@@ -305,6 +336,33 @@ class PostTrainer:
             )
         finally:
             self.wrapped = add_lora_back(self.model, self.wrapped)
+            self.model.decision_embed = trained_embed
+
+
+class DecisionEmbedding(nn.Module):
+    """The decision embedding while post-training with ``--decision-factors``: each decision's row
+    plus a learned vector of its path primitive and one of its speed profile (zero at the start),
+    so that what the follow term teaches one decision ("brake harder", "a tighter arc") carries
+    to every decision sharing that primitive or profile: 40 vectors to learn where the 400 rows
+    are each seen a few times. ``materialise`` writes the rows back as a plain embedding."""
+
+    def __init__(self, base: nn.Embedding, cfg) -> None:
+        super().__init__()
+        d = base.weight.shape[1]
+        self.n_lat, self.n_lon = cfg.n_lateral, cfg.n_longitudinal
+        self.weight = base.weight
+        self.lateral = nn.Parameter(torch.zeros(self.n_lat, d))
+        self.longitudinal = nn.Parameter(torch.zeros(self.n_lon, d))
+
+    def rows(self) -> Tensor:
+        factors = self.lateral[:, None] + self.longitudinal[None]  # index = i_lat * n_lon + j_lon
+        return self.weight + factors.reshape(-1, self.weight.shape[1])
+
+    def forward(self, index: Tensor) -> Tensor:
+        return F.embedding(index, self.rows())
+
+    def materialise(self) -> nn.Embedding:
+        return nn.Embedding.from_pretrained(self.rows().detach().clone(), freeze=False)
 
 
 def add_lora_back(model, wrapped: dict) -> dict:

@@ -151,11 +151,20 @@ def follow_targets(
     return engine.tokenizer.dense_labels(torch.from_numpy(target)).float()
 
 
-def follow_loss(model, layout, b: Batch, targets: Tensor, gen: torch.Generator) -> Tensor:
+def follow_loss(
+    model, layout, b: Batch, targets: Tensor, gen: torch.Generator, ref_decision: Tensor | None = None
+) -> Tensor:
     """Soft cross-entropy of the actions under forced decisions (``b.tokens``: the targets' most
-    probable tokens) against their coarse trajectories' controls ``targets`` (R, 40, V), from the
-    training corruption (a causal suffix, half of the rows fully corrupted)."""
+    probable tokens) against ``targets`` (R, 40, V), from the training corruption (a causal
+    suffix, half of the rows fully corrupted); with ``ref_decision`` (R, n_decisions) the
+    reference's p(D | C) of each row, plus KL(ref || policy) of the decision at the decision
+    query, so that teaching the actions to read the decision leaves the choice of decision where
+    it was (the decision's own objective is GRPO's)."""
     inputs = corrupt_suffix(b.tokens, targets.shape[-1], gen, full=0.5)
     h = policy_hidden(model, layout, b, inputs)
     logits = model.logits(model.action_head, h[:, layout.span("actions")])
-    return -(targets * F.log_softmax(logits, -1)).sum(-1).mean()
+    loss = -(targets * F.log_softmax(logits, -1)).sum(-1).mean()
+    if ref_decision is not None:
+        logp = F.log_softmax(model.logits(model.decision_head, h[:, layout.starts["decision_query"]]).float(), -1)
+        loss = loss + (ref_decision * (ref_decision.clamp_min(1e-12).log() - logp)).sum(-1).mean()
+    return loss

@@ -220,6 +220,41 @@ def test_free_memory_goes_back_when_idle_not_under_load(monkeypatch):
     assert asyncio.run(main()) == (0, 1)
 
 
+def test_a_closed_loops_callers_coming_back_are_batched_together():
+    """Four callers, each sending again a few ms after its answer (a closed loop): with the model
+    idle, the first back waits for the others (the last batch held four), so the batches hold all
+    four, not one and then three; a caller after a pause longer than max_wait_ms starts at once."""
+    sizes: list[int] = []
+
+    class Stub:
+        def run(self, kind, items, cancelled=None):
+            sizes.append(len(items))
+            time.sleep(0.02)
+            return [None] * len(items)
+
+    async def main():
+        b = batcher_module.Batcher(Stub(), max_batch_size=8, max_wait_ms=30, queue_size=16)
+        b.start()
+        scene = Scene(velocity=(1.0, 0.0))
+
+        async def caller(k: int):
+            for _ in range(6):
+                await b.submit(WorkItem(PlanWork(scene, PlanOptions())))
+                await asyncio.sleep(0.003 * k)
+
+        await asyncio.gather(*(caller(k) for k in range(4)))
+        await asyncio.sleep(0.1)
+        t = time.monotonic()
+        await b.submit(WorkItem(PlanWork(scene, PlanOptions())))
+        lone = time.monotonic() - t
+        await b.stop()
+        return lone
+
+    lone = asyncio.run(main())
+    assert sizes[-1] == 1 and lone < 0.02 + 0.015, (sizes, lone)
+    assert sizes[-4:-1] == [4, 4, 4] and sum(sizes[:-1]) == 24, sizes
+
+
 def test_the_model_thread_runs_the_most_urgent_first():
     """Waiting tasks run by priority, then arrival; run_waiting is only for the model thread."""
     t = ModelThread()

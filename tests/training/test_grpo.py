@@ -121,24 +121,31 @@ def test_a_toy_reward_moves_the_sampled_plans(checkpoint):
 
 def test_the_follow_term_makes_forced_decisions_steer(checkpoint):
     """The decision-following term alone: plans under forced decisions (hard right braking to hard
-    left accelerating) come nearer their decision-consistent targets, the served plan shifted by
-    the difference between the forced decision's coarse controls and the served decision's."""
+    left accelerating) come nearer their decision-consistent targets, the reference's argmax plan
+    shifted by the difference between the forced decision's coarse controls and its decision's."""
     cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(steps=40, follow_steps=40, top_d=4, follow_decisions=4, lr=1e-2, warmup=1)
+    c = grpo.GRPOConfig(
+        steps=80, follow_steps=80, top_d=4, follow_decisions=4, lr=1e-2, warmup=1, decision_factors=True
+    )
     trainer = grpo.PostTrainer(checkpoint, c)
     decisions = [0, 199, 200, 399]
     fixed = torch.zeros(cfg.n_decisions)
     fixed[decisions] = torch.tensor([0.4, 0.3, 0.2, 0.1])
-    trainer._decision_probs = lambda frames, ego, nav: fixed.expand(len(frames), -1)  # these are the top-D
+    policy_probs = trainer._decision_probs  # the reference's stay its own
+
+    def top_d_fixed(frames, ego, nav, model=None):  # these are the policy's top-D
+        return fixed.expand(len(frames), -1) if model is None else policy_probs(frames, ego, nav, model)
+
+    trainer._decision_probs = top_d_fixed
     states = toy_states(cfg)
     tok = trainer.engine.tokenizer
 
     def distance() -> float:
         errs = []
         for s in states:
-            opts = [PlanOptions(rounds=c.rounds, decision=d) for d in decisions] + [PlanOptions(rounds=c.rounds)]
-            res = [r.samples[0] for r in trainer.engine.plan([s.scene] * 5, opts)]
-            served = res[-1]
+            opts = [PlanOptions(rounds=c.rounds, decision=d) for d in decisions]
+            res = [r.samples[0] for r in trainer.engine.plan([s.scene] * 4, opts)]
+            served = trainer._reference_plan(s)
             targets = objective.follow_targets(
                 trainer.engine, s.velocity, decisions, served.accelerations, served.decision_index
             )
@@ -150,7 +157,7 @@ def test_the_follow_term_makes_forced_decisions_steer(checkpoint):
     before = distance()
     for _ in range(c.steps):
         trainer.train_step(states)
-    assert distance() < 0.7 * before
+    assert distance() < 0.6 * before
 
 
 def test_follow_targets_shift_the_served_plan_by_the_decisions_difference():
