@@ -1,7 +1,8 @@
 """Overload, heavy work and memory, against real servers on 127.0.0.1 (the default settings):
 
-- admission: with the plan queue kept full (``--queue-size 4``, slow plans from 16 clients), how
-  fast a plan with PNG frames (``examples/highway-dense``) gets its 429;
+- admission: with the plan queue kept full (``--queue-size 4``, slow plans from 16 clients that
+  back off 50 ms when refused), how fast a plan with PNG frames (``examples/highway-dense``) gets
+  its 429, at the client and in the server's Server-Timing;
 
 - the heavy burst: ``--heavy`` surprise requests with ``--counterfactuals`` each arrive together,
   and light plans with a 2 s deadline arrive every 0.25 s behind them; how many plans meet their
@@ -36,28 +37,36 @@ from benchmarks import write_results  # noqa: E402
 from benchmarks.service import Server, sample_rss  # noqa: E402
 from service.loadtest import run_load, synthetic_bodies  # noqa: E402
 
+FILLER_BACKOFF_S = 0.05  # a filler refused waits this long before it tries again
+
 
 async def admission(url: str, probes: int) -> dict:
-    """Keep the plan queue full with slow plans from 16 clients; time ``probes`` PNG-frame plans."""
+    """Keep the plan queue full with slow plans from 16 clients; time ``probes`` PNG-frame plans
+    (client-side, and the server's own ``total`` from Server-Timing). The fillers back off
+    ``FILLER_BACKOFF_S`` on a 429: retrying in a busy loop, they would keep the server's event loop
+    and the probe's (the same client loop) answering their own refusals, and the probe's figure
+    would measure them."""
     body = json.loads((ROOT / "examples" / "highway-dense" / "plan.json").read_text())
     slow = {**body, "options": {"rounds": 10, "n_samples": 16}}
     stop = asyncio.Event()
     limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
     async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as c:
 
-        async def filler():
+        async def filler():  # backs off on a refusal, as a client told to retry later would
             while not stop.is_set():
-                await c.post("/v1/plan", json=slow)
+                if (await c.post("/v1/plan", json=slow)).status_code == 429:
+                    await asyncio.sleep(FILLER_BACKOFF_S)
 
         fillers = [asyncio.create_task(filler()) for _ in range(16)]
         await asyncio.sleep(3.0)
-        refused, answered = [], 0
+        refused, server_ms, answered = [], [], 0
         async with httpx.AsyncClient(base_url=url, timeout=120) as probe:
             for _ in range(probes):
                 t = time.perf_counter()
                 r = await probe.post("/v1/plan", json=body)
                 if r.status_code == 429:
                     refused.append(time.perf_counter() - t)
+                    server_ms.append(server_total_ms(r.headers.get("server-timing", "")))
                 else:
                     answered += 1
                 await asyncio.sleep(0.02)
@@ -70,7 +79,18 @@ async def admission(url: str, probes: int) -> dict:
         "answered": answered,
         "p50_ms": float(np.percentile(ms, 50)) if len(ms) else None,
         "p99_ms": float(np.percentile(ms, 99)) if len(ms) else None,
+        "server_p99_ms": float(np.percentile(server_ms, 99)) if server_ms else None,
+        "filler_backoff_s": FILLER_BACKOFF_S,
     }
+
+
+def server_total_ms(header: str) -> float:
+    """The ``total`` of a Server-Timing header (ms): the server's own time on the request."""
+    for part in header.split(","):
+        name, _, dur = part.strip().partition(";dur=")
+        if name == "total":
+            return float(dur)
+    return float("nan")
 
 
 async def heavy_burst(url: str, heavy: int, counterfactuals: int, plans: int) -> dict:
@@ -114,6 +134,9 @@ def main() -> None:
     ap.add_argument("--plans", type=int, default=40, help="light plans behind the burst, one every 0.25 s")
     ap.add_argument("--soak", type=float, default=300.0, help="seconds of mixed load at concurrency 4")
     ap.add_argument("--probes", type=int, default=200, help="plans sent to the full queue")
+    ap.add_argument(
+        "--admission-only", action="store_true", help="the admission part alone (to overload-admission.json)"
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "overload.json"))
     args = ap.parse_args()
     result: dict = {
@@ -125,6 +148,11 @@ def main() -> None:
         result["admission"] = asyncio.run(admission(full.url, args.probes))
     finally:
         full.stop()
+    if args.admission_only:
+        write_results(Path(args.out).with_name("overload-admission.json"), result)
+        a = result["admission"]
+        print(f"admission: p50 {a['p50_ms']:.1f} ms, p99 {a['p99_ms']:.1f} ms, server p99 {a['server_p99_ms']:.2f} ms")
+        return
     srv = Server(args.checkpoint)
     rss: list = []
     stop = threading.Event()
@@ -159,7 +187,8 @@ def main() -> None:
     a = result["admission"]
     print(
         f"\nadmission, the plan queue full: {a['refused']} of {a['probes']} PNG-frame plans refused (429), "
-        f"p50 {a['p50_ms']:.1f} ms, p99 {a['p99_ms']:.1f} ms; {a['answered']} answered"
+        f"p50 {a['p50_ms']:.1f} ms, p99 {a['p99_ms']:.1f} ms (server-side p99 {a['server_p99_ms']:.2f} ms); "
+        f"{a['answered']} answered"
     )
     b = result["burst"]
     print(f"\nheavy burst: {b['heavy']} surprises x {b['counterfactuals']} counterfactuals, {b['plans']} plans behind")

@@ -313,19 +313,14 @@ def markdown(card: dict, config: dict | None = None, n_parameters: int | None = 
             "acceleration) |"
         )
     if de := ev.get("decisions"):
-        brake = (
-            f"; braking decisions (mean {de['braking_decision_accel']:.1f} m/s^2): plans "
-            f"{de['braking_plan_accel']:.2f}, "
-            f"{_pct(de['braking_plans_share'])} of them braking"
-            if de.get("braking_decisions")
-            else ""
-        )
         probes.append(
             f"| decision following ({de['scenes']} scenes x top-{de['top_d']} decisions forced, at 4 s) | plans "
             f"spread {de['plan_spread_4s_m']:.1f} m where the decisions ask {de['reachable_spread_4s_m']:.1f} m "
             f"within the grid (coarse {de['coarse_spread_4s_m']:.1f} m); following error "
             f"{de['following_error_4s_m']:.1f} m; plan to its decision's coarse end point "
-            f"{de['to_own_coarse_4s_m']:.1f} m, to the argmax plan {de['to_argmax_plan_4s_m']:.1f} m{brake} |"
+            f"{de['to_own_coarse_4s_m']:.1f} m, to the argmax plan {de['to_argmax_plan_4s_m']:.1f} m; the argmax "
+            f"path braking {abs(de['braking_decision_accel']):.0f} m/s^2: plans {de['braking_plan_accel']:.2f} m/s^2 "
+            f"(served {de['served_plan_accel']:.2f}), {_pct(de['braking_plans_share'])} braking |"
         )
     if probes:
         lines += ["", "World model, surprise and response probes:", "", "| probe | result |", "|---|---|", *probes]

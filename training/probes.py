@@ -176,31 +176,35 @@ def reachable_trajectories(engine, speed: float) -> np.ndarray:
     return tok.integrate(acc, vel).numpy()
 
 
-def decision_following(engine, scenes, top_d: int = 16, brake_mps2: float = 2.0, batch: int = 32) -> dict:
+def decision_following(engine, scenes, top_d: int = 16, batch: int = 32) -> dict:
     """Do the plans follow the decision they are given? Every scene is planned under each of its
-    top-D decisions (by the model's own p(D | C)) forced through ``PlanOptions(decision=)``, and
-    once as served (the argmax). Reported, at 4 s over the forced plans: the spread of their end
+    top-D decisions (by the model's own p(D | C)) forced through ``PlanOptions(decision=)``, once
+    as served (the argmax), and once under the argmax decision's path with the hardest braking
+    profile (-4 m/s^2). Reported, at 4 s over the forced top-D plans: the spread of their end
     points (mean distance from their mean, per scene) against the spread of what those decisions
     ask for within the action grid (``reachable_trajectories``) and of their coarse trajectories;
     the following error, how far a plan's offset from the argmax plan is from its decision's
     offset from the argmax decision (both reachable); the mean distance of a plan to its
-    decision's reachable and coarse trajectories and to the argmax plan; and for the forced
-    decisions that brake at least ``brake_mps2``, their plans' mean longitudinal acceleration
-    over 4 s against the decisions' own and the share of those plans that brake (mean a_x below
-    -BRAKE_MPS2). A policy that ignores its decisions has a plan spread near 0 and a following
-    error near the reachable spread."""
+    decision's reachable and coarse trajectories and to the argmax plan; the slope of the plans'
+    mean longitudinal acceleration over 4 s against their decisions'; and for the braking
+    decisions, the plans' mean longitudinal acceleration against the served plans' and the
+    share of them that brake (mean a_x below -BRAKE_MPS2). A policy that ignores its decisions has
+    a plan spread near 0 and a following error near the reachable spread."""
     vocab = engine.decisions
     with torch.inference_mode():
         _, _, dprobs = decision_prefix(engine, engine.policy_layout, inputs.context(engine, scenes), use_cache=False)
     tops = [vocab.top_d(p.float().cpu().numpy(), top_d) for p in dprobs]
-    jobs = [(i, int(d)) for i, top in enumerate(tops) for d in top] + [(i, None) for i in range(len(scenes))]
+    argmax = [int(p.argmax()) for p in dprobs]
+    brake = [vocab.split(d)[0] * vocab.n_lon + int(np.argmin(vocab.longitudinal_accels)) for d in argmax]
+    jobs = [(i, int(d)) for i, top in enumerate(tops) for d in top]
+    jobs += [(i, None) for i in range(len(scenes))] + list(enumerate(brake))
     plans = []
     for k in range(0, len(jobs), batch):
         part = jobs[k : k + batch]
         opts = [PlanOptions(rounds=3) if d is None else PlanOptions(rounds=3, decision=d) for _, d in part]
         plans += [r.samples[0] for r in engine.plan([scenes[i] for i, _ in part], opts)]
-    forced, served = plans[: -len(scenes)], plans[-len(scenes) :]
     S, D = len(scenes), top_d
+    forced, served, braking = plans[: S * D], plans[S * D : S * D + S], plans[S * D + S :]
     end = np.stack([p.poses[-1, :2] for p in forced]).reshape(S, D, 2)
     ax = np.array([p.accelerations[:, 0].mean() for p in forced]).reshape(S, D)
     speeds = [float(np.hypot(*sc.velocity)) for sc in scenes]
@@ -210,6 +214,7 @@ def decision_following(engine, scenes, top_d: int = 16, brake_mps2: float = 2.0,
     arg_end = np.stack([p.poses[-1, :2] for p in served])[:, None]
     arg_reach = np.stack([r[p.decision_index] for r, p in zip(reach_all, served, strict=True)])[:, None]
     decision_ax = np.stack([vocab.longitudinal_accels[top % vocab.n_lon] for top in tops])
+    brake_ax = np.array([p.accelerations[:, 0].mean() for p in braking])
 
     def spread(points: np.ndarray) -> float:
         return float(np.linalg.norm(points - points.mean(1, keepdims=True), axis=-1).mean())
@@ -217,7 +222,6 @@ def decision_following(engine, scenes, top_d: int = 16, brake_mps2: float = 2.0,
     def dist(a: np.ndarray, b: np.ndarray) -> float:
         return float(np.linalg.norm(a - b, axis=-1).mean())
 
-    brakes = decision_ax <= -brake_mps2
     return {
         "scenes": S,
         "top_d": D,
@@ -228,9 +232,9 @@ def decision_following(engine, scenes, top_d: int = 16, brake_mps2: float = 2.0,
         "to_own_reachable_4s_m": dist(end, reach),
         "to_own_coarse_4s_m": dist(end, coarse),
         "to_argmax_plan_4s_m": dist(end, arg_end),
-        "braking_decisions": int(brakes.sum()),
-        "braking_decision_accel": float(decision_ax[brakes].mean()) if brakes.any() else None,
-        "braking_plan_accel": float(ax[brakes].mean()) if brakes.any() else None,
-        "braking_plans_share": float((ax[brakes] < -BRAKE_MPS2).mean()) if brakes.any() else None,
         "accel_slope": float(np.polyfit(decision_ax.ravel(), ax.ravel(), 1)[0]),
+        "braking_decision_accel": float(vocab.longitudinal_accels.min()),
+        "braking_plan_accel": float(brake_ax.mean()),
+        "served_plan_accel": float(np.mean([p.accelerations[:, 0].mean() for p in served])),
+        "braking_plans_share": float((brake_ax < -BRAKE_MPS2).mean()),
     }
