@@ -147,11 +147,14 @@ class Batcher:
 
     def _coming_back(self, kind: str, collected: int) -> bool:
         """Whether more callers are likely on their way although the model is idle: the last batch
-        of this kind held more items than collected so far and ended within ``max_wait_ms``, as a
-        closed loop's callers come back one after another once their answers went out. Without
-        this wait the first caller back would start a batch of one and the others the next."""
+        of this kind held more items than collected so far and ended within ``max_wait_ms`` (or
+        one batch's compute time, if longer), as a closed loop's callers come back one after
+        another once their answers went out. Without this wait the first caller back starts a
+        batch of one and the others the next (measured at concurrency 32: batches of 1 and 31 in
+        turn; with ``max_wait_ms`` 50 most batches hold 17-32)."""
         size, ended = self.last_batch.get(kind, (0, 0.0))
-        return collected < size and time.monotonic() - ended < self.max_wait_s
+        window = max(self.max_wait_s, self.batch_seconds)
+        return collected < size and time.monotonic() - ended < window
 
     def idle(self) -> bool:
         return self.running == 0 and not self.held and all(q.empty() for q in self.queues.values())

@@ -123,8 +123,11 @@ def _abandon(fut: asyncio.Future) -> None:
 
 
 async def _wait_disconnect(request: Request) -> None:
-    while not await request.is_disconnected():
-        await asyncio.sleep(0.05)
+    """Returns once the client has gone. The body is read by now, so the server's next message is
+    the disconnect: one wait per request, where polling every 50 ms woke the event loop hundreds
+    of times a second under load and took the GIL from the model thread between its ops."""
+    while (await request.receive())["type"] != "http.disconnect":
+        pass
 
 
 def _model_id(state: ServiceState) -> dict:
