@@ -61,7 +61,7 @@ def scene_tokens(eng, where: str, s: Scene) -> tuple[Tensor | None, Tensor | Non
     if fr.dtype != torch.uint8:
         raise InputError(f"{where}.frames", "must be uint8 RGB")
     try:
-        eng.model.vq.prepare(fr[:1])  # size / aspect check only
+        eng.model.vq.check_size(*fr.shape[1:3])
     except ValueError as e:
         raise InputError(f"{where}.frames", str(e)) from None
     return None, fr

@@ -124,15 +124,22 @@ class VQVAE(nn.Module):
             raise ValueError(f"images must be uint8 of shape (B, H, W, 3), got {tuple(images.shape)} {images.dtype}")
         H, W = self.cfg.image_height, self.cfg.image_width
         h, w = images.shape[1:3]
+        self.check_size(h, w)
         x = images.permute(0, 3, 1, 2).float() / 127.5 - 1.0
         if (h, w) != (H, W):
-            if abs((w / h) / (W / H) - 1.0) > ASPECT_TOLERANCE:
-                raise ValueError(
-                    f"image is {w}x{h} (aspect {w / h:.3f}); the model takes {W}x{H} (aspect {W / H:.3f}) "
-                    "or the same aspect ratio"
-                )
             x = F.interpolate(x, size=(H, W), mode="bilinear", antialias=True, align_corners=False)
         return x
+
+    def check_size(self, h: int, w: int) -> None:
+        """Raises ValueError unless an h x w image is the model's size or has its aspect ratio.
+        No tensor work: request checks run off the model thread, and torch's parallel kernels on
+        a second thread slow the model thread's (two OpenMP teams on the same cores)."""
+        H, W = self.cfg.image_height, self.cfg.image_width
+        if (h, w) != (H, W) and abs((w / h) / (W / H) - 1.0) > ASPECT_TOLERANCE:
+            raise ValueError(
+                f"image is {w}x{h} (aspect {w / h:.3f}); the model takes {W}x{H} (aspect {W / H:.3f}) "
+                "or the same aspect ratio"
+            )
 
     @torch.no_grad()
     def encode(self, images: Tensor) -> Tensor:
