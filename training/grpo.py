@@ -104,6 +104,7 @@ class GRPOConfig:
     follow: float = 1.0  # weight of the decision-following term
     follow_decisions: int = 4  # forced decisions per state in that term
     follow_steps: int = 40  # steps of the decision-following term alone, first
+    follow_profiles: int = 0  # of those, the argmax path with a speed profile drawn from all
     lr: float = 2e-4
     warmup: int = 10
     seed: int = 0
@@ -289,16 +290,20 @@ class PostTrainer:
         return torch.softmax(m.logits(m.decision_head, h[:, -1]), -1).float()
 
     def _follow_rows(self, states: list[State], dprobs: Tensor) -> tuple[Tensor, Tensor]:
-        """(state, decision) rows for the decision-following term: the reference's argmax decision
-        and ``follow_decisions - 1`` others drawn from the policy's top-D, with their
-        decision-consistent targets around the reference's argmax plan (``follow_targets``)."""
-        c = self.c
+        """(state, decision) rows for the decision-following term: the reference's argmax decision,
+        ``follow_profiles`` of its path with a speed profile drawn uniformly (the top-D rarely
+        holds a hard brake, so those profiles would never be taught), and the rest of the
+        ``follow_decisions`` drawn from the policy's top-D, with their decision-consistent targets
+        around the reference's argmax plan (``follow_targets``)."""
+        c, vocab = self.c, self.engine.decisions
         rows, targets = [], []
         for i, s in enumerate(states):
             base = self._reference_plan(s)
             top = [d for d in torch.topk(dprobs[i], c.top_d).indices.tolist() if d != base.decision_index]
-            order = torch.randperm(len(top), generator=self.gen)[: c.follow_decisions - 1].tolist()
-            pick = [base.decision_index, *(top[k] for k in order)]
+            order = torch.randperm(len(top), generator=self.gen)[: c.follow_decisions - 1 - c.follow_profiles].tolist()
+            lateral = vocab.split(base.decision_index)[0]
+            profiles = torch.randint(0, vocab.n_lon, (c.follow_profiles,), generator=self.gen).tolist()
+            pick = [base.decision_index, *(top[k] for k in order), *(lateral * vocab.n_lon + j for j in profiles)]
             rows += [(i, d) for d in pick]
             targets.append(follow_targets(self.engine, s.velocity, pick, base.accelerations, base.decision_index))
         return torch.tensor(rows), torch.cat(targets)
