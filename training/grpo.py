@@ -31,19 +31,14 @@ decision the clipped surrogate with rho = pi_theta / pi_old against the policy t
 group (the paper's equation writes pi_ref in the ratio; we clip against the sampling policy, as GRPO
 does, and keep the reference in the KL term), minus beta KL to the frozen initial (stage-3) model.
 
-Decisions that steer. The stage-3 model ignores its decision token: its decision labels (the best
-coarse trajectory by PDMS) follow from the context, and the actions' target is the log whatever
-the decision, so nothing in training asks the actions to read it (forced top-16 decisions move the
-plans' 4 s end points by about 1.5 m where what those decisions ask for within the action grid
-spreads 10 m). Here each state's decisions also get a decision-following term (``--follow``): the
-actions under a forced decision from the top-D, from a corrupted input as in training, against
-decision-consistent targets (``follow_targets``): the reference's argmax plan shifted by the
-difference between the forced decision's coarse controls and the reference's argmax decision's
-(that decision always among the rows, its target the plan itself: an anchor, where a base taken
-from the moving policy drifts, 0.66 -> 0.28 held-out reward in 20 steps). Another decision moves
-the plan by as much as the two skeletons differ, so
-that decision-level groups explore arcs and speed profiles and the decision's clipped surrogate
-can choose among them. The first ``--follow-steps`` steps train this term alone.
+Decisions that steer (``grpo_follow``). The stage-3 model ignores its decision token (its actions'
+target is the log whatever the decision). The decision-following term (``--follow``): the actions
+under a forced decision (the reference's argmax, others from the top-D, ``--follow-profiles`` of
+the argmax path at drawn speed profiles), from a corrupted input as in training, against
+decision-consistent targets: the reference's argmax plan shifted by the forced decision's coarse
+controls minus the argmax decision's (the reference's plan is the anchor: a base taken from the
+moving policy drifted, 0.66 -> 0.28 held-out reward in 20 steps). The first ``--follow-steps``
+steps train it alone, the decision held at the reference's.
 
 LoRA (rank 16, the heads trainable) on the initial weights, bf16 autocast, AdamW, seeded and
 resumable (``<run>/grpo_state.pt``). Curves in ``<run>/grpo.jsonl`` (reward, advantage spread, KL,
@@ -64,19 +59,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
-from torch import Tensor, nn
+from torch import Tensor
 
 from model_core import PlanOptions, WorldActionModel, save_checkpoint
 from model_core.checkpoint import load_model
 from model_core.layouts import Special, policy_layout
 
 from .common import RunLog, cosine_lr, load_state, save_state, seed_everything
+from .grpo_follow import DecisionEmbedding, follow_loss, follow_targets
 from .grpo_objective import (
     Batch,
     estimator_inputs,
-    follow_loss,
-    follow_targets,
     group_advantages,
     grpo_loss,
     policy_logprobs,
@@ -342,32 +335,6 @@ class PostTrainer:
         finally:
             self.wrapped = add_lora_back(self.model, self.wrapped)
             self.model.decision_embed = trained_embed
-
-
-class DecisionEmbedding(nn.Module):
-    """The decision embedding while post-training with ``--decision-factors``: each decision's row
-    plus a learned vector of its path primitive and one of its speed profile (zero at the start),
-    so that what the follow term teaches one decision ("brake harder", "a tighter arc") carries
-    to every decision sharing that primitive or profile: 40 vectors to learn where the 400 rows
-    are each seen a few times. ``materialise`` writes the rows back as a plain embedding."""
-
-    def __init__(self, base: nn.Embedding, cfg) -> None:
-        super().__init__()
-        d = base.weight.shape[1]
-        self.n_lat, self.n_lon = cfg.n_lateral, cfg.n_longitudinal
-        self.weight = base.weight
-        self.lateral = nn.Parameter(torch.zeros(self.n_lat, d))
-        self.longitudinal = nn.Parameter(torch.zeros(self.n_lon, d))
-
-    def rows(self) -> Tensor:
-        factors = self.lateral[:, None] + self.longitudinal[None]  # index = i_lat * n_lon + j_lon
-        return self.weight + factors.reshape(-1, self.weight.shape[1])
-
-    def forward(self, index: Tensor) -> Tensor:
-        return F.embedding(index, self.rows())
-
-    def materialise(self) -> nn.Embedding:
-        return nn.Embedding.from_pretrained(self.rows().detach().clone(), freeze=False)
 
 
 def add_lora_back(model, wrapped: dict) -> dict:

@@ -1,12 +1,12 @@
-"""GRPO's objective (paper section 3.2, "Training objectives") and the decision-following term.
+"""GRPO's objective (paper section 3.2, "Training objectives").
 
 Group-relative advantages A_i = R_i - mean_j R_j (optionally over the group's standard deviation);
 for k in (actions, decision) mean_i min(rho_i^k A_i, clip(rho_i^k, 1 - eps, 1 + eps) A_i) -
 beta KL(pi^k || pi^k_ref), the KL by the k3 estimator per action token and for the decision; the one-step reconstruction
 estimator of the action tokens' log-probability (d1, Zhao et al.: the sampled tokens with a causal
-suffix replaced by uniform noise, scored in one forward pass of the policy sequence), the
-decision's log-probability at the decision query, and the decision-following loss (the actions
-under a forced decision against decision-consistent targets, ``follow_targets``). ``training.grpo`` runs them.
+suffix replaced by uniform noise, scored in one forward pass of the policy sequence), and the
+decision's log-probability at the decision query. ``training.grpo`` runs them; the
+decision-following term is ``grpo_follow``'s.
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from model_core import Scene, WorldActionModel
+from model_core import Scene
 from model_core.layouts import Special, nav_token
 
-from .train import context_payloads, corrupt_suffix, forward
+from .train import context_payloads, forward
 
 
 def group_advantages(rewards: Tensor, groups: Tensor, normalise: bool = False, eps: float = 1e-6) -> Tensor:
@@ -132,39 +132,3 @@ def grpo_loss(
         "clip_frac": float(torch.cat([clipped_a, clipped_d]).float().mean()),
     }
     return -objective.mean(), parts
-
-
-def follow_targets(
-    engine: WorldActionModel, velocity: np.ndarray, decisions: list[int], base: np.ndarray, base_decision: int
-) -> Tensor:
-    """Decision-consistent action-token targets (n, 40, V) of ``decisions`` at one state: the
-    controls ``base`` (40, 2) of a plan made under ``base_decision`` (the policy's own argmax
-    plan), shifted by the difference between each decision's coarse controls and the base
-    decision's, a_t(d) = a_t(base) + a_t(d) - a_t(base_decision). A tighter arc or a harder brake
-    moves the plan by as much as the two skeletons differ, the refinement the context gave the
-    base plan kept; the base decision's own target is the base plan. The coarse controls alone
-    are no target: the decision head's top-D holds arcs far too tight for the speed (a 15 m
-    radius at 17 m/s asks 19 m/s^2 sideways; the grid stops at ``accel_max``). Coarse controls:
-    ``DecisionVocabulary.accelerations``; clipped to the action grid by ``dense_labels``."""
-    acc = engine.decisions.accelerations(float(np.hypot(*velocity)))
-    target = np.asarray(base, dtype=np.float64)[None] + acc[decisions] - acc[base_decision][None]
-    return engine.tokenizer.dense_labels(torch.from_numpy(target)).float()
-
-
-def follow_loss(
-    model, layout, b: Batch, targets: Tensor, gen: torch.Generator, ref_decision: Tensor | None = None
-) -> Tensor:
-    """Soft cross-entropy of the actions under forced decisions (``b.tokens``: the targets' most
-    probable tokens) against ``targets`` (R, 40, V), from the training corruption (a causal
-    suffix, half of the rows fully corrupted); with ``ref_decision`` (R, n_decisions) the
-    reference's p(D | C) of each row, plus KL(ref || policy) of the decision at the decision
-    query, so that teaching the actions to read the decision leaves the choice of decision where
-    it was (the decision's own objective is GRPO's)."""
-    inputs = corrupt_suffix(b.tokens, targets.shape[-1], gen, full=0.5)
-    h = policy_hidden(model, layout, b, inputs)
-    logits = model.logits(model.action_head, h[:, layout.span("actions")])
-    loss = -(targets * F.log_softmax(logits, -1)).sum(-1).mean()
-    if ref_decision is not None:
-        logp = F.log_softmax(model.logits(model.decision_head, h[:, layout.starts["decision_query"]]).float(), -1)
-        loss = loss + (ref_decision * (ref_decision.clamp_min(1e-12).log() - logp)).sum(-1).mean()
-    return loss

@@ -11,7 +11,7 @@ from model_core.action_tokens import ActionTokenizer
 from model_core.checkpoint import load_model
 from model_core.layouts import policy_layout
 from model_core.runtime import generator
-from training import grpo, grpo_states
+from training import grpo, grpo_follow, grpo_states
 from training import grpo_objective as objective
 from training.common import load_state
 
@@ -146,7 +146,7 @@ def test_the_follow_term_makes_forced_decisions_steer(checkpoint):
             opts = [PlanOptions(rounds=c.rounds, decision=d) for d in decisions]
             res = [r.samples[0] for r in trainer.engine.plan([s.scene] * 4, opts)]
             served = trainer._reference_plan(s)
-            targets = objective.follow_targets(
+            targets = grpo_follow.follow_targets(
                 trainer.engine, s.velocity, decisions, served.accelerations, served.decision_index
             )
             vel = torch.tensor(s.velocity, dtype=torch.float64).expand(len(decisions), 2)
@@ -170,7 +170,10 @@ def test_follow_targets_shift_the_served_plan_by_the_decisions_difference():
     acc = engine.decisions.accelerations(10.0)
     hold, brake = 0 * 20 + 13, 0 * 20 + 6  # the hardest right arc at two speed profiles
     keep_hold = 10 * 20 + 13
-    t = objective.follow_targets(engine, v, [keep_hold, brake], base, keep_hold).double() @ engine.tokenizer.prototypes
+    t = (
+        grpo_follow.follow_targets(engine, v, [keep_hold, brake], base, keep_hold).double()
+        @ engine.tokenizer.prototypes
+    )
     assert torch.allclose(t[0], torch.from_numpy(base), atol=1e-9)
     want = np.clip(base + acc[brake] - acc[keep_hold], -cfg.accel_max, cfg.accel_max)
     assert torch.allclose(t[1], torch.from_numpy(want), atol=1e-9)
