@@ -12,7 +12,6 @@ when it arrives in one read. ``GuardedH11`` closes each: headers must arrive wit
 from __future__ import annotations
 
 import asyncio
-import sys
 import time
 
 import uvicorn
@@ -21,10 +20,6 @@ from uvicorn.protocols.http.h11_impl import H11Protocol
 from .batcher import Draining
 from .settings import Settings
 
-# the interpreter's GIL hand-over interval while serving (Python's default 5 ms): the model thread
-# runs Python between its torch ops, and the event loop waiting on it for the GIL delayed a 429
-# by up to that long (server-side p99 5.3 ms with the plan queue full)
-GIL_SWITCH_S = 0.0005
 ABORT_GRACE_S = 2.0  # after the drain grace: time for the 503s of aborted work to go out
 SHUTDOWN_S = 5  # uvicorn's own shutdown, once drained
 TIMEOUT_408 = b"HTTP/1.1 408 Request Timeout\r\ncontent-length: 0\r\nconnection: close\r\n\r\n"
@@ -101,7 +96,6 @@ class DrainingServer(uvicorn.Server):
 
     def __init__(self, config: uvicorn.Config, state) -> None:
         super().__init__(config)
-        sys.setswitchinterval(GIL_SWITCH_S)
         self.state = state
         self.drain_started: float | None = None
         self.aborted_at: float | None = None
