@@ -6,7 +6,8 @@ on the model thread from inside a task of priority ``p`` (between its editing ro
 runs every waiting task more urgent than ``p`` there and then, so light plans queued behind a
 heavy surprise wait one pass of it, not all of it.
 
-All of the process's torch work runs here: a second thread running torch's parallel kernels starts
+All of the model's torch work runs here (the request checks on other threads stay below torch's
+parallel grain size): a second thread running torch's parallel kernels starts
 a second OpenMP team, and on two cores this thread's kernels then take about a third longer. Python's
 GIL interval is left at its 5 ms: at 0.5 ms a burst of heavy surprises took over three times as long.
 """
