@@ -53,6 +53,12 @@ class DecisionVocabulary:
             raise ValueError(f"decision index must lie in [0, {self.size}), got {index}")
         return divmod(index, self.n_lon)
 
+    def index(self, lateral: int, longitudinal: int) -> int:
+        """The decision of path primitive ``lateral`` and speed profile ``longitudinal`` (``split``'s inverse)."""
+        if not (0 <= lateral < self.n_lat and 0 <= longitudinal < self.n_lon):
+            raise ValueError(f"primitive {lateral} or profile {longitudinal} outside {self.n_lat} x {self.n_lon}")
+        return lateral * self.n_lon + longitudinal
+
     def meaning(self, index: int) -> DecisionMeaning:
         i, j = self.split(index)
         k, acc = float(self.curvatures[i]), float(self.longitudinal_accels[j])

@@ -5,8 +5,8 @@ behind it, up to ``max_batch_size`` items and ``max_batch_rows`` model sequences
 32 counterfactuals is 33 rows, so heavy requests are not batched into one slower than running them
 apart). While the model thread is busy it also waits up to ``max_wait_ms`` for more; while it is
 idle it starts at once, so a lone request pays no batching delay, unless the last batch of its
-kind held more items and ended within ``max_wait_ms`` (callers coming back: it waits for as many,
-at most ``max_wait_ms``). It drops items whose caller has
+kind held more items and ended moments ago (``_coming_back``: it waits for as many, at most
+``max_wait_ms``). It drops items whose caller has
 gone or whose deadline has passed (answering them) and runs the batch on the single model thread
 (``ModelThread``): plans before imagined futures before surprises, and a running batch yields to the
 more urgent ones waiting between its editing rounds and its passes (the engine's ``pass_rows``), so

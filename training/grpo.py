@@ -221,11 +221,13 @@ class PostTrainer:
         if following:
             with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
                 dprobs = self._decision_probs(frames, ego, nav)
-                ref_dprobs = self._decision_probs(frames, ego, nav, self.ref).clone()  # out of inference mode
             pairs, follow_t = self._follow_rows(states, dprobs)
             fb = Batch(frames[pairs[:, 0]], ego[pairs[:, 0]], nav[pairs[:, 0]], pairs[:, 1], follow_t.argmax(-1))
-            # the decision held at the reference's while the follow term runs alone; GRPO's own terms after
-            anchor = ref_dprobs[pairs[:, 0]] if self.step < c.follow_steps else None
+            anchor = None  # while the term runs alone, the decision is held at the reference's
+            if self.step < c.follow_steps:
+                with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+                    ref = self._decision_probs(frames, ego, nav, self.ref)
+                anchor = ref.clone()[pairs[:, 0]]  # out of inference mode
             follow = partial(follow_loss, self.model, self.layout, fb, follow_t, self.gen, anchor)
         if self.step < c.follow_steps:
             with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -296,7 +298,7 @@ class PostTrainer:
             order = torch.randperm(len(top), generator=self.gen)[: c.follow_decisions - 1 - c.follow_profiles].tolist()
             lateral = vocab.split(base.decision_index)[0]
             profiles = torch.randint(0, vocab.n_lon, (c.follow_profiles,), generator=self.gen).tolist()
-            pick = [base.decision_index, *(top[k] for k in order), *(lateral * vocab.n_lon + j for j in profiles)]
+            pick = [base.decision_index, *(top[k] for k in order), *(vocab.index(lateral, j) for j in profiles)]
             rows += [(i, d) for d in pick]
             targets.append(follow_targets(self.engine, s.velocity, pick, base.accelerations, base.decision_index))
         return torch.tensor(rows), torch.cat(targets)

@@ -195,7 +195,8 @@ def decision_following(engine, scenes, top_d: int = 16, batch: int = 32) -> dict
         _, _, dprobs = decision_prefix(engine, engine.policy_layout, inputs.context(engine, scenes), use_cache=False)
     tops = [vocab.top_d(p.float().cpu().numpy(), top_d) for p in dprobs]
     argmax = [int(p.argmax()) for p in dprobs]
-    brake = [vocab.split(d)[0] * vocab.n_lon + int(np.argmin(vocab.longitudinal_accels)) for d in argmax]
+    hardest = int(np.argmin(vocab.longitudinal_accels))
+    brake = [vocab.index(vocab.split(d)[0], hardest) for d in argmax]
     jobs = [(i, int(d)) for i, top in enumerate(tops) for d in top]
     jobs += [(i, None) for i in range(len(scenes))] + list(enumerate(brake))
     plans = []

@@ -74,3 +74,10 @@ def test_accelerations_integrate_to_the_coarse_trajectories(vocab):
     poses = tok.integrate(torch.from_numpy(acc[inside]), torch.tensor([[10.0, 0.0]] * len(inside))).numpy()
     err = np.linalg.norm(poses[..., :2] - vocab.trajectories(10.0)[inside][..., :2], axis=-1)
     assert err.max() < 1.0 and err.mean() < 0.3, (err.max(), err.mean())
+
+
+def test_index_inverts_split():
+    vocab = DecisionVocabulary(ModelConfig.from_name("test"))
+    assert all(vocab.index(*vocab.split(d)) == d for d in range(vocab.size))
+    with pytest.raises(ValueError):
+        vocab.index(vocab.n_lat, 0)
