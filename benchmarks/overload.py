@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import multiprocessing
 import os
 import platform
 import sys
@@ -40,25 +41,43 @@ from service.loadtest import run_load, synthetic_bodies  # noqa: E402
 FILLER_BACKOFF_S = 0.05  # a filler refused waits this long before it tries again
 
 
+def _fill(url: str, body: dict, clients: int, stop) -> None:
+    """In a process of its own: ``clients`` closed-loop clients sending ``body`` until ``stop`` is
+    set, each backing off ``FILLER_BACKOFF_S`` on a 429, as a client told to retry later would."""
+
+    async def run() -> None:
+        limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+        async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as c:
+
+            async def filler():
+                while not stop.is_set():
+                    try:
+                        refused = (await c.post("/v1/plan", json=body)).status_code == 429
+                    except httpx.HTTPError:
+                        refused = True
+                    if refused:
+                        await asyncio.sleep(FILLER_BACKOFF_S)
+
+            await asyncio.gather(*(filler() for _ in range(clients)))
+
+    asyncio.run(run())
+
+
 async def admission(url: str, probes: int) -> dict:
     """Keep the plan queue full with slow plans from 16 clients; time ``probes`` PNG-frame plans
-    (client-side, and the server's own ``total`` from Server-Timing). The fillers back off
-    ``FILLER_BACKOFF_S`` on a 429: retrying in a busy loop, they would keep the server's event loop
-    and the probe's (the same client loop) answering their own refusals, and the probe's figure
-    would measure them."""
+    (client-side, and the server's own ``total`` from Server-Timing). The fillers run in a process
+    of their own and back off ``FILLER_BACKOFF_S`` on a 429: sharing the probe's event loop, their
+    large answers would be parsed between the probe's send and its receive, and retrying in a busy
+    loop they would keep the server answering their own refusals; the probe's figure would measure
+    them."""
     body = json.loads((ROOT / "examples" / "highway-dense" / "plan.json").read_text())
     slow = {**body, "options": {"rounds": 10, "n_samples": 16}}
-    stop = asyncio.Event()
-    limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
-    async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as c:
-
-        async def filler():  # backs off on a refusal, as a client told to retry later would
-            while not stop.is_set():
-                if (await c.post("/v1/plan", json=slow)).status_code == 429:
-                    await asyncio.sleep(FILLER_BACKOFF_S)
-
-        fillers = [asyncio.create_task(filler()) for _ in range(16)]
-        await asyncio.sleep(3.0)
+    ctx = multiprocessing.get_context("spawn")
+    stop = ctx.Event()
+    fillers = ctx.Process(target=_fill, args=(url, slow, 16, stop), daemon=True)
+    fillers.start()
+    try:
+        await asyncio.sleep(5.0)
         refused, server_ms, answered = [], [], 0
         async with httpx.AsyncClient(base_url=url, timeout=120) as probe:
             for _ in range(probes):
@@ -70,8 +89,11 @@ async def admission(url: str, probes: int) -> dict:
                 else:
                     answered += 1
                 await asyncio.sleep(0.02)
+    finally:
         stop.set()
-        await asyncio.gather(*fillers, return_exceptions=True)
+        fillers.join(timeout=150)
+        if fillers.is_alive():
+            fillers.terminate()
     ms = np.array(refused) * 1e3
     return {
         "probes": probes,
@@ -81,6 +103,7 @@ async def admission(url: str, probes: int) -> dict:
         "p99_ms": float(np.percentile(ms, 99)) if len(ms) else None,
         "server_p99_ms": float(np.percentile(server_ms, 99)) if server_ms else None,
         "filler_backoff_s": FILLER_BACKOFF_S,
+        "fillers": "16 clients in a process of their own",
     }
 
 

@@ -150,8 +150,11 @@ def main() -> None:
         "hardware": {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version()},
         "checkpoint": args.checkpoint,
     }
+    # "on": the peer's batching (32 scenes, 5 ms); "defaults": the service's own settings (16 scenes:
+    # at concurrency 32 one batch runs while the callers of the last one come back); "off": none
     servers = {
         "on": ("--max-batch-size", "32", "--max-wait-ms", "5", "--queue-size", "256"),
+        "defaults": ("--queue-size", "256"),
         "off": ("--no-batching", "--queue-size", "256"),
     }
     load: dict = {}
@@ -191,10 +194,16 @@ def main() -> None:
     result["p99_over_p50_at_8"] = load["on-8"]["p99_ms"] / load["on-8"]["p50_ms"]
     d = result["direct_vs_http"]
     result["service_over_engine_at_32"] = on32 / d["engine_batch32_rps"]
+    result["defaults_over_engine_at_32"] = load["defaults-32"]["throughput_rps"] / d["engine_batch32_rps"]
+    if args.peer:
+        result["defaults_over_litserve"] = {
+            c: load[f"defaults-{c}"]["throughput_rps"] / load[f"litserve-{c}"]["throughput_rps"] for c in (1, 8, 32)
+        }
     print(
         f"\ndirect engine p50 {d['direct_p50_ms']:.1f} ms, HTTP p50 {d['http_p50_ms']:.1f} ms, "
         f"HTTP adds {d['http_overhead_ms']:.1f} ms; the engine at batch 32 {d['engine_batch32_rps']:.1f} plans/s, "
-        f"the service at concurrency 32 {result['service_over_engine_at_32']:.2f}x of it"
+        f"the service at concurrency 32 {result['service_over_engine_at_32']:.2f}x of it "
+        f"({result['defaults_over_engine_at_32']:.2f}x with its default settings)"
     )
     print(f"\n{'batching':9} {'conc':>5} {'req/s':>8} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8}  errors")
     for key, v in load.items():
@@ -210,6 +219,8 @@ def main() -> None:
     if args.peer:
         ratios = ", ".join(f"{r:.2f}x at {c}" for c, r in result["ours_over_litserve"].items())
         print(f"ours / the LitServe wrapper (req/s): {ratios}")
+        ratios = ", ".join(f"{r:.2f}x at {c}" for c, r in result["defaults_over_litserve"].items())
+        print(f"ours with its default settings / the LitServe wrapper (req/s): {ratios}")
     print(
         f"server RSS max: batching on {result['rss_batching_on_max_mib']:.0f} MiB, "
         f"off {result['rss_batching_off_max_mib']:.0f} MiB"
