@@ -70,6 +70,8 @@ SECTIONS = (
     "curve_speed",
     "decisions",
 )
+# the sections that read the logs' scenes of the split
+LOGGED_SECTIONS = ("open_loop", "schedulers", "world", "surprise", "braking", "curve_speed", "decisions")
 OFFSETS = (-6.0, -4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0, 6.0)
 
 
@@ -243,6 +245,8 @@ def main(argv=None) -> None:
     torch.manual_seed(0)
     engine = load_checkpoint(args.checkpoint)
     data = test_scenes(engine, args.logs, args.split, args.every, args.limit)
+    if not data and (need := [s for s in LOGGED_SECTIONS if s not in args.skip]):
+        ap.error(f"no {args.split} scenes under {args.logs}: the sections {need} need them (or --skip them)")
     report: dict = {"checkpoint": engine.checkpoint_id, "split": args.split, "scenes": len(data)}
     t = time.time()
     if "open_loop" not in args.skip:
