@@ -45,41 +45,19 @@ class RoundOutput:
     stats: list[RoundStats]  # one per row
 
 
-ROWS_ELEMENTS = 1 << 18  # one chunk's elements in the per-row reductions below (1 MiB of fp32)
-
-
-def _by_rows(fn, *tensors: Tensor) -> Tensor:
-    """``fn`` (tensors (R, V) -> (R,)) over (..., V) tensors, a chunk of rows at a time: each of its
-    elementwise passes then stays in the cache (at batch 32 the action block's (32, 40, 3600)
-    probabilities are 18 MiB). A row's result is the same in any chunk."""
-    v = tensors[0].shape[-1]
-    flat = [t.reshape(-1, v) for t in tensors]
-    rows = max(1, ROWS_ELEMENTS // v)
-    if flat[0].shape[0] <= rows:
-        return fn(*flat).view(tensors[0].shape[:-1])
-    out = torch.cat([fn(*(t[i : i + rows] for t in flat)) for i in range(0, flat[0].shape[0], rows)])
-    return out.view(tensors[0].shape[:-1])
-
-
-def _entropy_nats(p: Tensor) -> Tensor:
-    return -(p * p.clamp_min(1e-30).log()).sum(-1)
-
-
-def _js_nats(p: Tensor, q: Tensor) -> Tensor:
-    m = 0.5 * (p + q)
-    lm = m.clamp_min(1e-30).log()
-    return 0.5 * ((p * (p.clamp_min(1e-30).log() - lm)).sum(-1) + (q * (q.clamp_min(1e-30).log() - lm)).sum(-1))
-
-
 def normalized_entropy(probs: Tensor) -> Tensor:
     """(..., V) -> (...,) entropy / log V, in [0, 1]."""
-    return _by_rows(_entropy_nats, probs) / math.log(probs.shape[-1])
+    p = probs.clamp_min(1e-30)
+    return -(probs * p.log()).sum(-1) / math.log(probs.shape[-1])
 
 
 def js_divergence(p: Tensor, q: Tensor) -> Tensor:
     """(..., V) x (..., V) -> (...,) Jensen-Shannon divergence in bits."""
-    p, q = torch.broadcast_tensors(p, q)
-    return (_by_rows(_js_nats, p, q) / math.log(2)).clamp(0.0, 1.0)
+    m = 0.5 * (p + q)
+    lm = m.clamp_min(1e-30).log()
+    kl_p = (p * (p.clamp_min(1e-30).log() - lm)).sum(-1)
+    kl_q = (q * (q.clamp_min(1e-30).log() - lm)).sum(-1)
+    return (0.5 * (kl_p + kl_q) / math.log(2)).clamp(0.0, 1.0)
 
 
 def row_stats(round_index: int, confidence: Tensor, accept: Tensor, entropy: Tensor) -> list[RoundStats]:
