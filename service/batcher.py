@@ -4,9 +4,11 @@ Each kind has a bounded queue. A collector takes the first waiting item and ever
 behind it, up to ``max_batch_size`` items and ``max_batch_rows`` model sequences (a surprise with
 32 counterfactuals is 33 rows, so heavy requests are not batched into one slower than running them
 apart). While the model thread is busy it also waits up to ``max_wait_ms`` for more; while it is
-idle it starts at once, so a lone request pays no batching delay, unless the last batch of its
-kind held more items and ended moments ago (``_coming_back``: it waits for as many, at most
-``max_wait_ms``). It drops items whose caller has
+idle it starts at once, so a lone request pays no batching delay, unless callers of the last
+batch of its kind are likely on their way back (``_coming_back``: it waits for as many as that
+batch held plus those waiting when it ended, at most ``max_wait_ms`` or a quarter of one batch's
+compute time, the longer).
+It drops items whose caller has
 gone or whose deadline has passed (answering them) and runs the batch on the single model thread
 (``ModelThread``): plans before imagined futures before surprises, and a running batch yields to the
 more urgent ones waiting between its editing rounds and its passes (the engine's ``pass_rows``), so
@@ -30,6 +32,7 @@ from .runner import ModelRunner
 from .work import KINDS, WorkItem
 
 PRIORITY = {"plan": 1, "imagine": 2, "surprise": 3}  # on the model thread; 0 is loading and upkeep
+RETURN_WAIT_SHARE = 0.25  # of one batch's compute time: the longest an idle model waits for callers coming back
 
 
 class QueueFull(Exception):
@@ -83,7 +86,8 @@ class Batcher:
         self.pending: set[asyncio.Future] = set()  # every submitted item's future until answered
         self.idle_trim_s = idle_trim_s  # 0: never trim
         self.last_batch_end, self.trimmed = time.monotonic(), True
-        self.last_batch: dict[str, tuple[int, float]] = {}  # per kind, (items, when it ended)
+        # per kind, (the callers in the system when its last batch ended: answered and waiting, when)
+        self.last_batch: dict[str, tuple[int, float]] = {}
 
     def start(self) -> None:
         for kind in KINDS:
@@ -146,15 +150,24 @@ class Batcher:
         return between
 
     def _coming_back(self, kind: str, collected: int) -> bool:
-        """Whether more callers are likely on their way although the model is idle: the last batch
-        of this kind held more items than collected so far and ended within ``max_wait_ms`` (or
-        one batch's compute time, if longer), as a closed loop's callers come back one after
-        another once their answers went out. Without this wait the first caller back starts a
-        batch of one and the others the next (measured at concurrency 32: batches of 1 and 31 in
-        turn; with ``max_wait_ms`` 50 most batches hold 17-32)."""
+        """Whether more callers are likely on their way although the model is idle: fewer items are
+        collected than there were callers when the last batch of this kind ended (its own, just
+        answered, and those waiting behind it), and it ended within ``max_wait_ms`` (or one batch's
+        compute time, if longer), as a closed loop's callers come back one after another once their
+        answers went out. Without this wait the first caller back starts a batch of one and the
+        others the next (measured at concurrency 32: batches of 1 and 31 in turn); counting only the
+        last batch's own callers, two halves of a closed loop leapfrog for good (at concurrency 8
+        batches of 4.0 on average, where the engine does half again as many plans a second at 8)."""
         size, ended = self.last_batch.get(kind, (0, 0.0))
         window = max(self.max_wait_s, self.batch_seconds)
         return collected < size and time.monotonic() - ended < window
+
+    def _return_wait(self) -> float:
+        """How long an idle model waits for callers coming back: ``max_wait_ms``, or a share of one
+        batch's compute time if longer. Their answers are encoded and sent, and their next requests
+        read, after the batch ends; that takes longer than 5 ms for a few callers, and a batch of
+        half the callers costs nearly as much as one of all of them."""
+        return max(self.max_wait_s, RETURN_WAIT_SHARE * self.batch_seconds)
 
     def idle(self) -> bool:
         return self.running == 0 and not self.held and all(q.empty() for q in self.queues.values())
@@ -172,7 +185,7 @@ class Batcher:
         while True:
             first = self.held.pop(kind, None) or await q.get()
             batch, rows = [first], first.item.rows
-            end = time.monotonic() + self.max_wait_s
+            start = time.monotonic()
             while len(batch) < self.max_batch_size:
                 try:
                     e = q.get_nowait()
@@ -185,9 +198,11 @@ class Batcher:
                     batch.append(e)
                     rows += e.item.rows
                     continue
-                left = end - time.monotonic()
-                if left <= 0 or (self.running == 0 and not self._coming_back(kind, len(batch))):
+                if self.running == 0 and not self._coming_back(kind, len(batch)):
                     break  # an idle model and nobody expected: waiting would only add latency
+                left = start + (self.max_wait_s if self.running else self._return_wait()) - time.monotonic()
+                if left <= 0:
+                    break
                 # wait on an event, not on q.get(): a cancelled get could drop an item
                 self.arrived[kind].clear()
                 try:
@@ -219,7 +234,8 @@ class Batcher:
                 self.running -= 1
                 self.last_batch_end, self.trimmed = time.monotonic(), False
             compute = time.monotonic() - started
-            self.last_batch[kind] = (len(live), self.last_batch_end)
+            waiting = q.qsize() + (kind in self.held)
+            self.last_batch[kind] = (len(live) + waiting, self.last_batch_end)
             self.batch_seconds = 0.8 * self.batch_seconds + 0.2 * compute
             for e, r in zip(live, results, strict=True):
                 if e.future.done():

@@ -255,6 +255,38 @@ def test_a_closed_loops_callers_coming_back_are_batched_together():
     assert sizes[-4:-1] == [4, 4, 4] and sum(sizes[:-1]) == 24, sizes
 
 
+def test_two_halves_of_a_closed_loop_merge_into_one_batch():
+    """Eight callers, four of them starting while the first four's batch runs, each sending again
+    10 ms after its answer (longer than max_wait_ms, shorter than a quarter of a batch): the idle
+    model waits for the last batch's callers besides those already waiting, so the halves merge
+    into batches of eight instead of leapfrogging as batches of four for good."""
+    sizes: list[int] = []
+
+    class Stub:
+        def run(self, kind, items, cancelled=None):
+            sizes.append(len(items))
+            time.sleep(0.1)
+            return [None] * len(items)
+
+    async def main():
+        b = batcher_module.Batcher(Stub(), max_batch_size=16, max_wait_ms=2, queue_size=16)
+        b.start()
+        scene = Scene(velocity=(1.0, 0.0))
+
+        async def caller(k: int):
+            await asyncio.sleep(0.05 * (k // 4))
+            for _ in range(5):
+                await b.submit(WorkItem(PlanWork(scene, PlanOptions())))
+                await asyncio.sleep(0.01)
+
+        await asyncio.gather(*(caller(k) for k in range(8)))
+        await b.stop()
+
+    asyncio.run(main())
+    assert sizes[0] == 4 and sum(sizes) == 40, sizes
+    assert sizes[1:4] == [8, 8, 8], sizes
+
+
 def test_the_model_thread_runs_the_most_urgent_first():
     """Waiting tasks run by priority, then arrival; run_waiting is only for the model thread."""
     t = ModelThread()
