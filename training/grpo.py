@@ -40,6 +40,13 @@ controls minus the argmax decision's (the reference's plan is the anchor: a base
 moving policy drifted, 0.66 -> 0.28 held-out reward in 20 steps). The first ``--follow-steps``
 steps train it alone, the decision held at the reference's.
 
+Decisions chosen by what they lead to (``--decide``). Once plans follow their decision, the
+decision head's choice sets the path and speed, and with every group under the argmax decision it
+gets no gradient. The decision-level term plans each state under each of its top-D decisions as
+served (``grpo_sampling.decision_groups``), rewards the plans like the groups', and moves p(D | C)
+by the group-relative advantages over that enumerated group, with the KL to the reference
+(``grpo_objective.decision_level_loss``).
+
 LoRA (rank 16, the heads trainable) on the initial weights, bf16 autocast, AdamW, seeded and
 resumable (``<run>/grpo_state.pt``). Curves in ``<run>/grpo.jsonl`` (reward, advantage spread, KL,
 clip fraction, follow loss; every ``--eval-every`` steps the mean reward of the argmax plans on
@@ -69,14 +76,15 @@ from .common import RunLog, cosine_lr, load_state, save_state, seed_everything
 from .grpo_follow import DecisionEmbedding, follow_loss, follow_targets
 from .grpo_objective import (
     Batch,
+    decision_level_loss,
     estimator_inputs,
     group_advantages,
     grpo_loss,
     policy_logprobs,
     scene_tensors,
 )
+from .grpo_sampling import decision_groups, plan_groups, rewards
 from .grpo_states import State, fork_states, log_states, refresh_states
-from .scoring import score
 from .train import LORA_ALPHA, LORA_RANK, LORA_TARGETS, add_lora, context_payloads, remove_lora
 
 
@@ -108,47 +116,7 @@ class GRPOConfig:
     estimator_full: float = 0.0  # share of the estimator's rows with every action token corrupted
     decision_factors: bool = False  # learn a vector per path primitive and per speed profile (``DecisionEmbedding``)
     decision_factors_lr: float = 10.0  # their learning rate, times ``lr``
-
-
-# ----------------------------------------------------------------------------- sampling and reward
-def plan_groups(engine: WorldActionModel, states: list[State], decision_level: list[bool], c: GRPOConfig, seed: int):
-    """G plans per state from the engine's planner; returns (decisions (S, G), tokens (S, G, 40),
-    poses (S, G, 40, 3)) where poses integrate the final tokens from the state's velocity."""
-    opts = [
-        PlanOptions(
-            rounds=c.rounds,
-            decision="sample" if dl else "argmax",
-            top_d=c.top_d,
-            n_samples=c.group,
-            temperature=c.temperature,
-            seed=seed * 1000 + i,
-        )
-        for i, dl in enumerate(decision_level)
-    ]
-    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-        results = engine.plan([s.scene for s in states], opts)
-    decisions = torch.tensor([[x.decision_index for x in r.samples] for r in results])
-    tokens = torch.tensor(np.stack([[x.action_tokens for x in r.samples] for r in results])).long()
-    if c.expert:  # under the decision its sample had: the group's own where grouped under the argmax
-        tokens[:, -1] = torch.as_tensor(np.stack([s.expert for s in states])).long()
-    return decisions, tokens, token_poses(engine, tokens, states)
-
-
-def token_poses(engine: WorldActionModel, tokens: Tensor, states: list[State]) -> np.ndarray:
-    """(S, G, 40) action tokens -> (S, G, 40, 3) poses integrated from each state's velocity."""
-    S, G, H = tokens.shape
-    tok = engine.tokenizer
-    vel = torch.tensor(np.stack([s.velocity for s in states]), dtype=torch.float64).repeat_interleave(G, 0)
-    return tok.integrate(tok.prototypes[tokens.reshape(-1, H)], vel).reshape(S, G, H, 3).numpy()
-
-
-def rewards(states: list[State], poses: np.ndarray, penalty: float = 0.0) -> Tensor:
-    """PDMS of each plan (S, G) against its state, minus ``penalty`` per collision and per leaving the road."""
-    out = []
-    for s, p in zip(states, poses, strict=True):
-        sub = score(p, s.scoring)
-        out.append(sub["pdms"] - penalty * ((1 - sub["nc"]) + (1 - sub["dac"])))
-    return torch.tensor(np.stack(out), dtype=torch.float32)
+    decide: float = 0.0  # weight of the decision-level term over every top-D decision planned (``decision_groups``)
 
 
 # ----------------------------------------------------------------------------- the run
@@ -247,6 +215,8 @@ class PostTrainer:
             old = policy_logprobs(self.model, self.layout, b, inputs)
             ref = policy_logprobs(self.ref, self.layout, b, inputs)
         old, ref = tuple(x.clone() for x in old), tuple(x.clone() for x in ref)  # out of inference mode
+        if c.decide > 0:
+            decide = self._decide(states, frames, ego, nav)
         for _ in range(c.inner):
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 cur = policy_logprobs(self.model, self.layout, b, inputs)
@@ -255,6 +225,10 @@ class PostTrainer:
                     fl = follow()
                     loss = loss + c.follow * fl
                     parts["follow"] = fl.item()
+                if c.decide > 0:
+                    dl, dlog = decide()
+                    loss = loss + c.decide * dl
+                    parts.update(dlog, decide=dl.item())
             self._update(loss)
         argmax_groups = R[[not d for d in decision_level]]
         log.update(
@@ -273,6 +247,23 @@ class PostTrainer:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.params, 1.0)
         self.opt.step()
+
+    def _decide(self, states: list[State], frames: Tensor, ego: Tensor, nav: Tensor) -> Callable:
+        """The decision-level term's loss over this step's states (``decision_groups`` under the
+        current policy's top-D, rewarded like the plans), as a function of the current weights."""
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+            cur, ref = self._decision_probs(frames, ego, nav), self._decision_probs(frames, ego, nav, self.ref)
+        tops, R = decision_groups(self.engine, states, cur, self.c.top_d, self.c.rounds, self.reward)
+        served = (tops == cur.argmax(-1, keepdim=True)).float()  # the argmax is among the top-D
+        best = R.max(1).values
+        log = {"decide_reward_served": float((R * served).sum(1).mean()), "decide_reward_best": float(best.mean())}
+        ref = ref.clone()  # out of inference mode
+
+        def loss() -> tuple[Tensor, dict]:
+            probs = self._decision_probs(frames, ego, nav)
+            return decision_level_loss(probs, ref, tops, R, self.c.kl, self.c.normalise), log
+
+        return loss
 
     def _decision_probs(self, frames: Tensor, ego: Tensor, nav: Tensor, model=None) -> Tensor:
         """p(D | C) (S, n_decisions) of the current policy (or of ``model``)."""
@@ -354,7 +345,12 @@ def plot(run: Path) -> None:
     import matplotlib.pyplot as plt
 
     rows = [json.loads(line) for line in (run / "grpo.jsonl").read_text().splitlines()]
-    keys = [("reward", "reward_best", "held_out_reward"), ("kl_actions", "kl_decision"), ("follow",), ("clip_frac",)]
+    keys = [
+        ("reward", "reward_best", "held_out_reward", "decide_reward_served", "decide_reward_best"),
+        ("kl_actions", "kl_decision"),
+        ("follow", "decide"),
+        ("clip_frac",),
+    ]
     fig, axes = plt.subplots(1, len(keys), figsize=(4.5 * len(keys), 3.2))
     for ax, ks in zip(axes, keys, strict=True):
         for k in ks:

@@ -11,7 +11,7 @@ from model_core.action_tokens import ActionTokenizer
 from model_core.checkpoint import load_model
 from model_core.layouts import policy_layout
 from model_core.runtime import generator
-from training import grpo, grpo_follow, grpo_states
+from training import grpo, grpo_follow, grpo_sampling, grpo_states
 from training import grpo_objective as objective
 from training.common import load_state
 
@@ -101,7 +101,7 @@ def test_estimator_corrupts_a_causal_suffix():
 
 def _final_lateral(trainer, states, seed=0):
     """The sampled plans' mean lateral position at 4 s (m, left positive)."""
-    _, _, poses = grpo.plan_groups(trainer.engine, states, [False] * len(states), trainer.c, seed)
+    _, _, poses = grpo_sampling.plan_groups(trainer.engine, states, [False] * len(states), trainer.c, seed)
     return float(poses[:, :, -1, 1].mean())
 
 
@@ -227,9 +227,40 @@ def test_the_expert_takes_the_last_place_of_each_group(checkpoint):
     c = grpo.GRPOConfig(group=4, rounds=1, expert=True)
     trainer = grpo.PostTrainer(checkpoint, c)
     states = toy_states(cfg, 2)
-    decisions, tokens, poses = grpo.plan_groups(trainer.engine, states, [False, False], c, 0)
+    decisions, tokens, poses = grpo_sampling.plan_groups(trainer.engine, states, [False, False], c, 0)
     for i, s in enumerate(states):
         assert tokens[i, -1].tolist() == s.expert.tolist() and tokens[i, :-1].tolist() != [s.expert.tolist()] * 3
         assert len(set(decisions[i].tolist())) == 1
     hold = np.asarray(poses[:, -1, :, :2])
     assert np.abs(hold[:, :, 1]).max() < 0.05 and np.allclose(hold[:, -1, 0], [8.0 * 4, 9.0 * 4], atol=0.1)
+
+
+def test_the_decision_level_loss_moves_probability_to_the_better_decisions():
+    """Over an enumerated group of three decisions rewarded 1, 0, 0: one gradient step raises the
+    first's probability and lowers the others'; the KL term is zero at the reference."""
+    logits = torch.zeros(1, 6, requires_grad=True)
+    probs = torch.softmax(logits, -1)
+    ref = probs.detach().clone()
+    group, R = torch.tensor([[2, 4, 5]]), torch.tensor([[1.0, 0.0, 0.0]])
+    loss = objective.decision_level_loss(probs, ref, group, R, kl=0.5)
+    assert abs(loss.item()) < 1e-6  # advantages sum to 0 over equal probabilities; KL 0 at the reference
+    loss.backward()
+    after = torch.softmax(logits.detach() - logits.grad, -1)[0]
+    assert after[2] > 1 / 6 and after[4] < 1 / 6 and after[5] < 1 / 6, after
+    assert abs(float(after[0] - after[1])) < 1e-6  # outside the group: only the KL, equal for both
+
+
+def test_the_decision_level_term_plans_every_top_d_decision(checkpoint):
+    """With ``decide``, a step plans each state under each of its top-D decisions, rewards the
+    plans, and logs the term with the served decision's reward and the best one's."""
+    cfg = ModelConfig.from_name("test")
+    c = grpo.GRPOConfig(group=2, rounds=1, top_d=4, follow=0.0, follow_steps=0, inner=1, decide=1.0, kl=0.1)
+    trainer = grpo.PostTrainer(checkpoint, c, reward=lambda s, p: -torch.tensor(np.abs(p[:, :, -1, 1])).float())
+    states = toy_states(cfg, 2)
+    with torch.inference_mode():
+        frames, ego, nav = objective.scene_tensors([s.scene for s in states], cfg)
+        probs = trainer._decision_probs(frames, ego, nav)
+    tops, R = grpo_sampling.decision_groups(trainer.engine, states, probs, 4, 1, trainer.reward)
+    assert tops.shape == R.shape == (2, 4) and (tops[:, 0] == probs.argmax(-1)).all()
+    log = trainer.train_step(states)
+    assert math.isfinite(log["decide"]) and log["decide_reward_best"] >= log["decide_reward_served"]

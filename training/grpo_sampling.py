@@ -1,0 +1,73 @@
+"""GRPO's groups and their reward: sampled plans per state (``plan_groups``), and every top-D
+decision of a state planned as served and scored (``decision_groups``, the decision-level update
+with the whole top-D enumerated instead of a sampled few)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from model_core import PlanOptions, WorldActionModel
+
+from .grpo_states import State
+from .scoring import score
+
+
+def plan_groups(engine: WorldActionModel, states: list[State], decision_level: list[bool], c, seed: int):
+    """G plans per state from the engine's planner (``c``: the run's ``GRPOConfig``); returns
+    (decisions (S, G), tokens (S, G, 40), poses (S, G, 40, 3)) where poses integrate the final
+    tokens from the state's velocity."""
+    opts = [
+        PlanOptions(
+            rounds=c.rounds,
+            decision="sample" if dl else "argmax",
+            top_d=c.top_d,
+            n_samples=c.group,
+            temperature=c.temperature,
+            seed=seed * 1000 + i,
+        )
+        for i, dl in enumerate(decision_level)
+    ]
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        results = engine.plan([s.scene for s in states], opts)
+    decisions = torch.tensor([[x.decision_index for x in r.samples] for r in results])
+    tokens = torch.tensor(np.stack([[x.action_tokens for x in r.samples] for r in results])).long()
+    if c.expert:  # under the decision its sample had: the group's own where grouped under the argmax
+        tokens[:, -1] = torch.as_tensor(np.stack([s.expert for s in states])).long()
+    return decisions, tokens, token_poses(engine, tokens, states)
+
+
+def token_poses(engine: WorldActionModel, tokens: Tensor, states: list[State]) -> np.ndarray:
+    """(S, G, 40) action tokens -> (S, G, 40, 3) poses integrated from each state's velocity."""
+    S, G, H = tokens.shape
+    tok = engine.tokenizer
+    vel = torch.tensor(np.stack([s.velocity for s in states]), dtype=torch.float64).repeat_interleave(G, 0)
+    return tok.integrate(tok.prototypes[tokens.reshape(-1, H)], vel).reshape(S, G, H, 3).numpy()
+
+
+def rewards(states: list[State], poses: np.ndarray, penalty: float = 0.0) -> Tensor:
+    """PDMS of each plan (S, G) against its state, minus ``penalty`` per collision and per leaving the road."""
+    out = []
+    for s, p in zip(states, poses, strict=True):
+        sub = score(p, s.scoring)
+        out.append(sub["pdms"] - penalty * ((1 - sub["nc"]) + (1 - sub["dac"])))
+    return torch.tensor(np.stack(out), dtype=torch.float32)
+
+
+def decision_groups(
+    engine: WorldActionModel, states: list[State], dprobs: Tensor, top_d: int, rounds: int, reward: Callable
+) -> tuple[Tensor, Tensor]:
+    """Each state's top-D decisions under ``dprobs`` (S, n_decisions), each forced and planned as
+    served (temperature 0, ``rounds`` rounds), and the plans' reward: (decisions (S, D), rewards
+    (S, D)). What a decision is worth is what the planner makes of it, not its coarse trajectory,
+    which the plans follow only in part and which can lie beyond the action grid."""
+    tops = torch.topk(dprobs, top_d, dim=-1).indices
+    S, D = tops.shape
+    opts = [PlanOptions(rounds=rounds, decision=int(d)) for d in tops.flatten()]
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        results = engine.plan([s.scene for s in states for _ in range(D)], opts)
+    poses = np.stack([r.samples[0].poses for r in results]).reshape(S, D, *results[0].samples[0].poses.shape)
+    return tops, reward(states, poses)
