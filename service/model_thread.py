@@ -10,6 +10,9 @@ All of the model's torch work runs here (the request checks on other threads sta
 parallel grain size): a second thread running torch's parallel kernels starts
 a second OpenMP team, and on two cores this thread's kernels then take about a third longer. Python's
 GIL interval is left at its 5 ms: at 0.5 ms a burst of heavy surprises took over three times as long.
+Nor do the model's threads run at a lower OS priority: at nice 10 a plan refused with a full queue
+got its 429 later (p99 45 ms against 18 at the client), as a model thread descheduled while holding
+the GIL keeps the event loop waiting.
 """
 
 from __future__ import annotations
