@@ -1,21 +1,19 @@
 """Dynamic batching per call kind on an asyncio loop, model work on one model thread.
 
-Each kind has a bounded queue. A collector takes the first waiting item and everything queued
-behind it, up to ``max_batch_size`` items and ``max_batch_rows`` model sequences (a surprise with
-32 counterfactuals is 33 rows, so heavy requests are not batched into one slower than running them
+Each kind has a bounded queue. A collector takes the first waiting item and everything queued behind
+it, up to ``max_batch_size`` items and ``max_batch_rows`` model sequences (a surprise with 32
+counterfactuals is 33 rows, so heavy requests are not batched into one slower than running them
 apart). While the model thread is busy it also waits up to ``max_wait_ms`` for more; while it is
-idle it starts at once, so a lone request pays no batching delay, unless callers of the last
-batch of its kind are likely on their way back (``_coming_back``: it waits for as many as that
-batch held plus those waiting when it ended, at most ``max_wait_ms`` or a quarter of one batch's
-compute time, the longer).
-It drops items whose caller has
-gone or whose deadline has passed (answering them) and runs the batch on the single model thread
-(``ModelThread``): plans before imagined futures before surprises, and a running batch yields to the
-more urgent ones waiting between its editing rounds and its passes (the engine's ``pass_rows``), so
-light plans behind a heavy surprise wait one pass of it, not all of it.
-A full queue refuses at once (``QueueFull``), so overload is answered quickly. Once the model has
-been idle for ``idle_trim_s`` after a batch, the heap's free memory goes back to the OS
-(``release_memory``): a heavy batch's peak is not held for good, and steady load is not slowed.
+idle it starts at once, so a lone request pays no batching delay, unless callers of the last batch
+of its kind are likely on their way back (``_coming_back``: it waits for as many as that batch held
+plus those waiting when it ended, at most ``max_wait_ms`` or a quarter of one batch's compute time,
+the longer). It drops items whose caller has gone or whose deadline has passed (answering them) and
+runs the batch on the single model thread (``ModelThread``): plans before imagined futures before
+surprises, and a running batch yields to the more urgent ones waiting between its editing rounds and
+its passes (the engine's ``pass_rows``), so light plans behind a heavy surprise wait one pass of it,
+not all of it. A full queue refuses at once (``QueueFull``), so overload is answered quickly. Once
+the model has been idle for ``idle_trim_s`` after a batch, the heap's free memory goes back to the
+OS (``release_memory``): a heavy batch's peak is not held for good, and steady load is not slowed.
 """
 
 from __future__ import annotations
@@ -156,8 +154,8 @@ class Batcher:
         compute time, if longer), as a closed loop's callers come back one after another once their
         answers went out. Without this wait the first caller back starts a batch of one and the
         others the next (measured at concurrency 32: batches of 1 and 31 in turn); counting only the
-        last batch's own callers, two halves of a closed loop leapfrog for good (at concurrency 8
-        batches of 4.0 on average, where the engine does half again as many plans a second at 8)."""
+        last batch's own callers, two halves of a closed loop leapfrog for good (measured at
+        concurrency 8: batches of 4.0 on average, 7.9 with them counted)."""
         size, ended = self.last_batch.get(kind, (0, 0.0))
         window = max(self.max_wait_s, self.batch_seconds)
         return collected < size and time.monotonic() - ended < window
