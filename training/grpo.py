@@ -186,9 +186,10 @@ class PostTrainer:
         frames, ego, nav = scene_tensors([s.scene for s in states], self.cfg)
         log: dict[str, float] = {"lr": lr}
         following = c.follow > 0 or self.step < c.follow_steps
-        if following:
+        if following or c.decide > 0:  # p(D | C) before this step's updates, for both terms
             with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
                 dprobs = self._decision_probs(frames, ego, nav)
+        if following:
             pairs, follow_t = self._follow_rows(states, dprobs)
             fb = Batch(frames[pairs[:, 0]], ego[pairs[:, 0]], nav[pairs[:, 0]], pairs[:, 1], follow_t.argmax(-1))
             anchor = None  # while the term runs alone, the decision is held at the reference's
@@ -216,7 +217,7 @@ class PostTrainer:
             ref = policy_logprobs(self.ref, self.layout, b, inputs)
         old, ref = tuple(x.clone() for x in old), tuple(x.clone() for x in ref)  # out of inference mode
         if c.decide > 0:
-            decide = self._decide(states, frames, ego, nav)
+            decide = self._decide(states, frames, ego, nav, dprobs)
         for _ in range(c.inner):
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 cur = policy_logprobs(self.model, self.layout, b, inputs)
@@ -248,11 +249,12 @@ class PostTrainer:
         torch.nn.utils.clip_grad_norm_(self.params, 1.0)
         self.opt.step()
 
-    def _decide(self, states: list[State], frames: Tensor, ego: Tensor, nav: Tensor) -> Callable:
+    def _decide(self, states: list[State], frames: Tensor, ego: Tensor, nav: Tensor, cur: Tensor) -> Callable:
         """The decision-level term's loss over this step's states (``decision_groups`` under the
-        current policy's top-D, rewarded like the plans), as a function of the current weights."""
+        top-D of ``cur``, the current policy's p(D | C), rewarded like the plans), as a function of
+        the current weights."""
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-            cur, ref = self._decision_probs(frames, ego, nav), self._decision_probs(frames, ego, nav, self.ref)
+            ref = self._decision_probs(frames, ego, nav, self.ref)
         tops, R = decision_groups(self.engine, states, cur, self.c.top_d, self.c.rounds, self.reward)
         served = (tops == cur.argmax(-1, keepdim=True)).float()  # the argmax is among the top-D
         best = R.max(1).values

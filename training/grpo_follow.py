@@ -12,7 +12,7 @@ from torch import Tensor, nn
 
 from model_core import WorldActionModel
 
-from .grpo_objective import Batch, policy_hidden
+from .grpo_objective import Batch, decision_kl, policy_hidden
 from .train import corrupt_suffix
 
 
@@ -48,7 +48,7 @@ def follow_loss(
     loss = -(targets * F.log_softmax(logits, -1)).sum(-1).mean()
     if ref_decision is not None:
         logp = F.log_softmax(model.logits(model.decision_head, h[:, layout.starts["decision_query"]]).float(), -1)
-        loss = loss + (ref_decision * (ref_decision.clamp_min(1e-12).log() - logp)).sum(-1).mean()
+        loss = loss + decision_kl(ref_decision, logp)
     return loss
 
 

@@ -146,5 +146,10 @@ def decision_level_loss(
     logp = probs.clamp_min(1e-30).log()
     group = logp.gather(-1, decisions)
     group = group - torch.logsumexp(group, -1, keepdim=True)
-    to_ref = (ref_probs * (ref_probs.clamp_min(1e-30).log() - logp)).sum(-1)
-    return -(adv * group).mean() + kl * to_ref.mean()
+    return -(adv * group).mean() + kl * decision_kl(ref_probs, logp)
+
+
+def decision_kl(ref_probs: Tensor, logp: Tensor) -> Tensor:
+    """KL(reference || policy) of the decision, the mean over rows: ``ref_probs`` the reference's
+    p(D | C), ``logp`` the policy's log p(D | C), both (R, n_decisions)."""
+    return (ref_probs * (ref_probs.clamp_min(1e-30).log() - logp)).sum(-1).mean()

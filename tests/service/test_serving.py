@@ -220,20 +220,27 @@ def test_free_memory_goes_back_when_idle_not_under_load(monkeypatch):
     assert asyncio.run(main()) == (0, 1)
 
 
+class SizeRecorder:
+    """A model runner that takes ``seconds`` per batch and records each batch's size."""
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds, self.sizes = seconds, []
+
+    def run(self, kind, items, cancelled=None):
+        self.sizes.append(len(items))
+        time.sleep(self.seconds)
+        return [None] * len(items)
+
+
 def test_a_closed_loops_callers_coming_back_are_batched_together():
     """Four callers, each sending again a few ms after its answer (a closed loop): with the model
     idle, the first back waits for the others (the last batch held four), so the batches hold all
     four, not one and then three; a caller after a pause longer than max_wait_ms starts at once."""
-    sizes: list[int] = []
-
-    class Stub:
-        def run(self, kind, items, cancelled=None):
-            sizes.append(len(items))
-            time.sleep(0.02)
-            return [None] * len(items)
+    stub = SizeRecorder(0.02)
+    sizes = stub.sizes
 
     async def main():
-        b = batcher_module.Batcher(Stub(), max_batch_size=8, max_wait_ms=30, queue_size=16)
+        b = batcher_module.Batcher(stub, max_batch_size=8, max_wait_ms=30, queue_size=16)
         b.start()
         scene = Scene(velocity=(1.0, 0.0))
 
@@ -260,16 +267,11 @@ def test_two_halves_of_a_closed_loop_merge_into_one_batch():
     10 ms after its answer (longer than max_wait_ms, shorter than a quarter of a batch): the idle
     model waits for the last batch's callers besides those already waiting, so the halves merge
     into batches of eight instead of leapfrogging as batches of four for good."""
-    sizes: list[int] = []
-
-    class Stub:
-        def run(self, kind, items, cancelled=None):
-            sizes.append(len(items))
-            time.sleep(0.1)
-            return [None] * len(items)
+    stub = SizeRecorder(0.1)
+    sizes = stub.sizes
 
     async def main():
-        b = batcher_module.Batcher(Stub(), max_batch_size=16, max_wait_ms=2, queue_size=16)
+        b = batcher_module.Batcher(stub, max_batch_size=16, max_wait_ms=2, queue_size=16)
         b.start()
         scene = Scene(velocity=(1.0, 0.0))
 
