@@ -62,3 +62,24 @@ def save_state(path: Path, **state) -> None:
 def load_state(path: Path) -> dict | None:
     # resumable training state is written by this project only; weights_only keeps it pickle-free
     return torch.load(path, weights_only=True) if path.exists() else None
+
+
+def plot_curves(run: Path, stage: str, panels: list[tuple[str, ...]]) -> None:
+    """``<run>/<stage>.png`` from ``<run>/<stage>.jsonl`` (``RunLog``): a panel per tuple of keys
+    against the step, the logged values only (held-out figures, logged every so often, marked)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in (run / f"{stage}.jsonl").read_text().splitlines()]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.2))
+    for ax, keys in zip(axes, panels, strict=True):
+        for k in keys:
+            pts = [(r["step"], r[k]) for r in rows if k in r and r[k] == r[k]]
+            if pts:
+                ax.plot(*zip(*pts, strict=True), label=k, marker="." if k.startswith("held_out") else None)
+        ax.legend(fontsize=7)
+        ax.set_xlabel("step")
+    fig.tight_layout()
+    fig.savefig(run / f"{stage}.png", dpi=90)

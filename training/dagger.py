@@ -16,7 +16,8 @@ Forks are taken only while the car is on the road (``--fork-off-road`` for all).
 ``--keep-lane`` the forks' expert makes no MOBIL lane change, so its answer to a drift is the way
 back to its lane's centre and heading. (Why these defaults: ``docs/experiments.md``.)
 
-Files: ``<out>/train/<scenario>-<seed:05d>-<step:04d>.npz``, one per fork, and
+Files: ``<out>/train/<scenario>-<seed:05d>-<step:04d>.npz``, one per fork (with the simulator's
+snapshot at the fork, ``sim``: ``sim.rollout``), and
 ``<out>/rollouts/<scenario>-<seed:05d>.json`` per episode (the model's own run: collision,
 off-road, seconds; written last, so an episode with one is complete and skipped on resume).
 Deterministic per seed and checkpoint; multiprocess (each worker loads the checkpoint once).

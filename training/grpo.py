@@ -24,7 +24,10 @@ and for a share ``--estimator-full`` of the rows every token, as d1 masks the wh
 as the planner's first round starts (a clean prefix teaches continuations the planner rarely asks).
 
 Reward. PDMS of each plan against its state's future (``scoring.score``: NC, DAC, TTC, EP,
-comfort), minus ``--penalty`` for each of a collision and leaving the drivable area.
+comfort), minus ``--penalty`` for each of a collision and leaving the drivable area. With
+``--simulate`` NC and DAC are the closed loop's own judges: the plan driven in a copy of the
+simulator at its state by the closed loop's controller, the other cars reacting, and the expert
+``--sim-after`` seconds on from where it ends (``sim.rollout``; the forks keep the snapshot).
 
 Objective (the paper's equation; ``grpo_objective``): group-relative advantages; for actions and
 decision the clipped surrogate with rho = pi_theta / pi_old against the policy that sampled the
@@ -72,7 +75,7 @@ from model_core import PlanOptions, WorldActionModel, save_checkpoint
 from model_core.checkpoint import load_model
 from model_core.layouts import Special, policy_layout
 
-from .common import RunLog, cosine_lr, load_state, save_state, seed_everything
+from .common import RunLog, cosine_lr, load_state, plot_curves, save_state, seed_everything
 from .grpo_follow import DecisionEmbedding, follow_loss, follow_targets
 from .grpo_objective import (
     Batch,
@@ -83,7 +86,7 @@ from .grpo_objective import (
     policy_logprobs,
     scene_tensors,
 )
-from .grpo_sampling import decision_groups, plan_groups, rewards
+from .grpo_sampling import decision_groups, plan_groups, rewards, simulated
 from .grpo_states import State, fork_states, log_states, refresh_states
 from .train import LORA_ALPHA, LORA_RANK, LORA_TARGETS, add_lora, context_payloads, remove_lora
 
@@ -117,6 +120,8 @@ class GRPOConfig:
     decision_factors: bool = False  # learn a vector per path primitive and per speed profile (``DecisionEmbedding``)
     decision_factors_lr: float = 10.0  # their learning rate, times ``lr``
     decide: float = 0.0  # weight of the decision-level term over every top-D decision planned (``decision_groups``)
+    simulate: bool = False  # the reward's NC and DAC from each plan driven in the simulator (``rewards``)
+    sim_after: float = 2.0  # seconds the expert drives on after a simulated plan
 
 
 # ----------------------------------------------------------------------------- the run
@@ -126,7 +131,7 @@ class PostTrainer:
     def __init__(self, init: str | Path, c: GRPOConfig, reward: Callable | None = None) -> None:
         """``reward(states, poses (S, G, 40, 3)) -> (S, G)``; default: ``rewards`` with ``c.penalty``."""
         self.c = c
-        self.reward = reward or partial(rewards, penalty=c.penalty)
+        self.reward = reward or partial(rewards, penalty=c.penalty, simulate=c.sim_after if c.simulate else None)
         seed_everything(c.seed)
         self.model, self.raw = load_model(init, dtype=torch.float32)
         self.ref, _ = load_model(init, dtype=torch.float32)
@@ -305,12 +310,20 @@ class PostTrainer:
         return self.reference_plans[s.name]
 
     # -- evaluation and export
-    def held_out_reward(self, states: list[State]) -> float:
-        """Mean PDMS of the argmax plans (temperature 0), decoded as served, on these states."""
+    def held_out(self, states: list[State]) -> dict[str, float]:
+        """The argmax plans (temperature 0), decoded as served, on these states: their mean PDMS
+        (``held_out_reward``) and, where the reward simulates, the run's reward and the share of
+        them that collide or leave the road in the simulator (``held_out_failure``)."""
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
             results = self.engine.plan([s.scene for s in states], PlanOptions(rounds=self.c.rounds))
         poses = np.stack([r.samples[0].poses for r in results])[:, None]
-        return float(rewards(states, poses).mean())
+        out = {"held_out_reward": float(rewards(states, poses).mean())}
+        if self.c.simulate:
+            ok = [np.prod(simulated(s, p, self.c.sim_after)) for s, p in zip(states, poses, strict=True)]
+            out.update(
+                held_out_failure=1 - float(np.mean(ok)), held_out_run_reward=float(self.reward(states, poses).mean())
+            )
+        return out
 
     def export(self, out: Path, card: dict) -> Path:
         """The post-trained checkpoint: the initial weights and the LoRA adapter (merged at load), bf16."""
@@ -340,29 +353,12 @@ def add_lora_back(model, wrapped: dict) -> dict:
     return wrapped
 
 
-def plot(run: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = [json.loads(line) for line in (run / "grpo.jsonl").read_text().splitlines()]
-    keys = [
-        ("reward", "reward_best", "held_out_reward", "decide_reward_served", "decide_reward_best"),
-        ("kl_actions", "kl_decision"),
-        ("follow", "decide"),
-        ("clip_frac",),
-    ]
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.5 * len(keys), 3.2))
-    for ax, ks in zip(axes, keys, strict=True):
-        for k in ks:
-            pts = [(r["step"], r[k]) for r in rows if k in r and r[k] == r[k]]
-            if pts:
-                ax.plot(*zip(*pts, strict=True), label=k, marker="." if k == "held_out_reward" else None)
-        ax.legend(fontsize=7)
-        ax.set_xlabel("step")
-    fig.tight_layout()
-    fig.savefig(run / "grpo.png", dpi=90)
+PLOT = [  # the curves of ``<run>/grpo.png``, a panel per tuple
+    ("reward", "reward_best", "held_out_reward", "held_out_run_reward", "decide_reward_served", "decide_reward_best"),
+    ("kl_actions", "kl_decision"),
+    ("follow", "decide", "held_out_failure"),
+    ("clip_frac",),
+]
 
 
 def config_arguments(ap: argparse.ArgumentParser) -> None:
@@ -414,7 +410,7 @@ def main(argv: list[str] | None = None) -> None:
     log = RunLog(run, "grpo", c.steps)
     (run / "grpo_config.json").write_text(json.dumps({**asdict(c), "init": args.init, "states": args.states}, indent=1))
     if trainer.step == 0:
-        log.write(0, held_out_reward=trainer.held_out_reward(held))
+        log.write(0, **trainer.held_out(held))
     while trainer.step < c.steps:
         if (
             c.refresh_every
@@ -429,10 +425,10 @@ def main(argv: list[str] | None = None) -> None:
         values = trainer.train_step([pool[i] for i in pick])
         values["step_s"] = time.time() - t
         if trainer.step % c.eval_every == 0 or trainer.step == c.steps:
-            values["held_out_reward"] = trainer.held_out_reward(held)
+            values.update(trainer.held_out(held))
             trainer.save(state_path, {})
         log.write(trainer.step, **values)
-    plot(run)
+    plot_curves(run, "grpo", PLOT)
     if args.out:
         card = {
             "name": f"discrete-wam-{trainer.cfg.name}",

@@ -36,14 +36,18 @@ def main(argv: list[str] | None = None) -> None:
     states = [s for root in args.states for s in fork_states(trainer.engine, root)]
     pick = np.random.default_rng(c.seed).choice(len(states), args.count, replace=False)
     states = [states[i] for i in pick]
-    curve = [{"step": 0, "served": trainer.held_out_reward(states)}]
+    curve = [{"step": 0, "served": trainer.held_out(states)["held_out_reward"]}]
     print(f"step 0: served plans' reward {curve[0]['served']:.3f}")
     best = np.full(args.count, -np.inf)
     while trainer.step < c.steps:
         log = trainer.train_step(states)
         best = np.maximum(best, trainer.last_rewards.max(1).values.numpy())
         if trainer.step % args.every == 0 or trainer.step == c.steps:
-            row = {"step": trainer.step, "served": trainer.held_out_reward(states), "best_sampled": float(best.mean())}
+            row = {
+                "step": trainer.step,
+                "served": trainer.held_out(states)["held_out_reward"],
+                "best_sampled": float(best.mean()),
+            }
             row.update({k: log[k] for k in ("reward", "kl_actions", "clip_frac") if k in log})
             curve.append(row)
             print(

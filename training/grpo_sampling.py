@@ -13,7 +13,8 @@ from torch import Tensor
 from model_core import PlanOptions, WorldActionModel
 
 from .grpo_states import State
-from .scoring import score
+from .scoring import pdms, score
+from .sim.rollout import drive_plan
 
 
 def plan_groups(engine: WorldActionModel, states: list[State], decision_level: list[bool], c, seed: int):
@@ -48,13 +49,29 @@ def token_poses(engine: WorldActionModel, tokens: Tensor, states: list[State]) -
     return tok.integrate(tok.prototypes[tokens.reshape(-1, H)], vel).reshape(S, G, H, 3).numpy()
 
 
-def rewards(states: list[State], poses: np.ndarray, penalty: float = 0.0) -> Tensor:
-    """PDMS of each plan (S, G) against its state, minus ``penalty`` per collision and per leaving the road."""
+def rewards(states: list[State], poses: np.ndarray, penalty: float = 0.0, simulate: float | None = None) -> Tensor:
+    """PDMS of each plan (S, G) against its state, minus ``penalty`` per collision and per leaving
+    the road. With ``simulate`` (seconds of the expert after the plan) NC and DAC are the closed
+    loop's instead of the forks' scorer's: each plan driven in a copy of the simulator at its state
+    (``simulated``); TTC, EP and comfort stay the scorer's."""
     out = []
     for s, p in zip(states, poses, strict=True):
         sub = score(p, s.scoring)
+        if simulate is not None:
+            sub["nc"], sub["dac"] = simulated(s, p, simulate)
+            sub["pdms"] = pdms(sub["nc"], sub["dac"], sub["ttc"], sub["ep"], sub["c"])
         out.append(sub["pdms"] - penalty * ((1 - sub["nc"]) + (1 - sub["dac"])))
     return torch.tensor(np.stack(out), dtype=torch.float32)
+
+
+def simulated(state: State, poses: np.ndarray, after_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(no collision (G,), stayed on the road (G,)) of each plan (G, 40, 3) of a state, driven in a
+    copy of the simulator at the state for its 4 s and the expert ``after_s`` more, the other
+    cars reacting (``sim.rollout.drive_plan``)."""
+    if state.sim is None:
+        raise ValueError(f"state {state.name} has no simulator snapshot (fork logs from before snapshots were kept)")
+    runs = [drive_plan(state.sim, p, after_s) for p in poses]
+    return np.array([not r["collision"] for r in runs], float), np.array([not r["offroad"] for r in runs], float)
 
 
 def decision_groups(

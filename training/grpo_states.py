@@ -36,6 +36,7 @@ class State:
     scoring: ScoringScene
     velocity: np.ndarray  # (2,) m/s, ego frame
     expert: np.ndarray | None = None  # (40,) action tokens of the expert's path (``expert_tokens``)
+    sim: bytes | None = None  # the simulator at the state (``sim.rollout.snapshot``), for forks that kept one
 
 
 def expert_tokens(engine: WorldActionModel, rec: SceneRecord) -> np.ndarray:
@@ -46,7 +47,7 @@ def expert_tokens(engine: WorldActionModel, rec: SceneRecord) -> np.ndarray:
     return tok.hard_ids(tok.trajectory_to_accelerations(rec.future, rec.velocity))
 
 
-def state_from_record(engine: WorldActionModel, ep: Episode, rec: SceneRecord) -> State:
+def state_from_record(engine: WorldActionModel, ep: Episode, rec: SceneRecord, sim: bytes | None = None) -> State:
     """Frames tokenised one at a time, as the closed loop does (``sim.driver.ModelDriver``)."""
     frames = resized(ep.frames[rec.context_frames], engine.cfg)
     tokens = np.concatenate([engine.encode_frames(f[None]) for f in frames])
@@ -63,15 +64,19 @@ def state_from_record(engine: WorldActionModel, ep: Episode, rec: SceneRecord) -
         ScoringScene.from_record(rec),
         np.asarray(rec.velocity),
         expert_tokens(engine, rec),
+        sim,
     )
 
 
 def fork_states(engine: WorldActionModel, root: str | Path) -> list[State]:
-    """One state per fork log under ``root`` (``dagger``'s layout): the scene where the expert takes over."""
+    """One state per fork log under ``root`` (``dagger``'s layout): the scene where the expert
+    takes over, with the fork's snapshot of the simulator where it kept one."""
     out = []
     for path in sorted(Path(root).glob("*/*.npz")):
         if (rec := _first_record(ep := Episode.load(path), engine.cfg)) is not None:
-            out.append(state_from_record(engine, ep, rec))
+            with np.load(path, allow_pickle=False) as z:
+                sim = z["sim"].tobytes() if "sim" in z else None
+            out.append(state_from_record(engine, ep, rec, sim))
     return out
 
 
@@ -107,9 +112,13 @@ def refresh_states(engine: WorldActionModel, round_: int, episodes_per_scenario:
         for sc in SCENARIOS:
             for seed in seeds:
                 forks, _ = dagger.run_episode(engine, sc, seed, 20.0, 1.0)
-                for fork in forks:
-                    fork.pop("step")
-                    ep = Episode(Path(f"{sc}-{seed:05d}"), log_meta(sc, seed), **fork)
-                    if (rec := _first_record(ep, engine.cfg)) is not None:
-                        out.append(state_from_record(engine, ep, rec))
+                out += [s for fork in forks if (s := state_from_fork(engine, sc, seed, fork)) is not None]
     return out
+
+
+def state_from_fork(engine: WorldActionModel, scenario: str, seed: int, fork: dict) -> State | None:
+    """A ``ForkRecorder`` fork (in memory) as a state, with its snapshot of the simulator."""
+    log = {k: v for k, v in fork.items() if k not in ("step", "sim")}
+    ep = Episode(Path(f"{scenario}-{seed:05d}"), log_meta(scenario, seed), **log)
+    rec = _first_record(ep, engine.cfg)
+    return None if rec is None else state_from_record(engine, ep, rec, fork["sim"].tobytes())

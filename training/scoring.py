@@ -221,9 +221,12 @@ def score(trajectories: np.ndarray, scene: ScoringScene) -> dict[str, np.ndarray
     ttc = time_to_collision(poses, scene).astype(float)
     ep = ego_progress(poses, scene)
     c = comfort(poses, scene).astype(float)
-    total = sum(WEIGHTS.values())
-    pdms = nc * dac * (WEIGHTS["ep"] * ep + WEIGHTS["ttc"] * ttc + WEIGHTS["c"] * c) / total
-    return {"nc": nc, "dac": dac, "ttc": ttc, "ep": ep, "c": c, "pdms": pdms}
+    return {"nc": nc, "dac": dac, "ttc": ttc, "ep": ep, "c": c, "pdms": pdms(nc, dac, ttc, ep, c)}
+
+
+def pdms(nc, dac, ttc, ep, c):
+    """PDMS = NC * DAC * (5 EP + 5 TTC + 2 C) / 12 of the sub-scores (arrays alike)."""
+    return nc * dac * (WEIGHTS["ep"] * ep + WEIGHTS["ttc"] * ttc + WEIGHTS["c"] * c) / sum(WEIGHTS.values())
 
 
 def label_decision(vocab, scene: ScoringScene, speed: float, candidates: int | None = None) -> tuple[int, np.ndarray]:

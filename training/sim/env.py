@@ -79,11 +79,15 @@ def make_env(name: str):
     # merge-v0 and roundabout-v0 compute rewards with `action in [0, 2]`, which fails for a
     # continuous action array (already in the constructor's reset); the logs need no reward,
     # so this process's copies of the classes report none
-    cls = gym.envs.registration.load_env_creator(gym.spec(spec["env"]).entry_point)
-    cls._reward = lambda self, action: 0.0
-    cls._rewards = lambda self, action: {}
+    no_rewards(gym.envs.registration.load_env_creator(gym.spec(spec["env"]).entry_point))
     env = gym.make(spec["env"], render_mode="rgb_array", config=config)
     return env, config
+
+
+def no_rewards(cls) -> None:
+    """This process's copies of an environment class report no reward (see ``make_env``)."""
+    cls._reward = lambda self, action: 0.0
+    cls._rewards = lambda self, action: {}
 
 
 def _lane_local(lane, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

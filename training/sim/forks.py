@@ -1,8 +1,9 @@
 """Forks of the simulator: the expert's answers from the states a policy (or a push) reached.
 
 ``ForkRecorder`` watches a closed-loop episode (``driver.drive``) and, every so often, forks the
-expert's future from the car's state; ``offset_log`` carries the car off its lane's centre and
-direction in a copy and lets the keep-lane expert bring it back. Each fork is one log in the
+expert's future from the car's state and keeps a snapshot of the simulator there (``sim``, for
+``rollout.drive_plan``); ``offset_log`` carries the car off its lane's centre and direction in a
+copy and lets the keep-lane expert bring it back. Each fork is one log in the
 logs' format, its first ``HISTORY_S`` marked ``perturbed`` (not the expert's driving), so
 ``logs.scene_at`` cuts one scene from it at the moment the expert takes over.
 """
@@ -17,6 +18,7 @@ from ..logs import DT, FRAME_EVERY
 from .env import on_road
 from .expert import expert_future
 from .record import LogRows
+from .rollout import snapshot
 
 HISTORY_S = 1.0  # of the policy's driving before each fork: the scene's context frames
 
@@ -54,7 +56,9 @@ class ForkRecorder:
         log = (self.past.since(first, first // FRAME_EVERY) + future).arrays()
         perturbed = np.zeros(len(log["ego"]), dtype=bool)
         perturbed[: self.history] = True  # the model's actions, not the expert's
-        return {"step": step, **log, "perturbed": perturbed}
+        # the simulator at the fork, to drive plans from (``rollout.drive_plan``)
+        sim = np.frombuffer(snapshot(env, self.route, self.target_speed), dtype=np.uint8)
+        return {"step": step, **log, "perturbed": perturbed, "sim": sim}
 
 
 HISTORY_STEPS = round(HISTORY_S / DT)
