@@ -4,7 +4,8 @@
 - ``record``: the simulator recorded as a log (``LogRows``, ``log_meta``);
 - ``expert``: the IDM + MOBIL expert at the ego's wheel, pushes, the route, the expert's future;
 - ``driver``: the closed loop (``drive``), its plan-following controller and policies;
-- ``forks``: forks of the simulator (``ForkRecorder``, ``offset_log``).
+- ``forks``: forks of the simulator (``ForkRecorder``, ``offset_log``);
+- ``rollout``: a plan driven from a snapshot of the simulator (``drive_plan``, GRPO's ``--simulate``).
 
 The data commands (``collect``, ``dagger``, ``offsets``), the evaluation and post-training
 (``grpo``) are thin modules over these.
