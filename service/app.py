@@ -40,6 +40,7 @@ def local_batcher(state: ServiceState) -> Batcher:
         on_batch=state.metrics.observe_batch,
         max_batch_rows=s.max_batch_rows,
         idle_trim_s=s.idle_trim_s,
+        busy_trim_s=s.busy_trim_s,
     )
 
 

@@ -14,6 +14,9 @@ its passes (the engine's ``pass_rows``), so light plans behind a heavy surprise 
 not all of it. A full queue refuses at once (``QueueFull``), so overload is answered quickly. Once
 the model has been idle for ``idle_trim_s`` after a batch, the heap's free memory goes back to the
 OS (``release_memory``): a heavy batch's peak is not held for good, and steady load is not slowed.
+Under load that never leaves the model idle, the heap is trimmed at most every ``busy_trim_s``
+between batches (a few milliseconds on the model thread), so what mixed traffic frees and
+fragments is returned too.
 """
 
 from __future__ import annotations
@@ -69,6 +72,7 @@ class Batcher:
         on_batch: Callable[[str, int, float, list], None] | None = None,
         max_batch_rows: int = 1 << 30,
         idle_trim_s: float = 0.0,
+        busy_trim_s: float = 0.0,
     ) -> None:
         self.runner = runner
         self.max_batch_size, self.max_wait_s, self.queue_size = max_batch_size, max_wait_ms / 1e3, queue_size
@@ -83,7 +87,9 @@ class Batcher:
         self.batch_seconds = 0.05  # running estimate of one batch's compute time, for Retry-After
         self.pending: set[asyncio.Future] = set()  # every submitted item's future until answered
         self.idle_trim_s = idle_trim_s  # 0: never trim
+        self.busy_trim_s = busy_trim_s  # 0: never under load
         self.last_batch_end, self.trimmed = time.monotonic(), True
+        self.last_trim = time.monotonic()
         # per kind, (the callers in the system when its last batch ended: answered and waiting, when)
         self.last_batch: dict[str, tuple[int, float]] = {}
 
@@ -175,7 +181,7 @@ class Batcher:
         while True:
             await asyncio.sleep(self.idle_trim_s / 4)
             if not self.trimmed and self.idle() and time.monotonic() - self.last_batch_end >= self.idle_trim_s:
-                self.trimmed = True
+                self.trimmed, self.last_trim = True, time.monotonic()
                 await loop.run_in_executor(self.executor, release_memory)
 
     async def _collect(self, kind: str) -> None:
@@ -232,6 +238,9 @@ class Batcher:
                 self.running -= 1
                 self.last_batch_end, self.trimmed = time.monotonic(), False
             compute = time.monotonic() - started
+            if self.busy_trim_s > 0 and self.last_batch_end - self.last_trim >= self.busy_trim_s:
+                self.last_trim = self.last_batch_end
+                self.executor.submit_at(0, release_memory)  # before the next batch; nobody waits on it
             waiting = q.qsize() + (kind in self.held)
             self.last_batch[kind] = (len(live) + waiting, self.last_batch_end)
             self.batch_seconds = 0.8 * self.batch_seconds + 0.2 * compute

@@ -220,6 +220,37 @@ def test_free_memory_goes_back_when_idle_not_under_load(monkeypatch):
     assert asyncio.run(main()) == (0, 1)
 
 
+def test_free_memory_goes_back_under_load_every_busy_trim_s(monkeypatch):
+    """Batches that never leave the model idle for idle_trim_s: the heap is trimmed between them
+    every busy_trim_s (0.3 s; a trim waits for the end of a batch, so a little later), on the
+    model thread."""
+    calls = []
+    monkeypatch.setattr(batcher_module, "release_memory", lambda: calls.append(threading.current_thread()) or True)
+
+    class Stub:
+        def run(self, kind, items, cancelled=None):
+            time.sleep(0.02)
+            return [threading.current_thread()] * len(items)
+
+    async def main():
+        b = batcher_module.Batcher(
+            Stub(), max_batch_size=4, max_wait_ms=0, queue_size=8, idle_trim_s=5.0, busy_trim_s=0.3
+        )
+        b.start()
+        start, model_threads = time.monotonic(), set()
+        for _ in range(40):  # a batch every 0.03 s
+            result, _, _ = await b.submit(WorkItem(PlanWork(Scene(velocity=(1.0, 0.0)), PlanOptions())))
+            model_threads.add(result)
+            await asyncio.sleep(0.01)
+        span = time.monotonic() - start
+        await b.stop()
+        return span, model_threads
+
+    span, model_threads = asyncio.run(main())
+    assert 2 <= int(span / 0.4) <= len(calls) <= int(span / 0.3), (span, len(calls))
+    assert set(calls) == model_threads
+
+
 class SizeRecorder:
     """A model runner that takes ``seconds`` per batch and records each batch's size."""
 
