@@ -79,7 +79,8 @@ def plot_curves(run: Path, stage: str, panels: list[tuple[str, ...]]) -> None:
             pts = [(r["step"], r[k]) for r in rows if k in r and r[k] == r[k]]
             if pts:
                 ax.plot(*zip(*pts, strict=True), label=k, marker="." if k.startswith("held_out") else None)
-        ax.legend(fontsize=7)
+        if ax.lines:  # a panel of terms this run did not use stays empty
+            ax.legend(fontsize=7)
         ax.set_xlabel("step")
     fig.tight_layout()
     fig.savefig(run / f"{stage}.png", dpi=90)
