@@ -12,7 +12,10 @@ a second OpenMP team, and on two cores this thread's kernels then take about a t
 GIL interval is left at its 5 ms: at 0.5 ms a burst of heavy surprises took over three times as long.
 Nor do the model's threads run at a lower OS priority: at nice 10 a plan refused with a full queue
 got its 429 later (p99 45 ms against 18 at the client), as a model thread descheduled while holding
-the GIL keeps the event loop waiting.
+the GIL keeps the event loop waiting. Nor do its OpenMP workers sleep at once between kernels
+(``OMP_WAIT_POLICY=PASSIVE``): the 429's p99 halved (14 against 30 ms at the client, medians of
+three runs), but a plan at batch 1 took twice as long (83 against 40 ms) and batch 32 a third
+longer; shorter spins (``GOMP_SPINCOUNT`` 5000-20000) cost 7-30% at batch 1.
 """
 
 from __future__ import annotations
