@@ -250,7 +250,12 @@ def test_a_full_queue_refuses_before_reading_the_body(checkpoint):
         with concurrent.futures.ThreadPoolExecutor(2) as pool:
             post = partial(httpx.post, srv.url + "/v1/plan", timeout=60)
             held = [pool.submit(post, json={"scene": scene_body(CFG, k)}) for k in range(2)]
-            time.sleep(1.5)  # one batch held on the model thread, one item queued: the queue is full
+            # one batch held on the model thread, one item queued: the queue is full (a fixed 1.5 s
+            # wait was sometimes too short for the second request's decoding)
+            end = time.monotonic() + 20
+            while 'dwam_queue_depth{kind="plan"} 1.0' not in httpx.get(srv.url + "/metrics").text:
+                assert time.monotonic() < end, "the plan queue did not fill"
+                time.sleep(0.05)
             s = _connect(srv)
             t = time.monotonic()
             s.sendall(
