@@ -86,7 +86,7 @@ from .grpo_objective import (
     policy_logprobs,
     scene_tensors,
 )
-from .grpo_sampling import decision_groups, plan_groups, rewards, simulated
+from .grpo_sampling import decision_groups, judged, plan_groups, rewards
 from .grpo_states import State, fork_states, log_states, refresh_states
 from .train import LORA_ALPHA, LORA_RANK, LORA_TARGETS, add_lora, context_payloads, remove_lora
 
@@ -318,11 +318,9 @@ class PostTrainer:
             results = self.engine.plan([s.scene for s in states], PlanOptions(rounds=self.c.rounds))
         poses = np.stack([r.samples[0].poses for r in results])[:, None]
         out = {"held_out_reward": float(rewards(states, poses).mean())}
-        if self.c.simulate:
-            ok = [np.prod(simulated(s, p, self.c.sim_after)) for s, p in zip(states, poses, strict=True)]
-            out.update(
-                held_out_failure=1 - float(np.mean(ok)), held_out_run_reward=float(self.reward(states, poses).mean())
-            )
+        if self.c.simulate:  # each plan driven once for both figures
+            R, failed = judged(states, poses, self.c.penalty, self.c.sim_after)
+            out.update(held_out_failure=float(failed.mean()), held_out_run_reward=float(R.mean()))
         return out
 
     def export(self, out: Path, card: dict) -> Path:

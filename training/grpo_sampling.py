@@ -54,14 +54,20 @@ def rewards(states: list[State], poses: np.ndarray, penalty: float = 0.0, simula
     the road. With ``simulate`` (seconds of the expert after the plan) NC and DAC are the closed
     loop's instead of the forks' scorer's: each plan driven in a copy of the simulator at its state
     (``simulated``); TTC, EP and comfort stay the scorer's."""
-    out = []
+    return judged(states, poses, penalty, simulate)[0]
+
+
+def judged(states: list[State], poses: np.ndarray, penalty: float, simulate: float | None) -> tuple[Tensor, Tensor]:
+    """``rewards`` (S, G) and whether each plan collides or leaves the road (S, G), by the same judges."""
+    out, failed = [], []
     for s, p in zip(states, poses, strict=True):
         sub = score(p, s.scoring)
         if simulate is not None:
             sub["nc"], sub["dac"] = simulated(s, p, simulate)
             sub["pdms"] = pdms(sub["nc"], sub["dac"], sub["ttc"], sub["ep"], sub["c"])
         out.append(sub["pdms"] - penalty * ((1 - sub["nc"]) + (1 - sub["dac"])))
-    return torch.tensor(np.stack(out), dtype=torch.float32)
+        failed.append(1 - sub["nc"] * sub["dac"])
+    return torch.tensor(np.stack(out), dtype=torch.float32), torch.tensor(np.stack(failed), dtype=torch.float32)
 
 
 def simulated(state: State, poses: np.ndarray, after_s: float) -> tuple[np.ndarray, np.ndarray]:

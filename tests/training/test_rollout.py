@@ -98,6 +98,8 @@ def test_the_simulated_reward_is_the_closed_loops_judgement(fork):
     assert simulated[0, 1] == pytest.approx(-0.5)
     nc, dac = grpo_sampling.simulated(state, poses[0], 2.0)
     assert nc.tolist() == [1.0, 0.0] and dac.tolist() == [1.0, 1.0]
+    same, failed = grpo_sampling.judged([state], poses, 0.5, 2.0)
+    assert torch.equal(same, simulated) and failed.tolist() == [[0.0, 1.0]]
     no_snapshot = grpo_states.State(state.name, state.scene, state.scoring, state.velocity, state.expert)
     assert grpo_sampling.rewards([no_snapshot], poses, penalty=0.5).shape == (1, 2)
     with pytest.raises(ValueError, match="no simulator snapshot"):
