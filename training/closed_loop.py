@@ -16,12 +16,19 @@ from .sim.env import SCENARIOS
 
 
 def closed_loop(
-    engine, per_scenario: int, split: str = "test", policies=POLICIES, checkpoint: str | None = None, workers: int = 1
+    engine,
+    per_scenario: int,
+    split: str = "test",
+    policies=POLICIES,
+    checkpoint: str | None = None,
+    workers: int = 1,
+    first_seed: int = 0,
 ) -> dict:
-    """Every policy drives the first ``per_scenario`` seeds of the split in every scenario
-    (``sim.driver.drive``); with ``workers`` > 1 the episodes run in that many processes, each
-    loading ``checkpoint`` once (the episodes are deterministic, so the figures are the same)."""
-    seeds = split_seeds(split, per_scenario)
+    """Every policy drives the first ``per_scenario`` seeds of the split from ``first_seed`` on in
+    every scenario (``sim.driver.drive``); with ``workers`` > 1 the episodes run in that many
+    processes, each loading ``checkpoint`` once (the episodes are deterministic, so the figures are
+    the same)."""
+    seeds = split_seeds(split, per_scenario, first_seed)
     jobs = [(policy, sc, seed) for policy in policies for sc in SCENARIOS for seed in seeds]
     if workers > 1:
         if checkpoint is None:

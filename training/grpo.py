@@ -34,26 +34,21 @@ decision the clipped surrogate with rho = pi_theta / pi_old against the policy t
 group (the paper's equation writes pi_ref in the ratio; we clip against the sampling policy, as GRPO
 does, and keep the reference in the KL term), minus beta KL to the frozen initial (stage-3) model.
 
-Decisions that steer (``grpo_follow``). The stage-3 model ignores its decision token (its actions'
-target is the log whatever the decision). The decision-following term (``--follow``): the actions
-under a forced decision (the reference's argmax, others from the top-D, ``--follow-profiles`` of
-the argmax path at drawn speed profiles), from a corrupted input as in training, against
-decision-consistent targets: the reference's argmax plan shifted by the forced decision's coarse
-controls minus the argmax decision's (the reference's plan is the anchor: a base taken from the
-moving policy drifted, 0.66 -> 0.28 held-out reward in 20 steps). The first ``--follow-steps``
-steps train it alone, the decision held at the reference's.
+Decisions that steer (``--follow``, ``grpo_follow``): the stage-3 model ignores its decision token;
+this term trains the actions under forced decisions (the reference's argmax, others from the
+top-D, ``--follow-profiles`` speed profiles) toward decision-consistent targets around the
+reference's argmax plan, alone for the first ``--follow-steps`` steps.
 
-Decisions chosen by what they lead to (``--decide``). Once plans follow their decision, the
-decision head's choice sets the path and speed, and with every group under the argmax decision it
-gets no gradient. The decision-level term plans each state under each of its top-D decisions as
-served (``grpo_sampling.decision_groups``), rewards the plans like the groups', and moves p(D | C)
-by the group-relative advantages over that enumerated group, with the KL to the reference
-(``grpo_objective.decision_level_loss``).
+Decisions chosen by what they lead to (``--decide``): each state planned under each of its top-D
+decisions as served (``grpo_sampling.decision_groups``), p(D | C) moved by the group-relative
+advantages over that enumerated group, with the KL to the reference.
+
+Candidates chosen by driving (``--screen-every``, ``grpo_screen``): the weights exported are those
+that failed least in closed loop on training seeds of their own, screened along the run.
 
 LoRA (rank 16, the heads trainable) on the initial weights, bf16 autocast, AdamW, seeded and
-resumable (``<run>/grpo_state.pt``). Curves in ``<run>/grpo.jsonl`` (reward, advantage spread, KL,
-clip fraction, follow loss; every ``--eval-every`` steps the mean reward of the argmax plans on
-held-out states), plotted to ``<run>/grpo.png``.
+resumable (``<run>/grpo_state.pt``). Curves in ``<run>/grpo.jsonl`` (reward, KL, clip fraction,
+held-out reward every ``--eval-every`` steps, screenings), plotted to ``<run>/grpo.png``.
 """
 
 from __future__ import annotations
@@ -87,6 +82,7 @@ from .grpo_objective import (
     scene_tensors,
 )
 from .grpo_sampling import decision_groups, judged, plan_groups, rewards
+from .grpo_screen import Screen
 from .grpo_states import State, fork_states, log_states, refresh_states
 from .train import LORA_ALPHA, LORA_RANK, LORA_TARGETS, add_lora, context_payloads, remove_lora
 
@@ -122,6 +118,8 @@ class GRPOConfig:
     decide: float = 0.0  # weight of the decision-level term over every top-D decision planned (``decision_groups``)
     simulate: bool = False  # the reward's NC and DAC from each plan driven in the simulator (``rewards``)
     sim_after: float = 2.0  # seconds the expert drives on after a simulated plan
+    screen_every: int = 0  # steps between closed-loop screenings (``grpo_screen``); 0: none, the last weights
+    screen_seeds: int = 6  # training seeds per scenario a screening drives
 
 
 # ----------------------------------------------------------------------------- the run
@@ -354,7 +352,7 @@ def add_lora_back(model, wrapped: dict) -> dict:
 PLOT = [  # the curves of ``<run>/grpo.png``, a panel per tuple
     ("reward", "reward_best", "held_out_reward", "held_out_run_reward", "decide_reward_served", "decide_reward_best"),
     ("kl_actions", "kl_decision"),
-    ("follow", "decide", "held_out_failure"),
+    ("follow", "decide", "held_out_failure", "screen_failure"),
     ("clip_frac",),
 ]
 
@@ -402,13 +400,25 @@ def main(argv: list[str] | None = None) -> None:
     pool = [states[i] for i in order[n_held:]]
     print(f"{len(pool)} training states, {len(held)} held out")
     state_path = run / "grpo_state.pt"
+    screen = Screen(run, c.screen_seeds) if c.screen_every else None
     if (st := load_state(state_path)) is not None:
         trainer.load(st)
+        screen and screen.load(st.get("screen"))
         print(f"resuming at step {trainer.step}")
     log = RunLog(run, "grpo", c.steps)
     (run / "grpo_config.json").write_text(json.dumps({**asdict(c), "init": args.init, "states": args.states}, indent=1))
+    card = {
+        "name": f"discrete-wam-{trainer.cfg.name}",
+        "trained": True,
+        "training": trainer.raw.get("card", {}).get("training", {}),
+        "post_training": {**asdict(c), "init": args.init, "states": args.states, "method": "grpo"},
+    }
+
+    def screened() -> dict[str, float]:
+        return screen(trainer.step, trainer.trainable_state(), partial(trainer.export, card=card))
+
     if trainer.step == 0:
-        log.write(0, **trainer.held_out(held))
+        log.write(0, **trainer.held_out(held), **(screened() if screen else {}))
     while trainer.step < c.steps:
         if (
             c.refresh_every
@@ -422,18 +432,16 @@ def main(argv: list[str] | None = None) -> None:
         t = time.time()
         values = trainer.train_step([pool[i] for i in pick])
         values["step_s"] = time.time() - t
-        if trainer.step % c.eval_every == 0 or trainer.step == c.steps:
-            values.update(trainer.held_out(held))
-            trainer.save(state_path, {})
+        screening = screen is not None and trainer.step % c.screen_every == 0
+        if trainer.step % c.eval_every == 0 or trainer.step == c.steps or screening:
+            values.update(trainer.held_out(held), **(screened() if screening else {}))
+            trainer.save(state_path, {"screen": screen and screen.state()})
         log.write(trainer.step, **values)
     plot_curves(run, "grpo", PLOT)
     if args.out:
-        card = {
-            "name": f"discrete-wam-{trainer.cfg.name}",
-            "trained": True,
-            "training": trainer.raw.get("card", {}).get("training", {}),
-            "post_training": {**asdict(c), "init": args.init, "states": args.states, "method": "grpo"},
-        }
+        if screen is not None and screen.best is not None:  # the weights that drove best
+            trainer.model.load_state_dict(screen.best["weights"], strict=False)
+            card["post_training"]["screened"] = {k: v for k, v in screen.best.items() if k != "weights"}
         trainer.export(Path(args.out), card)
         print(f"wrote {args.out}")
 

@@ -1,6 +1,7 @@
 """GRPO post-training: advantages, clipping, the log-probability estimator, a toy reward, resuming."""
 
 import math
+from functools import partial
 
 import numpy as np
 import pytest
@@ -264,3 +265,36 @@ def test_the_decision_level_term_plans_every_top_d_decision(checkpoint):
     assert tops.shape == R.shape == (2, 4) and (tops[:, 0] == probs.argmax(-1)).all()
     log = trainer.train_step(states)
     assert math.isfinite(log["decide"]) and log["decide_reward_best"] >= log["decide_reward_served"]
+
+
+def test_screening_keeps_the_weights_that_drove_best(checkpoint, tmp_path):
+    """Four screenings with scripted closed-loop figures: the second fails least (the third ties it
+    but drives slower), so its weights are kept, through a save and a load; each screening drives
+    the policy as exported (a loadable checkpoint holding the weights of that moment), and the
+    export's directory is removed after it."""
+    cfg = ModelConfig.from_name("test")
+    c = grpo.GRPOConfig(steps=4, follow_steps=0, follow=0.0, group=4, rounds=1, states_per_step=2, lr=1e-2)
+    states = toy_states(cfg, 2)
+    trainer = grpo.PostTrainer(checkpoint, c, lambda s, p: -torch.tensor(np.abs(p[:, :, -1, 1])).float())
+    figures = iter([(0.5, 10.0), (0.3, 12.0), (0.3, 11.0), (0.6, 20.0)])
+    driven = []
+
+    def judge(path, per_scenario):
+        model, _ = load_model(path, dtype=torch.float32)
+        driven.append(model.action_head.weight.detach().clone())
+        failure, speed = next(figures)
+        return {"failure_rate": failure, "collision_rate": failure, "offroad_rate": 0.0, "mean_speed": speed}
+
+    screen = grpo.Screen(tmp_path / "run", 2, judge)
+    kept = []
+    for _ in range(4):
+        trainer.train_step(states)
+        kept.append(trainer.trainable_state())
+        out = screen(trainer.step, kept[-1], partial(trainer.export, card={"name": "t"}))
+        assert not (tmp_path / "run" / "screen").exists()
+    assert out["screen_best_step"] == 2 and screen.best["failure"] == 0.3 and screen.best["speed"] == 12.0
+    assert not torch.equal(driven[0], driven[1])  # the weights moved between screenings
+    again = grpo.Screen(tmp_path / "run", 2, judge)
+    again.load(screen.state())
+    for k, v in kept[1].items():
+        assert torch.equal(again.best["weights"][k], v), k
