@@ -31,7 +31,7 @@ class Settings(BaseSettings):
     queue_size: int = Field(64, ge=1, le=100_000)
     batching: bool = True  # False: every scene runs alone (for comparison)
     idle_trim_s: float = Field(2.0, ge=0, le=3600)  # idle this long after a batch: free memory back to the OS; 0 never
-    busy_trim_s: float = Field(0.0, ge=0, le=3600)  # under load, free memory back at most this often; 0 never (off)
+    busy_trim_s: float = Field(60.0, ge=0, le=3600)  # under load, free memory back at most this often; 0 never
     # limits
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)
     max_image_pixels: int = Field(1024 * 1024, ge=1)

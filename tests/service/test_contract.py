@@ -233,30 +233,31 @@ def test_connections_past_the_cap_are_closed(tight):
 
 
 class HeldRunner(ModelRunner):
-    """The real runner, each batch held until ``release`` is set."""
+    """The real runner, each batch held until ``release`` is set; ``entered`` once one is held."""
 
     release = threading.Event()
+    entered = threading.Event()
 
     def run(self, kind, items, cancelled=None):
+        self.entered.set()
         self.release.wait(30)
         return super().run(kind, items, cancelled)
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="in the full suite the held batch sometimes does not hold, so the queue never fills "
-    "(twice in three clean-clone runs on 2026-12-15; passes alone and in tests/service): under investigation",
-)
 def test_a_full_queue_refuses_before_reading_the_body(checkpoint):
     """With the queue full, a plan is refused 429 from its headers alone: its body is never read."""
     HeldRunner.release.clear()
+    HeldRunner.entered.clear()
     srv = start_server(checkpoint, HeldRunner, queue_size=1, max_batch_size=1, max_wait_ms=0, body_timeout_s=5)
     try:
         with concurrent.futures.ThreadPoolExecutor(2) as pool:
             post = partial(httpx.post, srv.url + "/v1/plan", timeout=60)
-            held = [pool.submit(post, json={"scene": scene_body(CFG, k)}) for k in range(2)]
-            # one batch held on the model thread, one item queued: the queue is full (a fixed 1.5 s
-            # wait was sometimes too short for the second request's decoding)
+            # one batch held on the model thread, then one item queued behind it: the queue is full.
+            # One after the other: sent together, the second can find the first still in the queue
+            # (the collector not yet woken) and is rightly refused
+            held = [pool.submit(post, json={"scene": scene_body(CFG, 0)})]
+            assert HeldRunner.entered.wait(20), "the first plan never reached the model"
+            held.append(pool.submit(post, json={"scene": scene_body(CFG, 1)}))
             end = time.monotonic() + 20
             while 'dwam_queue_depth{kind="plan"} 1.0' not in httpx.get(srv.url + "/metrics").text:
                 assert time.monotonic() < end, "the plan queue did not fill"
