@@ -15,7 +15,7 @@ from model_core import WorldActionModel
 from model_core.calls import Cancelled
 
 from . import convert
-from .schemas import ImagineRequest, PlanRequest, SurpriseRequest
+from .schemas import ImagineRequest, PlanRequest, SceneIn, SurpriseRequest
 from .settings import Settings
 from .work import ImagineWork, PlanWork, SurpriseWork, Work
 
@@ -38,6 +38,9 @@ class PlanHandler:
     kind: ClassVar[str] = "plan"
     request: ClassVar[type[BaseModel]] = PlanRequest
     heavy_encode: ClassVar[bool] = False  # encode off the event loop (PNG encoding)
+
+    def scenes(self, body: PlanRequest) -> list[SceneIn]:
+        return body.all_scenes()
 
     def decode(self, body: PlanRequest, engine: WorldActionModel, limits: Limits) -> list[Work]:
         scenes_in = body.all_scenes()
@@ -65,6 +68,9 @@ class ImagineHandler:
     request: ClassVar[type[BaseModel]] = ImagineRequest
     heavy_encode: ClassVar[bool] = True
 
+    def scenes(self, body: ImagineRequest) -> list[SceneIn]:
+        return [body.scene]
+
     def decode(self, body: ImagineRequest, engine: WorldActionModel, limits: Limits) -> list[Work]:
         scene = convert.to_scene(body.scene, "body.scene", engine, limits.max_image_pixels)
         actions = convert.checked_actions(body.actions, "body.actions", engine, scene)
@@ -91,6 +97,9 @@ class SurpriseHandler:
     kind: ClassVar[str] = "surprise"
     request: ClassVar[type[BaseModel]] = SurpriseRequest
     heavy_encode: ClassVar[bool] = False
+
+    def scenes(self, body: SurpriseRequest) -> list[SceneIn]:
+        return [body.scene]
 
     def decode(self, body: SurpriseRequest, engine: WorldActionModel, limits: Limits) -> list[Work]:
         for name in ("counterfactuals", "lateral_offsets"):

@@ -63,24 +63,26 @@ MODEL_ERRORS = errors(400, 401, 408, 413, 422, 429, 431, 500, 503, 504)
 INFO_ERRORS = errors(401, 431, 500, 503)
 
 
-def svc(request: Request) -> ServiceState:
+# The dependencies are coroutines: FastAPI runs a plain function dependency on a worker thread,
+# two thread hops per request (measured: an eighth of the serving layer's CPU time per plan).
+async def svc(request: Request) -> ServiceState:
     return request.app.state.svc
 
 
 State = Annotated[ServiceState, Depends(svc)]
 
 
-def require_api_key(request: Request, state: State) -> None:
+async def require_api_key(request: Request, state: State) -> None:
     headers = {k.lower(): v for k, v in request.headers.items()}
     if not key_accepted(state.settings, headers):
         state.metrics.rejections.labels("unauthorized").inc()
         raise HTTPException(401, "missing or wrong API key", headers={"WWW-Authenticate": "Bearer"})
 
 
-def require_api_key_for_metrics(request: Request, state: State) -> None:
+async def require_api_key_for_metrics(request: Request, state: State) -> None:
     """``/metrics`` needs the key too, unless ``open_metrics``."""
     if not state.settings.open_metrics:
-        require_api_key(request, state)
+        await require_api_key(request, state)
 
 
 probes = APIRouter(tags=["probes"])
@@ -135,9 +137,14 @@ def _model_id(state: ServiceState) -> dict:
 
 
 async def _answer(kind: str, body: Any, request: Request, state: ServiceState) -> JSONResponse:
-    """Decode (checks naming the field, images decoded off the event loop), queue, encode."""
+    """Decode (checks naming the field; images decoded off the event loop, token scenes on it: a
+    thread hop costs more than their checks), queue, encode."""
     handler, engine = HANDLERS[kind], state.engine
-    works = await asyncio.to_thread(handler.decode, body, engine, Limits.of(state.settings))
+    limits = Limits.of(state.settings)
+    if any(s.frames for s in handler.scenes(body)):
+        works = await asyncio.to_thread(handler.decode, body, engine, limits)
+    else:
+        works = handler.decode(body, engine, limits)
     results = await _run_items(request, state, [WorkItem(w) for w in works], body.deadline_ms)
     for r, _ in results:
         for rounds in handler.round_stats(r):
