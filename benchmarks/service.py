@@ -1,6 +1,8 @@
 """Service benchmark: direct engine call against HTTP at batch 1, and dynamic batching on against
 off at concurrency 1, 8 and 32, all in one run against real servers on 127.0.0.1; the server's
-RSS is sampled throughout (a long mixed soak is ``benchmarks/overload.py``).
+RSS is sampled throughout (a long mixed soak is ``benchmarks/overload.py``), and its processes' CPU
+time per answered request is taken at each load point (what the serving layer costs on top of the
+model, against the LitServe wrapper's with ``--peer``).
 
     python benchmarks/service.py [--checkpoint checkpoints/default] [--seconds 15] [--peer]
 
@@ -73,6 +75,26 @@ class Server:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024
         return float("nan")
+
+    def cpu_s(self) -> float:
+        """CPU seconds (user + system) of the server's processes so far (its process group: LitServe's
+        API and worker processes, Ray's)."""
+        total = 0
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:  # a process that ended meanwhile
+                continue
+            if int(fields[2]) == self.proc.pid:  # pgrp: the session's leader started it
+                total += int(fields[11]) + int(fields[12])
+        return total / os.sysconf("SC_CLK_TCK")
+
+    def load(self, conc: int, seconds: float, body: dict | None = None) -> dict:
+        """A closed-loop plan load at this concurrency; the route's figures with the server's CPU
+        milliseconds per answered request."""
+        cpu = self.cpu_s()
+        res = asyncio.run(run_load(self.url, "plan", seconds, concurrency=conc, body=body))["routes"]["plan"]
+        return {**res, "server_cpu_ms_per_request": (self.cpu_s() - cpu) * 1e3 / max(1, res["ok"])}
 
     def stop(self) -> None:
         self.proc.terminate()
@@ -163,8 +185,7 @@ def main() -> None:
         body = synthetic_bodies({"config": read_config(args.checkpoint)[0].to_dict()})["plan"]  # no /v1/model there
         try:
             for conc in (1, 8, 32):
-                res = asyncio.run(run_load(peer.url, "plan", args.seconds, concurrency=conc, body=body))
-                load[f"litserve-{conc}"] = res["routes"]["plan"]
+                load[f"litserve-{conc}"] = peer.load(conc, args.seconds, body)
         finally:
             peer.stop()
     for mode, flags in servers.items():
@@ -177,8 +198,7 @@ def main() -> None:
             if mode == "on":
                 result["direct_vs_http"] = direct_vs_http(args.checkpoint, srv, args.requests)
             for conc in (1, 8, 32):
-                res = asyncio.run(run_load(srv.url, "plan", args.seconds, concurrency=conc))
-                load[f"{mode}-{conc}"] = res["routes"]["plan"]
+                load[f"{mode}-{conc}"] = srv.load(conc, args.seconds)
         finally:
             stop.set()
             sampler.join()
@@ -205,12 +225,12 @@ def main() -> None:
         f"the service at concurrency 32 {result['service_over_engine_at_32']:.2f}x of it "
         f"({result['defaults_over_engine_at_32']:.2f}x with its default settings)"
     )
-    print(f"\n{'batching':9} {'conc':>5} {'req/s':>8} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8}  errors")
+    print(f"\n{'batching':9} {'conc':>5} {'req/s':>8} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'CPU ms':>7}  errors")
     for key, v in load.items():
         mode, conc = key.split("-")
         print(
             f"{mode:9} {conc:>5} {v['throughput_rps']:8.1f} {v['p50_ms']:8.1f} {v['p95_ms']:8.1f} "
-            f"{v['p99_ms']:8.1f}  {v['errors'] or '-'}"
+            f"{v['p99_ms']:8.1f} {v['server_cpu_ms_per_request']:7.1f}  {v['errors'] or '-'}"
         )
     print(
         f"\nbatching on / off at concurrency 32: {result['batching_gain_at_32']:.2f}x; "
