@@ -43,7 +43,7 @@ class PlanHandler:
         return body.all_scenes()
 
     def decode(self, body: PlanRequest, engine: WorldActionModel, limits: Limits) -> list[Work]:
-        scenes_in = body.all_scenes()
+        scenes_in = self.scenes(body)
         if len(scenes_in) > limits.max_scenes:
             raise convert.FieldError("body.scenes", f"at most {limits.max_scenes} scenes per request")
         if body.options.n_samples > limits.max_samples:

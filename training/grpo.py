@@ -400,10 +400,10 @@ def main(argv: list[str] | None = None) -> None:
     pool = [states[i] for i in order[n_held:]]
     print(f"{len(pool)} training states, {len(held)} held out")
     state_path = run / "grpo_state.pt"
-    screen = Screen(run, c.screen_seeds) if c.screen_every else None
-    if (st := load_state(state_path)) is not None:
+    st = load_state(state_path)
+    screen = Screen(run, c.screen_seeds, (st or {}).get("screen")) if c.screen_every else None
+    if st is not None:
         trainer.load(st)
-        screen and screen.load(st.get("screen"))
         print(f"resuming at step {trainer.step}")
     log = RunLog(run, "grpo", c.steps)
     (run / "grpo_config.json").write_text(json.dumps({**asdict(c), "init": args.init, "states": args.states}, indent=1))
@@ -435,7 +435,7 @@ def main(argv: list[str] | None = None) -> None:
         screening = screen is not None and trainer.step % c.screen_every == 0
         if trainer.step % c.eval_every == 0 or trainer.step == c.steps or screening:
             values.update(trainer.held_out(held), **(screened() if screening else {}))
-            trainer.save(state_path, {"screen": screen and screen.state()})
+            trainer.save(state_path, {"screen": screen.best if screen else None})
         log.write(trainer.step, **values)
     plot_curves(run, "grpo", PLOT)
     if args.out:

@@ -29,10 +29,17 @@ def drive_training_seeds(checkpoint: Path, per_scenario: int, workers: int = 2) 
 class Screen:
     """The best screened weights so far (the trainable tensors) and each screening's figures."""
 
-    def __init__(self, run: Path, per_scenario: int, judge: Callable[[Path, int], dict] = drive_training_seeds) -> None:
+    def __init__(
+        self,
+        run: Path,
+        per_scenario: int,
+        best: dict | None = None,
+        judge: Callable[[Path, int], dict] = drive_training_seeds,
+    ) -> None:
+        """``best``: a resumed run's (``Screen.best``, as saved with the run's state)."""
         self.dir = run / "screen"
         self.per_scenario, self.judge = per_scenario, judge
-        self.best: dict | None = None  # {"step", "failure", "speed", "weights"}
+        self.best = best  # {"step", "failure", "speed", "weights"}
 
     def __call__(self, step: int, weights: dict[str, Tensor], export: Callable[[Path], Path]) -> dict[str, float]:
         """Drive the policy as ``export(dir)`` writes it; keep ``weights`` if it is the best yet."""
@@ -48,9 +55,3 @@ class Screen:
             "screen_speed": speed,
             "screen_best_step": self.best["step"],
         }
-
-    def state(self) -> dict | None:
-        return self.best
-
-    def load(self, best: dict | None) -> None:
-        self.best = best

@@ -285,7 +285,7 @@ def test_screening_keeps_the_weights_that_drove_best(checkpoint, tmp_path):
         failure, speed = next(figures)
         return {"failure_rate": failure, "collision_rate": failure, "offroad_rate": 0.0, "mean_speed": speed}
 
-    screen = grpo.Screen(tmp_path / "run", 2, judge)
+    screen = grpo.Screen(tmp_path / "run", 2, judge=judge)
     kept = []
     for _ in range(4):
         trainer.train_step(states)
@@ -294,7 +294,7 @@ def test_screening_keeps_the_weights_that_drove_best(checkpoint, tmp_path):
         assert not (tmp_path / "run" / "screen").exists()
     assert out["screen_best_step"] == 2 and screen.best["failure"] == 0.3 and screen.best["speed"] == 12.0
     assert not torch.equal(driven[0], driven[1])  # the weights moved between screenings
-    again = grpo.Screen(tmp_path / "run", 2, judge)
-    again.load(screen.state())
+    trainer.save(tmp_path / "state.pt", {"screen": screen.best})
+    again = grpo.Screen(tmp_path / "run", 2, load_state(tmp_path / "state.pt")["screen"], judge)
     for k, v in kept[1].items():
         assert torch.equal(again.best["weights"][k], v), k
