@@ -43,12 +43,12 @@ Decisions chosen by what they lead to (``--decide``): each state planned under e
 decisions as served (``grpo_sampling.decision_groups``), p(D | C) moved by the group-relative
 advantages over that enumerated group, with the KL to the reference.
 
-Candidates chosen by driving (``--screen-every``, ``grpo_screen``): the weights exported are those
-that failed least in closed loop on training seeds of their own, screened along the run.
+Candidates chosen by driving (``--screen-every``, ``grpo_screen``): the weights that failed least
+in closed loop on training seeds of their own, screened along the run, are exported.
 
-LoRA (rank 16, the heads trainable) on the initial weights, bf16 autocast, AdamW, seeded and
-resumable (``<run>/grpo_state.pt``). Curves in ``<run>/grpo.jsonl`` (reward, KL, clip fraction,
-held-out reward every ``--eval-every`` steps, screenings), plotted to ``<run>/grpo.png``.
+LoRA (rank 16; the heads and the decision embedding in full at ``--heads-lr`` times the rate),
+bf16 autocast, AdamW, seeded, resumable (``<run>/grpo_state.pt``). Curves in ``<run>/grpo.jsonl``
+(reward, KL, clip fraction, held-out reward, screenings), plotted to ``<run>/grpo.png``.
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ from .grpo_objective import (
 from .grpo_sampling import decision_groups, judged, plan_groups, rewards
 from .grpo_screen import Screen
 from .grpo_states import State, fork_states, log_states, refresh_states
-from .train import LORA_ALPHA, LORA_RANK, LORA_TARGETS, add_lora, context_payloads, remove_lora
+from .train import LORA_ALPHA, LORA_RANK, LORA_TARGETS, add_lora, context_payloads, policy_heads, remove_lora
 
 
 @dataclass
@@ -115,6 +115,7 @@ class GRPOConfig:
     estimator_full: float = 0.0  # share of the estimator's rows with every action token corrupted
     decision_factors: bool = False  # learn a vector per path primitive and per speed profile (``DecisionEmbedding``)
     decision_factors_lr: float = 10.0  # their learning rate, times ``lr``
+    heads_lr: float = 1.0  # the heads' and the decision embedding's learning rate, times lr (0: frozen, LoRA alone)
     decide: float = 0.0  # weight of the decision-level term over every top-D decision planned (``decision_groups``)
     simulate: bool = False  # the reward's NC and DAC from each plan driven in the simulator (``rewards``)
     sim_after: float = 2.0  # seconds the expert drives on after a simulated plan
@@ -136,19 +137,18 @@ class PostTrainer:
         self.ref.requires_grad_(False)
         self.cfg = self.model.cfg
         self.wrapped = add_lora(self.model, c.seed)
-        # the decision's own embedding learns too: the stage-3 actions never read it, and LoRA
-        # alone has to find one key among the context's hundreds
-        self.model.decision_embed.weight.requires_grad_(True)
-        groups = []
+        heads = [m.weight for m in (self.model.decision_embed, *policy_heads(self.model))]
+        for p in heads:
+            p.requires_grad_(c.heads_lr > 0)
+        groups = [{"params": heads, "scale": c.heads_lr}] if c.heads_lr > 0 else []
         if c.decision_factors:
             self.model.decision_embed = DecisionEmbedding(self.model.decision_embed, self.cfg)
             factors = [self.model.decision_embed.lateral, self.model.decision_embed.longitudinal]
             groups.append({"params": factors, "scale": c.decision_factors_lr})
         self.params = [p for p in self.model.parameters() if p.requires_grad]
         rest = [p for p in self.params if not any(p is f for g in groups for f in g["params"])]
-        self.opt = torch.optim.AdamW(
-            [{"params": rest, "scale": 1.0}, *groups], lr=c.lr, betas=(0.9, 0.95), weight_decay=0.0
-        )
+        groups = [{"params": rest, "scale": 1.0}, *groups]
+        self.opt = torch.optim.AdamW(groups, lr=c.lr, betas=(0.9, 0.95), weight_decay=0.0)
         self.layout = policy_layout(self.cfg)
         self.engine = WorldActionModel(self.model)  # samples with the current weights
         self.ref_engine = WorldActionModel(self.ref)

@@ -249,12 +249,17 @@ class LoRALinear(nn.Module):
         return self.base(x) + F.linear(F.linear(x, self.lora_A), self.lora_B) * self.scale
 
 
+def policy_heads(model: DiscreteWAM) -> tuple[nn.Linear, ...]:
+    """The output heads stage 3 trains in full beside its adapters."""
+    return model.action_head, model.decision_head, model.pos_x_head, model.pos_y_head, model.special_head
+
+
 def add_lora(model: DiscreteWAM, seed: int) -> dict[str, LoRALinear]:
     """Freeze the backbone and wrap its projections with adapters; the heads stay trainable."""
     gen = torch.Generator().manual_seed(seed)
     for p in model.parameters():
         p.requires_grad_(False)
-    for head in (model.action_head, model.decision_head, model.pos_x_head, model.pos_y_head, model.special_head):
+    for head in policy_heads(model):
         head.weight.requires_grad_(True)
     wrapped = {}
     for name, module in list(model.backbone.named_modules()):

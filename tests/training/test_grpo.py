@@ -203,6 +203,23 @@ def test_resuming_continues_the_same_run(checkpoint, tmp_path):
         assert torch.allclose(v, resumed.trainable_state()[k], atol=1e-6), k
 
 
+def test_frozen_heads_leave_the_heads_and_decision_embedding_as_they_were(checkpoint):
+    """``heads_lr=0``: the adapters alone learn; the output heads and the decision embedding keep
+    the initial weights through the updates, and only the adapters are the run's trainable state."""
+    cfg = ModelConfig.from_name("test")
+    c = grpo.GRPOConfig(steps=2, follow=0.0, follow_steps=0, group=4, rounds=1, states_per_step=2, heads_lr=0.0)
+    trainer = grpo.PostTrainer(checkpoint, c, lambda s, p: -torch.tensor(np.abs(p[:, :, -1, 1])).float())
+    heads = {k: v.detach().clone() for k, v in trainer.model.named_parameters() if "lora" not in k}
+    adapters = trainer.trainable_state()
+    for _ in range(2):
+        trainer.train_step(toy_states(cfg, 2))
+    assert adapters and all("lora" in k for k in adapters)
+    assert any(not torch.equal(v, adapters[k]) for k, v in trainer.trainable_state().items())
+    for k, v in trainer.model.named_parameters():
+        if "lora" not in k:
+            assert torch.equal(v, heads[k]), k
+
+
 def test_hard_ids_carry_the_rounding_error_on():
     """Accelerations between grid points: each step's nearest prototype alone drifts by a whole
     grid step's worth of speed per step; with the error carried on, the integrated path stays
