@@ -42,7 +42,8 @@ class Screen:
         self.best = best  # {"step", "failure", "speed", "weights"}
 
     def __call__(self, step: int, weights: dict[str, Tensor], export: Callable[[Path], Path]) -> dict[str, float]:
-        """Drive the policy as ``export(dir)`` writes it; keep ``weights`` if it is the best yet."""
+        """Drive the policy as ``export(dir)`` writes it; keep ``weights`` if it is the best yet.
+        Returns the screening's figures, failure per scenario too."""
         drove = self.judge(export(self.dir), self.per_scenario)
         shutil.rmtree(self.dir, ignore_errors=True)
         failure, speed = drove["failure_rate"], drove["mean_speed"]
@@ -54,4 +55,5 @@ class Screen:
             "screen_offroad": drove["offroad_rate"],
             "screen_speed": speed,
             "screen_best_step": self.best["step"],
+            **{f"screen_failure_{sc}": v["failure_rate"] for sc, v in drove["by_scenario"].items()},
         }

@@ -300,7 +300,14 @@ def test_screening_keeps_the_weights_that_drove_best(checkpoint, tmp_path):
         model, _ = load_model(path, dtype=torch.float32)
         driven.append(model.action_head.weight.detach().clone())
         failure, speed = next(figures)
-        return {"failure_rate": failure, "collision_rate": failure, "offroad_rate": 0.0, "mean_speed": speed}
+        by = {"highway": {"failure_rate": failure}, "merge": {"failure_rate": 0.0}}
+        return {
+            "failure_rate": failure,
+            "collision_rate": failure,
+            "offroad_rate": 0.0,
+            "mean_speed": speed,
+            "by_scenario": by,
+        }
 
     screen = grpo.Screen(tmp_path / "run", 2, judge=judge)
     kept = []
@@ -310,6 +317,7 @@ def test_screening_keeps_the_weights_that_drove_best(checkpoint, tmp_path):
         out = screen(trainer.step, kept[-1], partial(trainer.export, card={"name": "t"}))
         assert not (tmp_path / "run" / "screen").exists()
     assert out["screen_best_step"] == 2 and screen.best["failure"] == 0.3 and screen.best["speed"] == 12.0
+    assert out["screen_failure_highway"] == 0.6 and out["screen_failure_merge"] == 0.0
     assert not torch.equal(driven[0], driven[1])  # the weights moved between screenings
     trainer.save(tmp_path / "state.pt", {"screen": screen.best})
     again = grpo.Screen(tmp_path / "run", 2, load_state(tmp_path / "state.pt")["screen"], judge)
