@@ -140,7 +140,7 @@ class PostTrainer:
         heads = [m.weight for m in (self.model.decision_embed, *policy_heads(self.model))]
         for p in heads:
             p.requires_grad_(c.heads_lr > 0)
-        groups = [{"params": heads, "scale": c.heads_lr}] if c.heads_lr > 0 else []
+        groups = [{"params": heads, "scale": c.heads_lr}] if c.heads_lr not in (0, 1) else []  # 1: in the adapters'
         if c.decision_factors:
             self.model.decision_embed = DecisionEmbedding(self.model.decision_embed, self.cfg)
             factors = [self.model.decision_embed.lateral, self.model.decision_embed.longitudinal]
