@@ -1,8 +1,9 @@
 """highway-env as this project drives it: the scenarios, the headless camera, the drivable area.
 
 Rendering is headless (``SDL_VIDEODRIVER=offscreen``, ``offscreen_rendering``; the ``dummy``
-driver renders black frames). The camera is a bird's-eye view rotated so the ego drives to the
-right, ``PX_PER_M`` pixels per metre, the ego at ``EGO_PX`` of an ``IMAGE_H`` x ``IMAGE_W`` frame.
+driver renders black frames), and SDL leaves the process's signals alone. The camera is a
+bird's-eye view rotated so the ego drives to the right, ``PX_PER_M`` pixels per metre, the ego at
+``EGO_PX`` of an ``IMAGE_H`` x ``IMAGE_W`` frame.
 """
 
 from __future__ import annotations
@@ -14,6 +15,9 @@ import numpy as np
 from ..logs import DT, RASTER, from_ego
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+# SDL turns SIGTERM and SIGINT into quit events nobody reads: a process that has rendered a frame
+# would not stop on `kill` or Ctrl-C (a long post-training run, a pool's worker)
+os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
 
 IMAGE_H, IMAGE_W = 128, 256
 
