@@ -7,7 +7,7 @@ token-edit plans, rewarded by the scorer's PDMS, with decisions that steer the p
 States (``grpo_states``): the forks of the current model's closed-loop drives, each with the
 scorer's view of its next 4 s and the expert's path there; logged scenes (``--logs``) can be mixed
 in. With ``--refresh-every`` the current policy drives new training seeds every so often and its
-forks replace the oldest states (on-policy).
+forks replace the oldest states (on-policy; kept in the run directory for a resumed run).
 
 Sampling. Per state a group of G plans from the engine's own token-edit planner, candidates drawn
 at ``--temperature``, in both of the paper's ways (a share ``--argmax-share`` of the states each
@@ -83,7 +83,7 @@ from .grpo_objective import (
 )
 from .grpo_sampling import decision_groups, judged, plan_groups, rewards
 from .grpo_screen import Screen
-from .grpo_states import State, fork_states, log_states, refresh_states
+from .grpo_states import Refreshes, State, fork_states, log_states, refresh_states
 from .train import LORA_ALPHA, LORA_RANK, LORA_TARGETS, add_lora, context_payloads, policy_heads, remove_lora
 
 
@@ -419,15 +419,12 @@ def main(argv: list[str] | None = None) -> None:
 
     if trainer.step == 0:
         log.write(0, **trainer.held_out(held), **(screened() if screen else {}))
+    refreshes = Refreshes(run, st is not None, c.refresh_every, c.follow_steps)
+    pool = refreshes.replay(pool, trainer.step)
     while trainer.step < c.steps:
-        if (
-            c.refresh_every
-            and trainer.step >= c.follow_steps
-            and (trainer.step - c.follow_steps) % c.refresh_every == 0
-        ):
-            new = refresh_states(trainer.engine, (trainer.step - c.follow_steps) // c.refresh_every, c.refresh_episodes)
-            pool = pool[len(new) :] + new
-            print(f"refreshed {len(new)} states from the current policy")
+        if (r := refreshes.round_at(trainer.step)) is not None:
+            pool = refreshes.apply(pool, r, partial(refresh_states, trainer.engine, r, c.refresh_episodes))
+            print(f"refresh {r}: {len(refreshes.rounds[r])} states from the policy of step {trainer.step}")
         pick = np.random.default_rng([c.seed, trainer.step]).choice(len(pool), c.states_per_step, replace=False)
         t = time.time()
         values = trainer.train_step([pool[i] for i in pick])

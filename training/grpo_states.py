@@ -11,6 +11,8 @@ progress is measured. That path, as action tokens, is the expert's plan (``State
 
 from __future__ import annotations
 
+import pickle
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -122,3 +124,42 @@ def state_from_fork(engine: WorldActionModel, scenario: str, seed: int, fork: di
     ep = Episode(Path(f"{scenario}-{seed:05d}"), log_meta(scenario, seed), **log)
     rec = _first_record(ep, engine.cfg)
     return None if rec is None else state_from_record(engine, ep, rec, fork["sim"].tobytes())
+
+
+class Refreshes:
+    """The states each on-policy refresh brought (``refresh_states``), kept in
+    ``<run>/grpo_refreshed.pkl`` as they are made: a resumed run rebuilds the pool it had (those
+    refreshes drove the policy of their moment, which it no longer has) and drives none again.
+    Refresh ``r`` comes at step ``after + r * every``."""
+
+    def __init__(self, run: Path, resumed: bool, every: int, after: int = 0) -> None:
+        self.path, self.every, self.after = run / "grpo_refreshed.pkl", every, after
+        self.rounds: dict[int, list[State]] = {}
+        if resumed and self.path.exists():  # a fresh run ignores an earlier run's
+            with self.path.open("rb") as f:
+                self.rounds = pickle.load(f)
+
+    def round_at(self, step: int) -> int | None:
+        """The refresh due at this step, if any."""
+        due = self.every > 0 and step >= self.after and (step - self.after) % self.every == 0
+        return (step - self.after) // self.every if due else None
+
+    def apply(self, pool: list[State], round_: int, make: Callable[[], list[State]] | None = None) -> list[State]:
+        """The pool after refresh ``round_``: its oldest states replaced by the round's, made by
+        ``make()`` unless already kept (without ``make`` a round not kept leaves the pool as it is)."""
+        if round_ not in self.rounds:
+            if make is None:
+                print(f"refresh {round_} of the resumed run was not kept: the pool goes on without it")
+                return pool
+            self.rounds[round_] = make()
+            with self.path.open("wb") as f:
+                pickle.dump(self.rounds, f)
+        new = self.rounds[round_]
+        return pool[len(new) :] + new
+
+    def replay(self, pool: list[State], step: int) -> list[State]:
+        """The pool as the refreshes before ``step`` left it (a resumed run's)."""
+        for s in range(step):
+            if (r := self.round_at(s)) is not None:
+                pool = self.apply(pool, r)
+        return pool

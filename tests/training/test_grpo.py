@@ -220,6 +220,37 @@ def test_frozen_heads_leave_the_heads_and_decision_embedding_as_they_were(checkp
             assert torch.equal(v, heads[k]), k
 
 
+def test_a_resumed_run_rebuilds_its_refreshed_pool_without_driving_again(tmp_path):
+    """Refreshes every 25 steps after 10: the pool a run had at step 40 (two refreshes made) is
+    rebuilt by a resumed run from what was kept, the refreshes not made again; a fresh run in the
+    same directory ignores them."""
+    cfg = ModelConfig.from_name("test")
+    start = toy_states(cfg, 4)
+    made = []
+
+    def make(r):
+        made.append(r)
+        return [
+            grpo_states.State(f"r{r}-{i}", s.scene, s.scoring, s.velocity, s.expert) for i, s in enumerate(start[:2])
+        ]
+
+    first = grpo_states.Refreshes(tmp_path, False, every=25, after=10)
+    assert [first.round_at(s) for s in (0, 9, 10, 11, 35, 60)] == [None, None, 0, None, 1, 2]
+    pool = start
+    for step in range(40):
+        if (r := first.round_at(step)) is not None:
+            pool = first.apply(pool, r, partial(make, r))
+    assert made == [0, 1] and [s.name for s in pool] == ["r0-0", "r0-1", "r1-0", "r1-1"]
+
+    def fail():
+        raise AssertionError("a kept refresh driven again")
+
+    resumed = grpo_states.Refreshes(tmp_path, True, every=25, after=10)
+    assert [s.name for s in resumed.replay(start, 40)] == [s.name for s in pool]
+    assert [s.name for s in resumed.apply(start, 1, fail)][-2:] == ["r1-0", "r1-1"]
+    assert grpo_states.Refreshes(tmp_path, False, every=25, after=10).rounds == {}
+
+
 def test_hard_ids_carry_the_rounding_error_on():
     """Accelerations between grid points: each step's nearest prototype alone drifts by a whole
     grid step's worth of speed per step; with the error carried on, the integrated path stays
