@@ -135,9 +135,11 @@ class Refreshes:
     def __init__(self, run: Path, resumed: bool, every: int, after: int = 0) -> None:
         self.path, self.every, self.after = run / "grpo_refreshed.pkl", every, after
         self.rounds: dict[int, list[State]] = {}
-        if resumed and self.path.exists():  # a fresh run ignores an earlier run's
+        if resumed and self.path.exists():
             with self.path.open("rb") as f:
                 self.rounds = pickle.load(f)
+        else:  # a fresh run drops an earlier run's, which a resume before its first refresh would read
+            self.path.unlink(missing_ok=True)
 
     def round_at(self, step: int) -> int | None:
         """The refresh due at this step, if any."""

@@ -249,6 +249,7 @@ def test_a_resumed_run_rebuilds_its_refreshed_pool_without_driving_again(tmp_pat
     assert [s.name for s in resumed.replay(start, 40)] == [s.name for s in pool]
     assert [s.name for s in resumed.apply(start, 1, fail)][-2:] == ["r1-0", "r1-1"]
     assert grpo_states.Refreshes(tmp_path, False, every=25, after=10).rounds == {}
+    assert grpo_states.Refreshes(tmp_path, True, every=25, after=10).rounds == {}  # the fresh run dropped them
 
 
 def test_hard_ids_carry_the_rounding_error_on():
