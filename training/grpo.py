@@ -27,7 +27,9 @@ Reward. PDMS of each plan against its state's future (``scoring.score``: NC, DAC
 comfort), minus ``--penalty`` for each of a collision and leaving the drivable area. With
 ``--simulate`` NC and DAC are the closed loop's own judges: the plan driven in a copy of the
 simulator at its state by the closed loop's controller, the other cars reacting, and the expert
-``--sim-after`` seconds on from where it ends (``sim.rollout``; the forks keep the snapshot).
+``--sim-after`` seconds on from where it ends (``sim.rollout``; the forks keep the snapshot). With
+``--sim-policy`` the plan's first ``--sim-follow`` seconds, then the policy itself driving on as in
+the closed loop (its own frames, a plan every 0.5 s): a plan judged by what the policy makes of it.
 
 Objective (the paper's equation; ``grpo_objective``): group-relative advantages; for actions and
 decision the clipped surrogate with rho = pi_theta / pi_old against the policy that sampled the
@@ -58,7 +60,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from functools import partial
 from pathlib import Path
 
@@ -71,6 +73,7 @@ from model_core.checkpoint import load_model
 from model_core.layouts import Special, policy_layout
 
 from .common import RunLog, cosine_lr, load_state, plot_curves, save_state, seed_everything
+from .grpo_config import GRPOConfig, config_arguments, config_of
 from .grpo_follow import DecisionEmbedding, follow_loss, follow_targets
 from .grpo_objective import (
     Batch,
@@ -84,43 +87,16 @@ from .grpo_objective import (
 from .grpo_sampling import decision_groups, judged, plan_groups, rewards
 from .grpo_screen import Screen
 from .grpo_states import Refreshes, State, fork_states, log_states, refresh_states
-from .train import LORA_ALPHA, LORA_RANK, LORA_TARGETS, add_lora, context_payloads, policy_heads, remove_lora
-
-
-@dataclass
-class GRPOConfig:
-    steps: int = 200
-    states_per_step: int = 6
-    group: int = 8  # G plans per state
-    argmax_share: float = 0.5  # states grouped under the argmax decision; the others decision-level
-    top_d: int = 16
-    temperature: float = 1.0
-    rounds: int = 3
-    clip: float = 0.2  # epsilon
-    kl: float = 0.04  # beta
-    penalty: float = 0.0  # subtracted per collision and per leaving the drivable area
-    normalise: bool = False  # advantages over the group's standard deviation
-    inner: int = 2  # updates per sampled batch
-    follow: float = 1.0  # weight of the decision-following term
-    follow_decisions: int = 4  # forced decisions per state in that term
-    follow_steps: int = 40  # steps of the decision-following term alone, first
-    follow_profiles: int = 0  # of those, the argmax path with a speed profile drawn from all
-    lr: float = 2e-4
-    warmup: int = 10
-    seed: int = 0
-    eval_every: int = 20
-    refresh_every: int = 0  # 0: the given states only
-    refresh_episodes: int = 1  # per scenario
-    expert: bool = False  # the expert's plan replaces a group's last sample (an off-policy candidate)
-    estimator_full: float = 0.0  # share of the estimator's rows with every action token corrupted
-    decision_factors: bool = False  # learn a vector per path primitive and per speed profile (``DecisionEmbedding``)
-    decision_factors_lr: float = 10.0  # their learning rate, times ``lr``
-    heads_lr: float = 1.0  # the heads' and the decision embedding's learning rate, times lr (0: frozen, LoRA alone)
-    decide: float = 0.0  # weight of the decision-level term over every top-D decision planned (``decision_groups``)
-    simulate: bool = False  # the reward's NC and DAC from each plan driven in the simulator (``rewards``)
-    sim_after: float = 2.0  # seconds the expert drives on after a simulated plan
-    screen_every: int = 0  # steps between closed-loop screenings (``grpo_screen``); 0: none, the last weights
-    screen_seeds: int = 6  # training seeds per scenario a screening drives
+from .train import (
+    LORA_ALPHA,
+    LORA_RANK,
+    LORA_TARGETS,
+    add_lora,
+    add_lora_back,
+    context_payloads,
+    policy_heads,
+    remove_lora,
+)
 
 
 # ----------------------------------------------------------------------------- the run
@@ -130,7 +106,6 @@ class PostTrainer:
     def __init__(self, init: str | Path, c: GRPOConfig, reward: Callable | None = None) -> None:
         """``reward(states, poses (S, G, 40, 3)) -> (S, G)``; default: ``rewards`` with ``c.penalty``."""
         self.c = c
-        self.reward = reward or partial(rewards, penalty=c.penalty, simulate=c.sim_after if c.simulate else None)
         seed_everything(c.seed)
         self.model, self.raw = load_model(init, dtype=torch.float32)
         self.ref, _ = load_model(init, dtype=torch.float32)
@@ -151,6 +126,15 @@ class PostTrainer:
         self.opt = torch.optim.AdamW(groups, lr=c.lr, betas=(0.9, 0.95), weight_decay=0.0)
         self.layout = policy_layout(self.cfg)
         self.engine = WorldActionModel(self.model)  # samples with the current weights
+        # the reward's judges and the held-out failure's: the scorer, or the simulator after each plan
+        self.judge = partial(
+            judged,
+            penalty=c.penalty,
+            simulate=c.sim_after if c.simulate else None,
+            policy=self.engine if c.sim_policy else None,
+            follow_s=c.sim_follow,
+        )
+        self.reward = reward or (lambda states, poses: self.judge(states, poses)[0])
         self.ref_engine = WorldActionModel(self.ref)
         self.reference_plans: dict[str, object] = {}  # state name -> the reference's argmax plan
         self.gen = torch.Generator().manual_seed(c.seed)
@@ -317,7 +301,7 @@ class PostTrainer:
         poses = np.stack([r.samples[0].poses for r in results])[:, None]
         out = {"held_out_reward": float(rewards(states, poses).mean())}
         if self.c.simulate:  # each plan driven once for both figures
-            R, failed = judged(states, poses, self.c.penalty, self.c.sim_after)
+            R, failed = self.judge(states, poses)
             out.update(held_out_failure=float(failed.mean()), held_out_run_reward=float(R.mean()))
         return out
 
@@ -341,36 +325,12 @@ class PostTrainer:
             self.model.decision_embed = trained_embed
 
 
-def add_lora_back(model, wrapped: dict) -> dict:
-    """Re-install adapters removed by ``remove_lora`` (after an export mid-run)."""
-    for name, lora in wrapped.items():
-        parent = model.get_submodule(name.rsplit(".", 2)[0])
-        setattr(parent, name.rsplit(".", 2)[1], lora)
-    return wrapped
-
-
 PLOT = [  # the curves of ``<run>/grpo.png``, a panel per tuple
     ("reward", "reward_best", "held_out_reward", "held_out_run_reward", "decide_reward_served", "decide_reward_best"),
     ("kl_actions", "kl_decision"),
     ("follow", "decide", "held_out_failure", "screen_failure"),
     ("clip_frac",),
 ]
-
-
-def config_arguments(ap: argparse.ArgumentParser) -> None:
-    """``--init``, ``--states`` and a flag per ``GRPOConfig`` field (``config_of`` reads them back)."""
-    ap.add_argument("--init", default="checkpoints/stage3", help="the stage-3 checkpoint: start and reference")
-    ap.add_argument("--states", nargs="*", default=[], help="fork-log directories (dagger's --out)")
-    for f, v in asdict(GRPOConfig()).items():
-        flag = "--" + f.replace("_", "-")
-        if isinstance(v, bool):
-            ap.add_argument(flag, action="store_true", default=v)
-        else:
-            ap.add_argument(flag, type=type(v), default=v)
-
-
-def config_of(args: argparse.Namespace) -> GRPOConfig:
-    return GRPOConfig(**{f: getattr(args, f) for f in asdict(GRPOConfig())})
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .grpo import PostTrainer, config_arguments, config_of
+from .grpo import PostTrainer
+from .grpo_config import config_arguments, config_of
 from .grpo_states import fork_states
 
 

@@ -14,7 +14,7 @@ from model_core import PlanOptions, WorldActionModel
 
 from .grpo_states import State
 from .scoring import pdms, score
-from .sim.rollout import drive_plan
+from .sim.rollout import drive_on, drive_plan
 
 
 def plan_groups(engine: WorldActionModel, states: list[State], decision_level: list[bool], c, seed: int):
@@ -49,35 +49,76 @@ def token_poses(engine: WorldActionModel, tokens: Tensor, states: list[State]) -
     return tok.integrate(tok.prototypes[tokens.reshape(-1, H)], vel).reshape(S, G, H, 3).numpy()
 
 
-def rewards(states: list[State], poses: np.ndarray, penalty: float = 0.0, simulate: float | None = None) -> Tensor:
+def rewards(
+    states: list[State],
+    poses: np.ndarray,
+    penalty: float = 0.0,
+    simulate: float | None = None,
+    policy: WorldActionModel | None = None,
+    follow_s: float = 1.0,
+) -> Tensor:
     """PDMS of each plan (S, G) against its state, minus ``penalty`` per collision and per leaving
-    the road. With ``simulate`` (seconds of the expert after the plan) NC and DAC are the closed
+    the road. With ``simulate`` (seconds driven on after the plan) NC and DAC are the closed
     loop's instead of the forks' scorer's: each plan driven in a copy of the simulator at its state
-    (``simulated``); TTC, EP and comfort stay the scorer's."""
-    return judged(states, poses, penalty, simulate)[0]
+    (``simulated``: the expert after the plan, or ``policy`` after its first ``follow_s``); TTC,
+    EP and comfort stay the scorer's."""
+    return judged(states, poses, penalty, simulate, policy, follow_s)[0]
 
 
-def judged(states: list[State], poses: np.ndarray, penalty: float, simulate: float | None) -> tuple[Tensor, Tensor]:
+def judged(
+    states: list[State],
+    poses: np.ndarray,
+    penalty: float,
+    simulate: float | None,
+    policy: WorldActionModel | None = None,
+    follow_s: float = 1.0,
+) -> tuple[Tensor, Tensor]:
     """``rewards`` (S, G) and whether each plan collides or leaves the road (S, G), by the same judges."""
-    out, failed = [], []
-    for s, p in zip(states, poses, strict=True):
-        sub = score(p, s.scoring)
-        if simulate is not None:
-            sub["nc"], sub["dac"] = simulated(s, p, simulate)
+    subs = [score(p, s.scoring) for s, p in zip(states, poses, strict=True)]
+    if simulate is not None:
+        nc, dac = simulated(states, poses, simulate, policy, follow_s)
+        for sub, n, d in zip(subs, nc, dac, strict=True):
+            sub["nc"], sub["dac"] = n, d
             sub["pdms"] = pdms(sub["nc"], sub["dac"], sub["ttc"], sub["ep"], sub["c"])
-        out.append(sub["pdms"] - penalty * ((1 - sub["nc"]) + (1 - sub["dac"])))
-        failed.append(1 - sub["nc"] * sub["dac"])
+    out = [sub["pdms"] - penalty * ((1 - sub["nc"]) + (1 - sub["dac"])) for sub in subs]
+    failed = [1 - sub["nc"] * sub["dac"] for sub in subs]
     return torch.tensor(np.stack(out), dtype=torch.float32), torch.tensor(np.stack(failed), dtype=torch.float32)
 
 
-def simulated(state: State, poses: np.ndarray, after_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """(no collision (G,), stayed on the road (G,)) of each plan (G, 40, 3) of a state, driven in a
-    copy of the simulator at the state for its 4 s and the expert ``after_s`` more, the other
-    cars reacting (``sim.rollout.drive_plan``)."""
-    if state.sim is None:
-        raise ValueError(f"state {state.name} has no simulator snapshot (fork logs from before snapshots were kept)")
-    runs = [drive_plan(state.sim, p, after_s) for p in poses]
-    return np.array([not r["collision"] for r in runs], float), np.array([not r["offroad"] for r in runs], float)
+def simulated(
+    states: list[State],
+    poses: np.ndarray,
+    after_s: float,
+    policy: WorldActionModel | None = None,
+    follow_s: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(no collision (S, G), stayed on the road (S, G)) of each plan (S, G, 40, 3), driven in a
+    copy of the simulator at its state, the other cars reacting: without ``policy`` the plan's 4 s
+    and the expert ``after_s`` more (``sim.rollout.drive_plan``); with it the plan's first
+    ``follow_s``, then ``policy`` at the wheel as in the closed loop for ``after_s`` more, every
+    distinct plan's rollout in one lockstep batch (``sim.rollout.drive_on``, bf16 as served)."""
+    for s in states:
+        if s.sim is None:
+            raise ValueError(f"state {s.name} has no simulator snapshot (fork logs from before snapshots were kept)")
+    if policy is None:
+        runs = [[drive_plan(s.sim, p, after_s) for p in group] for s, group in zip(states, poses, strict=True)]
+    else:  # plans alike in a group (decoded as served, many are) drive alike: one rollout each
+        keys = [[np.asarray(p).tobytes() for p in group] for group in poses]
+        distinct = {(i, key): (i, g) for i, group in enumerate(keys) for g, key in enumerate(group)}
+        jobs = list(distinct.values())
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+            done = drive_on(
+                policy,
+                [states[i].sim for i, _ in jobs],
+                [poses[i][g] for i, g in jobs],
+                [states[i].scene.frame_tokens for i, _ in jobs],
+                follow_s,
+                after_s,
+            )
+        by_key = dict(zip(distinct, done, strict=True))
+        runs = [[by_key[i, key] for key in group] for i, group in enumerate(keys)]
+    nc = np.array([[not r["collision"] for r in group] for group in runs], float)
+    return nc, np.array([[not r["offroad"] for r in group] for group in runs], float)
 
 
 def decision_groups(

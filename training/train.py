@@ -283,6 +283,14 @@ def remove_lora(model: DiscreteWAM, wrapped: dict[str, LoRALinear]) -> dict[str,
     return adapter
 
 
+def add_lora_back(model, wrapped: dict) -> dict:
+    """Re-install adapters removed by ``remove_lora`` (after an export mid-run)."""
+    for name, lora in wrapped.items():
+        parent = model.get_submodule(name.rsplit(".", 2)[0])
+        setattr(parent, name.rsplit(".", 2)[1], lora)
+    return wrapped
+
+
 # ----------------------------------------------------------------------------- running a stage
 def run_stage(
     stage: int,

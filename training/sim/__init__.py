@@ -5,7 +5,8 @@
 - ``expert``: the IDM + MOBIL expert at the ego's wheel, pushes, the route, the expert's future;
 - ``driver``: the closed loop (``drive``), its plan-following controller and policies;
 - ``forks``: forks of the simulator (``ForkRecorder``, ``offset_log``);
-- ``rollout``: a plan driven from a snapshot of the simulator (``drive_plan``, GRPO's ``--simulate``).
+- ``rollout``: a plan driven from a snapshot of the simulator, then the expert (``drive_plan``) or the
+  policy itself (``drive_on``) on from it (GRPO's ``--simulate``, ``--sim-policy``).
 
 The data commands (``collect``, ``dagger``, ``offsets``), the evaluation and post-training
 (``grpo``) are thin modules over these.

@@ -110,16 +110,19 @@ class ModelDriver(SceneDriver):
     def frame_input(self, frame: np.ndarray) -> np.ndarray:
         return self.engine.encode_frames(frame[None])[0]
 
-    def plan(self, road, vehicle) -> np.ndarray:
+    def scene(self, road, vehicle) -> Scene:
+        """What the model is asked at a replan: the last frames' tokens, the ego motion, the command."""
         velocity, acceleration, yaw_rate, command = self.motion(road, vehicle)
-        scene = Scene(
+        return Scene(
             velocity=tuple(velocity),
             acceleration=tuple(acceleration),
             yaw_rate=yaw_rate,
             command=command,
             frame_tokens=np.stack(self.frames),
         )
-        return self.engine.plan([scene], self.options)[0].samples[0].poses
+
+    def plan(self, road, vehicle) -> np.ndarray:
+        return self.engine.plan([self.scene(road, vehicle)], self.options)[0].samples[0].poses
 
 
 class ExpertPlans(PlanFollower):
