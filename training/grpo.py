@@ -104,7 +104,7 @@ class PostTrainer:
     """Holds the policy (LoRA on the initial weights), the frozen reference and the optimiser."""
 
     def __init__(self, init: str | Path, c: GRPOConfig, reward: Callable | None = None) -> None:
-        """``reward(states, poses (S, G, 40, 3)) -> (S, G)``; default: ``rewards`` with ``c.penalty``."""
+        """``reward(states, poses (S, G, 40, 3)) -> (S, G)``; default: the run's judges (``judged``)."""
         self.c = c
         seed_everything(c.seed)
         self.model, self.raw = load_model(init, dtype=torch.float32)
