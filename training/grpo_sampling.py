@@ -49,20 +49,13 @@ def token_poses(engine: WorldActionModel, tokens: Tensor, states: list[State]) -
     return tok.integrate(tok.prototypes[tokens.reshape(-1, H)], vel).reshape(S, G, H, 3).numpy()
 
 
-def rewards(
-    states: list[State],
-    poses: np.ndarray,
-    penalty: float = 0.0,
-    simulate: float | None = None,
-    policy: WorldActionModel | None = None,
-    follow_s: float = 1.0,
-) -> Tensor:
+def rewards(states: list[State], poses: np.ndarray, penalty: float = 0.0, simulate: float | None = None) -> Tensor:
     """PDMS of each plan (S, G) against its state, minus ``penalty`` per collision and per leaving
-    the road. With ``simulate`` (seconds driven on after the plan) NC and DAC are the closed
+    the road. With ``simulate`` (seconds of the expert after the plan) NC and DAC are the closed
     loop's instead of the forks' scorer's: each plan driven in a copy of the simulator at its state
-    (``simulated``: the expert after the plan, or ``policy`` after its first ``follow_s``); TTC,
-    EP and comfort stay the scorer's."""
-    return judged(states, poses, penalty, simulate, policy, follow_s)[0]
+    (``simulated``); TTC, EP and comfort stay the scorer's. ``judged`` also puts the policy at the
+    wheel after the plan."""
+    return judged(states, poses, penalty, simulate)[0]
 
 
 def judged(
@@ -73,7 +66,9 @@ def judged(
     policy: WorldActionModel | None = None,
     follow_s: float = 1.0,
 ) -> tuple[Tensor, Tensor]:
-    """``rewards`` (S, G) and whether each plan collides or leaves the road (S, G), by the same judges."""
+    """``rewards`` (S, G) and whether each plan collides or leaves the road (S, G), by the same
+    judges; with ``policy`` the simulated ones drive the plan's first ``follow_s`` and the policy on
+    for ``simulate`` seconds (``simulated``)."""
     subs = [score(p, s.scoring) for s, p in zip(states, poses, strict=True)]
     if simulate is not None:
         nc, dac = simulated(states, poses, simulate, policy, follow_s)
