@@ -19,6 +19,7 @@ from .batcher import Batcher
 from .errors import register_errors
 from .metrics import Metrics
 from .middleware import ServiceMiddleware
+from .model_process import ModelProcess
 from .openapi import install_openapi
 from .routes import router
 from .runner import ModelRunner
@@ -30,8 +31,14 @@ log = logging.getLogger("dwam.service")
 
 
 def local_batcher(state: ServiceState) -> Batcher:
-    """The model in this process: batches collected on the loop, run on one model thread."""
+    """Batches collected on the loop, run on one model thread: in this process, or with
+    ``model_process`` in a worker process at ``model_nice``."""
     s = state.settings
+
+    def model_state(ready: bool) -> None:  # a worker that died is replaced: unready until reloaded
+        state.ready = ready
+
+    model = ModelProcess(state.runner, s.model_nice, model_state) if s.model_process else None
     return Batcher(
         state.runner,
         max_batch_size=s.max_batch_size if s.batching else 1,
@@ -41,6 +48,7 @@ def local_batcher(state: ServiceState) -> Batcher:
         max_batch_rows=s.max_batch_rows,
         idle_trim_s=s.idle_trim_s,
         busy_trim_s=s.busy_trim_s,
+        model=model,
     )
 
 
@@ -51,7 +59,7 @@ def create_app(
     proxy_sets_request_id: bool = False,
 ) -> FastAPI:
     """The service. ``batcher(state)`` makes what runs the model's work (``submit``, ``depth``,
-    ``start``, ``stop``, ``executor``): by default ``local_batcher``; ``service.ray`` passes one
+    ``refusal``, ``start``, ``stop``, ``load``): by default ``local_batcher``; ``service.ray`` passes one
     that sends the work to Ray Serve replicas. The runner loads this process's engine (used to
     check inputs and encode answers; with the local batcher it also runs the model). Behind a
     proxy that answers with ``X-Request-Id`` itself (Ray Serve's, which hands the app the client's
@@ -90,13 +98,11 @@ def create_app(
 
 
 async def _load(state: ServiceState) -> None:
-    """Load and warm up on the model thread, so the loop answers probes meanwhile."""
-    loop = asyncio.get_running_loop()
+    """Load and warm up off the loop (on the model thread), so the loop answers probes meanwhile."""
     assert state.batcher is not None
     try:
-        engine = await loop.run_in_executor(state.batcher.executor, state.runner.load)
-        if state.settings.warmup:
-            await loop.run_in_executor(state.batcher.executor, state.runner.warmup)
+        await asyncio.wrap_future(state.batcher.load(state.settings.warmup))
+        engine = state.engine
         d = engine.describe()
         state.metrics.model_info.info({k: str(d[k]) for k in ("name", "checkpoint", "device", "dtype")})
         state.ready = True

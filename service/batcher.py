@@ -8,7 +8,8 @@ idle it starts at once, so a lone request pays no batching delay, unless callers
 of its kind are likely on their way back (``_coming_back``: it waits for as many as that batch held
 plus those waiting when it ended, at most ``max_wait_ms`` or a quarter of one batch's compute time,
 the longer). It drops items whose caller has gone or whose deadline has passed (answering them) and
-runs the batch on the single model thread (``ModelThread``): plans before imagined futures before
+runs the batch on the model (``LocalModel``: one model thread in this process, ``ModelThread``; or
+``model_process.ModelProcess``: the same in a worker process): plans before imagined futures before
 surprises, and a running batch yields to the more urgent ones waiting between its editing rounds and
 its passes (the engine's ``pass_rows``), so light plans behind a heavy surprise wait one pass of it,
 not all of it. A full queue refuses at once (``QueueFull``), so overload is answered quickly. Once
@@ -23,8 +24,10 @@ from __future__ import annotations
 
 import asyncio
 import time
+import concurrent.futures
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 from model_core.runtime import release_memory
 
@@ -50,6 +53,55 @@ class Draining(Exception):
     """The server is shutting down and the drain grace has passed."""
 
 
+class Model(Protocol):
+    """What runs the batches: ``LocalModel`` or ``model_process.ModelProcess``."""
+
+    def load(self, warmup: bool) -> concurrent.futures.Future: ...
+
+    def run(self, priority: int, kind: str, items: list[WorkItem], answered: Callable[[], bool]) -> concurrent.futures.Future: ...
+
+    def notify(self, fut: concurrent.futures.Future, answered: Callable[[], bool]) -> None: ...
+
+    def trim(self) -> concurrent.futures.Future: ...
+
+    def shutdown(self) -> None: ...
+
+
+class LocalModel:
+    """The runner on one model thread of this process (``ModelThread``)."""
+
+    def __init__(self, runner: ModelRunner) -> None:
+        self.runner, self.thread = runner, ModelThread()
+
+    def load(self, warmup: bool) -> concurrent.futures.Future:
+        def load() -> None:
+            self.runner.load()
+            if warmup:
+                self.runner.warmup()
+
+        return self.thread.submit(load)
+
+    def run(self, priority: int, kind: str, items: list[WorkItem], answered: Callable[[], bool]) -> concurrent.futures.Future:
+        """``runner.run`` at ``priority``; between its editing rounds and passes the more urgent
+        batches waiting run first (a yield point), then it stops if ``answered()`` (every caller
+        of the batch has its answer: a 504, a client gone, the drain)."""
+
+        def between() -> bool:
+            self.thread.run_waiting(priority)
+            return answered()
+
+        return self.thread.submit_at(priority, self.runner.run, kind, items, between)
+
+    def notify(self, fut: concurrent.futures.Future, answered: Callable[[], bool]) -> None:
+        pass  # the model thread asks ``answered`` itself
+
+    def trim(self) -> concurrent.futures.Future:
+        return self.thread.submit_at(0, release_memory)
+
+    def shutdown(self) -> None:
+        self.thread.shutdown(wait=True)
+
+
 @dataclass
 class _Entry:
     item: WorkItem
@@ -73,15 +125,16 @@ class Batcher:
         max_batch_rows: int = 1 << 30,
         idle_trim_s: float = 0.0,
         busy_trim_s: float = 0.0,
+        model: Model | None = None,
     ) -> None:
         self.runner = runner
+        self.model: Model = model or LocalModel(runner)
         self.max_batch_size, self.max_wait_s, self.queue_size = max_batch_size, max_wait_ms / 1e3, queue_size
         self.max_batch_rows = max_batch_rows  # the model's sequences per batch (WorkItem.rows)
         self.held: dict[str, _Entry] = {}  # per kind, the item that did not fit the last batch
         self.on_batch = on_batch
         self.queues: dict[str, asyncio.Queue[_Entry]] = {}
         self.arrived: dict[str, asyncio.Event] = {}
-        self.executor = ModelThread()
         self.tasks: list[asyncio.Task] = []
         self.running = 0  # batches on the model thread or waiting for it
         self.batch_seconds = 0.05  # running estimate of one batch's compute time, for Retry-After
@@ -105,7 +158,10 @@ class Batcher:
         for t in self.tasks:
             t.cancel()
         await asyncio.gather(*self.tasks, return_exceptions=True)
-        self.executor.shutdown(wait=True)
+        self.model.shutdown()
+
+    def load(self, warmup: bool) -> concurrent.futures.Future:
+        return self.model.load(warmup)
 
     def depth(self, kind: str) -> int:
         return self.queues[kind].qsize()
@@ -140,19 +196,6 @@ class Batcher:
             if not fut.done():
                 fut.set_exception(exc)
 
-    def _between(self, kind: str, live: list[_Entry]):
-        """What the engine asks between editing rounds and passes: first the more urgent batches
-        waiting for the model thread run (a yield point), then whether to stop (every caller of
-        the batch has its answer: a 504, a client gone, the drain; the model moves on within one
-        round or pass)."""
-        answered = _all_answered(live)
-
-        def between() -> bool:
-            self.executor.run_waiting(PRIORITY[kind])
-            return answered()
-
-        return between
-
     def _coming_back(self, kind: str, collected: int) -> bool:
         """Whether more callers are likely on their way although the model is idle: fewer items are
         collected than there were callers when the last batch of this kind ended (its own, just
@@ -177,12 +220,11 @@ class Batcher:
         return self.running == 0 and not self.held and all(q.empty() for q in self.queues.values())
 
     async def _trim_when_idle(self) -> None:
-        loop = asyncio.get_running_loop()
         while True:
             await asyncio.sleep(self.idle_trim_s / 4)
             if not self.trimmed and self.idle() and time.monotonic() - self.last_batch_end >= self.idle_trim_s:
                 self.trimmed, self.last_trim = True, time.monotonic()
-                await loop.run_in_executor(self.executor, release_memory)
+                await asyncio.wrap_future(self.model.trim())
 
     async def _collect(self, kind: str) -> None:
         q = self.queues[kind]
@@ -226,12 +268,12 @@ class Batcher:
                 continue
             started = time.monotonic()
             self.running += 1
+            answered = _all_answered(live)
             try:
-                results = await asyncio.wrap_future(
-                    self.executor.submit_at(
-                        PRIORITY[kind], self.runner.run, kind, [e.item for e in live], self._between(kind, live)
-                    )
-                )
+                running = self.model.run(PRIORITY[kind], kind, [e.item for e in live], answered)
+                for e in live:
+                    e.future.add_done_callback(lambda _, r=running: self.model.notify(r, answered))
+                results = await asyncio.wrap_future(running)
             except Exception as exc:  # noqa: BLE001 - every caller of the batch gets the error
                 results = [exc] * len(live)
             finally:
@@ -240,7 +282,7 @@ class Batcher:
             compute = time.monotonic() - started
             if self.busy_trim_s > 0 and self.last_batch_end - self.last_trim >= self.busy_trim_s:
                 self.last_trim = self.last_batch_end
-                self.executor.submit_at(0, release_memory)  # before the next batch; nobody waits on it
+                self.model.trim()  # before the next batch; nobody waits on it
             waiting = q.qsize() + (kind in self.held)
             self.last_batch[kind] = (len(live) + waiting, self.last_batch_end)
             self.batch_seconds = 0.8 * self.batch_seconds + 0.2 * compute

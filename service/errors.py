@@ -13,6 +13,7 @@ from model_core import InputError
 
 from .batcher import DeadlineExceeded, Draining, QueueFull
 from .convert import FieldError
+from .model_process import ModelLost
 
 
 def error_body(kind: str, message: str, fields: list[dict] | None = None) -> dict:
@@ -65,6 +66,12 @@ def register_errors(app: FastAPI) -> None:
         app.state.svc.metrics.rejections.labels("draining").inc()
         msg = "the server shut down before this request was answered; retry"
         body, headers = unavailable(msg)
+        return JSONResponse(body, status_code=503, headers=headers)
+
+    @app.exception_handler(ModelLost)
+    async def _lost(request: Request, exc: ModelLost):
+        app.state.svc.metrics.rejections.labels("model_lost").inc()
+        body, headers = unavailable("the model's process exited before answering; retry")
         return JSONResponse(body, status_code=503, headers=headers)
 
     @app.exception_handler(DeadlineExceeded)

@@ -30,6 +30,8 @@ class Settings(BaseSettings):
     max_pass_rows: int = Field(8, ge=1, le=4096)  # rows of one world-model pass; heavy work yields between passes
     queue_size: int = Field(64, ge=1, le=100_000)
     batching: bool = True  # False: every scene runs alone (for comparison)
+    model_process: bool = False  # the model in a worker process of its own (``service.model_process``)
+    model_nice: int = Field(10, ge=0, le=19)  # that worker's OS priority below the server's (nice)
     idle_trim_s: float = Field(2.0, ge=0, le=3600)  # idle this long after a batch: free memory back to the OS; 0 never
     busy_trim_s: float = Field(60.0, ge=0, le=3600)  # under load, free memory back at most this often; 0 never
     # limits

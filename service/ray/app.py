@@ -130,6 +130,10 @@ class RemoteBatcher:
     def start(self) -> None:
         pass
 
+    def load(self, warmup: bool) -> concurrent.futures.Future:
+        """This process's engine, for the checks and the answers (the replicas warm up their own)."""
+        return self.executor.submit(self.state.runner.load)
+
     async def stop(self) -> None:
         self.executor.shutdown(wait=False)
 
