@@ -39,6 +39,8 @@ from benchmarks.service import Server, sample_rss  # noqa: E402
 from service.loadtest import run_load, synthetic_bodies  # noqa: E402
 
 FILLER_BACKOFF_S = 0.05  # a filler refused waits this long before it tries again
+MODE_FLAGS = {"thread": (), "process": ("--model-process",)}  # the model on the server's thread, or not
+ADMISSION = {"thread": "admission", "process": "admission_model_process"}  # their keys in the results
 
 
 def _fill(url: str, body: dict, clients: int, stop) -> None:
@@ -160,22 +162,36 @@ def main() -> None:
     ap.add_argument(
         "--admission-only", action="store_true", help="the admission part alone (to overload-admission.json)"
     )
+    ap.add_argument(
+        "--modes",
+        nargs="+",
+        default=["thread"],
+        choices=["thread", "process"],
+        help="admission against each: the model on a thread of the server, or in a worker process",
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "overload.json"))
     args = ap.parse_args()
     result: dict = {
         "hardware": {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version()},
         "checkpoint": args.checkpoint,
     }
-    full = Server(args.checkpoint, "--queue-size", "4")
-    try:
-        result["admission"] = asyncio.run(admission(full.url, args.probes))
-    finally:
-        full.stop()
+    for mode in args.modes:
+        full = Server(args.checkpoint, "--queue-size", "4", *MODE_FLAGS[mode])
+        try:
+            result[ADMISSION[mode]] = asyncio.run(admission(full.url, args.probes))
+        finally:
+            full.stop()
     if args.admission_only:
         write_results(Path(args.out).with_name("overload-admission.json"), result)
-        a = result["admission"]
-        print(f"admission: p50 {a['p50_ms']:.1f} ms, p99 {a['p99_ms']:.1f} ms, server p99 {a['server_p99_ms']:.2f} ms")
+        for mode in args.modes:
+            a = result[ADMISSION[mode]]
+            print(
+                f"admission ({mode}): p50 {a['p50_ms']:.1f} ms, p99 {a['p99_ms']:.1f} ms, "
+                f"server p99 {a['server_p99_ms']:.2f} ms"
+            )
         return
+    if "thread" not in args.modes:
+        raise SystemExit("the burst and the soak run on the default server: give --modes thread too")
     srv = Server(args.checkpoint)
     rss: list = []
     stop = threading.Event()

@@ -70,24 +70,27 @@ class Server:
         self.stop()
         raise RuntimeError("server did not become ready")
 
-    def rss_mib(self) -> float:
-        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-        return float("nan")
-
-    def cpu_s(self) -> float:
-        """CPU seconds (user + system) of the server's processes so far (its process group: LitServe's
-        API and worker processes, Ray's)."""
-        total = 0
+    def _group(self) -> list[list[str]]:
+        """The /proc stat fields of the server's processes (its process group: a model worker,
+        LitServe's API and worker processes, Ray's)."""
+        out = []
         for stat in Path("/proc").glob("[0-9]*/stat"):
             try:
                 fields = stat.read_text().rsplit(")", 1)[1].split()
             except OSError:  # a process that ended meanwhile
                 continue
             if int(fields[2]) == self.proc.pid:  # pgrp: the session's leader started it
-                total += int(fields[11]) + int(fields[12])
-        return total / os.sysconf("SC_CLK_TCK")
+                out.append(fields)
+        return out
+
+    def rss_mib(self) -> float:
+        """The resident memory of the server's processes together."""
+        pages = sum(int(f[21]) for f in self._group())  # rss, in pages
+        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20 if pages else float("nan")
+
+    def cpu_s(self) -> float:
+        """CPU seconds (user + system) of the server's processes so far."""
+        return sum(int(f[11]) + int(f[12]) for f in self._group()) / os.sysconf("SC_CLK_TCK")
 
     def load(self, conc: int, seconds: float, body: dict | None = None) -> dict:
         """A closed-loop plan load at this concurrency; the route's figures with the server's CPU
@@ -177,6 +180,7 @@ def main() -> None:
     servers = {
         "on": ("--max-batch-size", "32", "--max-wait-ms", "5", "--queue-size", "256"),
         "defaults": ("--queue-size", "256"),
+        "process": ("--queue-size", "256", "--model-process"),  # the defaults, the model in a worker process
         "off": ("--no-batching", "--queue-size", "256"),
     }
     load: dict = {}
@@ -215,6 +219,9 @@ def main() -> None:
     d = result["direct_vs_http"]
     result["service_over_engine_at_32"] = on32 / d["engine_batch32_rps"]
     result["defaults_over_engine_at_32"] = load["defaults-32"]["throughput_rps"] / d["engine_batch32_rps"]
+    result["process_over_defaults"] = {
+        c: load[f"process-{c}"]["throughput_rps"] / load[f"defaults-{c}"]["throughput_rps"] for c in (1, 8, 32)
+    }
     if args.peer:
         result["defaults_over_litserve"] = {
             c: load[f"defaults-{c}"]["throughput_rps"] / load[f"litserve-{c}"]["throughput_rps"] for c in (1, 8, 32)
@@ -241,9 +248,12 @@ def main() -> None:
         print(f"ours / the LitServe wrapper (req/s): {ratios}")
         ratios = ", ".join(f"{r:.2f}x at {c}" for c, r in result["defaults_over_litserve"].items())
         print(f"ours with its default settings / the LitServe wrapper (req/s): {ratios}")
+    ratios = ", ".join(f"{r:.2f}x at {c}" for c, r in result["process_over_defaults"].items())
+    print(f"the model in a worker process / in the server's process, default settings (req/s): {ratios}")
     print(
         f"server RSS max: batching on {result['rss_batching_on_max_mib']:.0f} MiB, "
-        f"off {result['rss_batching_off_max_mib']:.0f} MiB"
+        f"off {result['rss_batching_off_max_mib']:.0f} MiB, "
+        f"the model in a worker process {result['rss_batching_process_max_mib']:.0f} MiB (both processes)"
     )
     write_results(args.out, result)
 

@@ -23,8 +23,8 @@ fragments is returned too.
 from __future__ import annotations
 
 import asyncio
-import time
 import concurrent.futures
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -58,7 +58,9 @@ class Model(Protocol):
 
     def load(self, warmup: bool) -> concurrent.futures.Future: ...
 
-    def run(self, priority: int, kind: str, items: list[WorkItem], answered: Callable[[], bool]) -> concurrent.futures.Future: ...
+    def run(
+        self, priority: int, kind: str, items: list[WorkItem], answered: Callable[[], bool]
+    ) -> concurrent.futures.Future: ...
 
     def notify(self, fut: concurrent.futures.Future, answered: Callable[[], bool]) -> None: ...
 
@@ -81,7 +83,9 @@ class LocalModel:
 
         return self.thread.submit(load)
 
-    def run(self, priority: int, kind: str, items: list[WorkItem], answered: Callable[[], bool]) -> concurrent.futures.Future:
+    def run(
+        self, priority: int, kind: str, items: list[WorkItem], answered: Callable[[], bool]
+    ) -> concurrent.futures.Future:
         """``runner.run`` at ``priority``; between its editing rounds and passes the more urgent
         batches waiting run first (a yield point), then it stops if ``answered()`` (every caller
         of the batch has its answer: a 504, a client gone, the drain)."""
@@ -272,7 +276,7 @@ class Batcher:
             try:
                 running = self.model.run(PRIORITY[kind], kind, [e.item for e in live], answered)
                 for e in live:
-                    e.future.add_done_callback(lambda _, r=running: self.model.notify(r, answered))
+                    e.future.add_done_callback(lambda _, r=running, a=answered: self.model.notify(r, a))
                 results = await asyncio.wrap_future(running)
             except Exception as exc:  # noqa: BLE001 - every caller of the batch gets the error
                 results = [exc] * len(live)

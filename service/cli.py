@@ -44,6 +44,8 @@ def _settings(args):
     }
     if args.no_batching:
         overrides["batching"] = False
+    if args.model_process:
+        overrides["model_process"] = True
     return Settings(**overrides)
 
 
@@ -179,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--max-wait-ms", type=float, default=None)
     s.add_argument("--queue-size", type=int, default=None)
     s.add_argument("--no-batching", action="store_true")
+    s.add_argument("--model-process", action="store_true", help="the model in a worker process of its own")
     s.add_argument("--api-key", default=None, help="require this key (or set DWAM_API_KEY)")
     s.add_argument("--log-level", default="info")
     s.add_argument("--ray", action="store_true", help="serve on a local Ray Serve instance (the ray extra)")
