@@ -162,7 +162,7 @@ class Batcher:
         for t in self.tasks:
             t.cancel()
         await asyncio.gather(*self.tasks, return_exceptions=True)
-        self.model.shutdown()
+        await asyncio.to_thread(self.model.shutdown)  # the loop answers meanwhile
 
     def load(self, warmup: bool) -> concurrent.futures.Future:
         return self.model.load(warmup)

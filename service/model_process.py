@@ -22,6 +22,7 @@ import logging
 import multiprocessing
 import multiprocessing.reduction
 import os
+import queue
 import threading
 from collections.abc import Callable
 from multiprocessing.connection import Connection
@@ -100,16 +101,22 @@ def _worker(conn: Connection, runner: ModelRunner, nice: int) -> None:
 
 
 class ModelProcess:
-    """The ``Batcher``'s model (``run``, ``load``, ``trim``, ``shutdown``) in a worker process."""
+    """The ``Batcher``'s model (``run``, ``load``, ``trim``, ``shutdown``) in a worker process.
+
+    Messages go out on a sender thread (pickling a batch of decoded frames and writing it to the
+    pipe never holds up the event loop) and answers come back on a reader thread."""
 
     def __init__(self, runner: ModelRunner, nice: int = 0, on_state: Callable[[bool], None] | None = None) -> None:
         self.runner, self.nice, self.on_state = runner, nice, on_state
         self._ids = itertools.count()
         self._pending: dict[int, concurrent.futures.Future] = {}
         self._lock = threading.Lock()
+        self._outbox: queue.SimpleQueue = queue.SimpleQueue()
         self._warmup = False
+        self._loaded = False  # a worker that dies before its first load is not replaced (a bad checkpoint)
         self._stopping = False
         self._start()
+        threading.Thread(target=self._write, name="dwam-model-sender", daemon=True).start()
 
     def _start(self) -> None:
         ctx = multiprocessing.get_context("spawn")  # no fork of a process with threads
@@ -117,8 +124,7 @@ class ModelProcess:
         self._proc = ctx.Process(target=_worker, args=(child, self.runner, self.nice), name="dwam-model", daemon=True)
         self._proc.start()
         child.close()
-        self._reader = threading.Thread(target=self._read, args=(self._conn,), name="dwam-model-reader", daemon=True)
-        self._reader.start()
+        threading.Thread(target=self._read, args=(self._conn,), name="dwam-model-reader", daemon=True).start()
 
     @property
     def pid(self) -> int | None:
@@ -129,15 +135,25 @@ class ModelProcess:
         with self._lock:
             if self._stopping:
                 raise RuntimeError("the model process is shut down")
-            task = next(self._ids)
-            self._pending[task] = fut
-            try:
-                self._conn.send((msg[0], task, *msg[1:]))
-            except (OSError, ValueError):
-                del self._pending[task]
-                fut.set_exception(ModelLost("the model process is not running"))
-        fut.task = task  # type: ignore[attr-defined]
+            fut.task = next(self._ids)  # type: ignore[attr-defined]
+            self._pending[fut.task] = fut  # type: ignore[attr-defined]
+        self._outbox.put(((msg[0], fut.task, *msg[1:]), fut))  # type: ignore[attr-defined]
         return fut
+
+    def _write(self) -> None:
+        while True:
+            msg, fut = self._outbox.get()
+            if msg is None:
+                return
+            try:
+                self._conn.send(msg)
+            except (OSError, ValueError):  # the worker is gone: its loss answers what it held
+                pass
+            except Exception as e:  # noqa: BLE001 - what cannot be pickled fails its own caller
+                with self._lock:
+                    self._pending.pop(msg[1], None)
+                if fut is not None and not fut.done():
+                    fut.set_exception(e)
 
     def load(self, warmup: bool) -> concurrent.futures.Future:
         """Load (and warm up) the worker's engine, and meanwhile on a thread this process's (the
@@ -150,6 +166,7 @@ class ModelProcess:
             try:
                 self.runner.load()
                 remote.result()
+                self._loaded = True
                 done.set_result(None)
             except BaseException as e:  # noqa: BLE001 - the caller's future carries it
                 done.set_exception(e)
@@ -165,22 +182,17 @@ class ModelProcess:
     def notify(self, fut: concurrent.futures.Future, answered: Callable[[], bool]) -> None:
         """One of ``fut``'s callers got its answer: cancel the batch if that was the last one."""
         if not fut.done() and answered():
-            try:
-                with self._lock:
-                    self._conn.send(("cancel", fut.task))  # type: ignore[attr-defined]
-            except (OSError, ValueError):
-                pass  # the worker is gone: its loss answers the batch
+            self._outbox.put((("cancel", fut.task), None))  # type: ignore[attr-defined]
 
     def trim(self) -> concurrent.futures.Future:
         return self._send(("trim",))
 
     def shutdown(self) -> None:
+        """Stop the worker (what it runs stops at its next round once its callers are answered)."""
         with self._lock:
             self._stopping = True
-            try:
-                self._conn.send(("stop",))
-            except (OSError, ValueError):
-                pass
+        self._outbox.put((("stop",), None))
+        self._outbox.put((None, None))
         self._proc.join(timeout=10)
         if self._proc.is_alive():
             self._proc.kill()
@@ -204,23 +216,24 @@ class ModelProcess:
                 fut.set_result(value)
             else:
                 fut.set_exception(value)
-        self._lost()
+        self._lost(conn)
 
-    def _lost(self) -> None:
-        """The worker's pipe closed: answer what it held, and unless shutting down start another."""
+    def _lost(self, conn: Connection) -> None:
+        """The worker's pipe closed: answer what it held and, unless shutting down or it never
+        loaded, start another and load it."""
         with self._lock:
             pending, self._pending = self._pending, {}
             stopping = self._stopping
         for fut in pending.values():
             if not fut.done():
                 fut.set_exception(ModelLost("the model process exited; retry"))
-        if stopping:
+        if stopping or not self._loaded:
             return
         self._proc.join(timeout=5)
         log.error("the model process exited (code %s); starting another", self._proc.exitcode)
         if self.on_state is not None:
             self.on_state(False)
-        self._conn.close()
+        conn.close()
         self._start()
         fut = self._send(("load", self._warmup))
         fut.add_done_callback(lambda f: self.on_state is not None and not f.exception() and self.on_state(True))

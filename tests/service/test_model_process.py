@@ -3,6 +3,7 @@ a lower OS priority, cancellation across the pipe, input errors whole, and a wor
 replaced."""
 
 import asyncio
+import multiprocessing
 import os
 import time
 
@@ -131,3 +132,25 @@ def test_a_worker_that_dies_is_answered_and_replaced():
 
     first, second = asyncio.run(main())
     assert first != second and os.getpid() not in (first, second)
+
+
+class DiesLoadingRunner(ScriptedRunner):
+    """A worker that exits while it loads (a checkpoint it cannot read, say)."""
+
+    def load(self):
+        if multiprocessing.parent_process() is not None:  # in the worker
+            os._exit(4)
+
+
+def test_a_worker_that_dies_loading_fails_the_load_and_is_not_started_again():
+    """The load is answered ``ModelLost`` (the server reports a failed load) and no new worker is
+    started over and over."""
+    model = ModelProcess(DiesLoadingRunner("unused"))
+    try:
+        with pytest.raises(ModelLost):
+            model.load(False).result(timeout=60)
+        pid = model.pid
+        time.sleep(1.0)
+        assert model.pid == pid and not model._proc.is_alive()
+    finally:
+        model.shutdown()
