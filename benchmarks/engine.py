@@ -8,7 +8,7 @@ no bf16 support):
 - throughput (plans/s) at batch 1, 8, 32;
 - achieved TFLOP/s of the model's matmuls against the bf16 matmul peak measured in the same run;
 - ``--paper``: paper-1b at batch 1 (cached vs uncached 3-round plans), its backbone's prefill
-  against Hugging Face transformers' ``Qwen3Model`` at the same shapes and context length
+  against Hugging Face transformers' ``Qwen3Model`` at the same shapes and context length, timed in turn
   (``pip install -e '.[bench]'``), and the memory of saving then loading a paper-1b checkpoint;
 - peak RSS of loading and planning with ``tiny`` (each memory figure in a fresh process).
 
@@ -128,11 +128,12 @@ def bench_preset(name: str, dtype: torch.dtype, repeats: int, batches=(1, 8, 32)
     return out
 
 
-def bench_hf_reference(cfg: ModelConfig, tokens: int, repeats: int) -> dict:
+def hf_qwen3(cfg: ModelConfig):
+    """Hugging Face transformers' ``Qwen3Model`` at our backbone's shapes, bf16; None without it."""
     try:
         from transformers import Qwen3Config, Qwen3Model
     except ImportError:
-        return {"skipped": "transformers is not installed (pip install -e '.[bench]')"}
+        return None
     hf_cfg = Qwen3Config(
         vocab_size=cfg.codebook_size,
         hidden_size=cfg.d_model,
@@ -146,24 +147,42 @@ def bench_hf_reference(cfg: ModelConfig, tokens: int, repeats: int) -> dict:
     )
     torch.set_default_dtype(torch.bfloat16)
     try:
-        model = Qwen3Model(hf_cfg).eval()
+        return Qwen3Model(hf_cfg).eval()
     finally:
         torch.set_default_dtype(torch.float32)
-    ids = torch.randint(0, cfg.codebook_size, (1, tokens))
-    with torch.inference_mode():
-        t = median_time(lambda: model(input_ids=ids, use_cache=False), repeats)
-    flops = backbone_flops_per_token(cfg, tokens / 2) * tokens
-    return {"seconds": t, "tflops": flops / t / 1e12, "tokens": tokens}
 
 
-def bench_our_prefill(eng: WorldActionModel, tokens: int, repeats: int) -> dict:
+def bench_prefill(eng: WorldActionModel, tokens: int, repeats: int) -> dict:
+    """Our backbone's causal prefill of ``tokens`` against ``Qwen3Model``'s at the same shapes, the
+    two timed in turn (ours, theirs, ours, ...) so that the machine's drift falls on both."""
     cfg = eng.cfg
     x = torch.randn(1, tokens, cfg.d_model, dtype=eng.dtype)
     pos = torch.arange(tokens)[None].expand(3, -1)
     mask = torch.ones(tokens, tokens, dtype=torch.bool).tril()
+    flops = backbone_flops_per_token(cfg, tokens / 2) * tokens
+    fns = {"ours": lambda: eng.model.hidden(x, pos, mask)}
+    hf = hf_qwen3(cfg)
+    if hf is not None:
+        ids = torch.randint(0, cfg.codebook_size, (1, tokens))
+        fns["hf_qwen3"] = lambda: hf(input_ids=ids, use_cache=False)
+    times: dict[str, list[float]] = {k: [] for k in fns}
     with torch.inference_mode():
-        t = median_time(lambda: eng.model.hidden(x, pos, mask), repeats)
-    return {"seconds": t, "tflops": backbone_flops_per_token(cfg, tokens / 2) * tokens / t / 1e12, "tokens": tokens}
+        for fn in fns.values():
+            fn()
+        for _ in range(repeats):
+            for k, fn in fns.items():
+                t = time.perf_counter()
+                fn()
+                times[k].append(time.perf_counter() - t)
+    out = {}
+    for k, ts in times.items():
+        t = float(np.median(ts))
+        out[k] = {"seconds": t, "tflops": flops / t / 1e12, "tokens": tokens, "all_seconds": ts}
+    if hf is None:
+        out["hf_qwen3"] = {"skipped": "transformers is not installed (pip install -e '.[bench]')"}
+    else:
+        out["hf_over_ours"] = out["hf_qwen3"]["seconds"] / out["ours"]["seconds"]
+    return out
 
 
 MEMORY_SCRIPT = r"""
@@ -253,9 +272,10 @@ def main() -> None:
                 )
             pr["speedup"] = pr["uncached"] / pr["cached"]
             ctx_len = policy_layout(cfg).end_of("decision_query")
-            paper = {"plan_r3_ms": pr, "prefill_ours": bench_our_prefill(eng, ctx_len, 3)}
+            prefill = bench_prefill(eng, ctx_len, 5)
+            paper = {"plan_r3_ms": pr, "prefill_ours": prefill["ours"], "prefill_hf_qwen3": prefill["hf_qwen3"]}
+            paper["prefill_hf_over_ours"] = prefill.get("hf_over_ours")
             del eng
-            paper["prefill_hf_qwen3"] = bench_hf_reference(cfg, ctx_len, 3)
             paper["memory"] = bench_memory("paper-1b", Path(tmp), plan=False)  # plans at batch 1 only
             result["paper-1b"] = paper
     peak = result["matmul_peak_tflops"]["bf16" if dtype == torch.bfloat16 else "fp32"]
@@ -313,6 +333,7 @@ def main() -> None:
                     p["prefill_hf_qwen3"].get("skipped")
                     or f"{p['prefill_hf_qwen3']['seconds']:.2f} ({p['prefill_hf_qwen3']['tflops']:.2f} TFLOP/s)",
                 ],
+                ["theirs / ours (timed in turn)", f"{p['prefill_hf_over_ours'] or float('nan'):.2f}x"],
                 ["checkpoint (MiB)", f"{p['memory']['checkpoint_mib']:.0f}"],
                 [
                     "save (s) / its peak RSS (MiB)",
