@@ -55,11 +55,14 @@ def _worker(conn: Connection, runner: ModelRunner, nice: int) -> None:
     if nice:
         os.nice(nice)  # this thread's priority, inherited by the model thread and its OpenMP team
     model = ModelThread()
-    cancelled: set[int] = set()
+    queued: set[int] = set()  # tasks not yet answered
+    cancelled: set[int] = set()  # of those, the ones whose callers all have their answer
     send_lock = threading.Lock()
 
     def reply(task: int, fut: concurrent.futures.Future) -> None:
-        cancelled.discard(task)
+        with send_lock:
+            queued.discard(task)
+            cancelled.discard(task)
         try:
             out = (task, True, fut.result())
         except BaseException as e:  # noqa: BLE001 - the serving process raises it for the caller
@@ -86,9 +89,13 @@ def _worker(conn: Connection, runner: ModelRunner, nice: int) -> None:
         if op == "stop":
             break
         if op == "cancel":
-            cancelled.add(msg[1])
+            with send_lock:
+                if msg[1] in queued:  # not one answered meanwhile
+                    cancelled.add(msg[1])
             continue
         task = msg[1]
+        with send_lock:
+            queued.add(task)
         if op == "run":
             _, _, priority, kind, items = msg
             fut = model.submit_at(priority, runner.run, kind, items, between_of(task, priority))
