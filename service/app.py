@@ -98,7 +98,8 @@ def create_app(
 
 
 async def _load(state: ServiceState) -> None:
-    """Load and warm up off the loop (on the model thread), so the loop answers probes meanwhile."""
+    """Load and warm up off the loop (on the model thread, or in the worker process), so the loop
+    answers probes meanwhile."""
     assert state.batcher is not None
     try:
         await asyncio.wrap_future(state.batcher.load(state.settings.warmup))
