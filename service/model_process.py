@@ -107,6 +107,14 @@ def _worker(conn: Connection, runner: ModelRunner, nice: int) -> None:
     model.shutdown(wait=True, cancel_futures=True)
 
 
+class _Task(concurrent.futures.Future):
+    """A message's answer, with its id (``cancel`` names the batch by it)."""
+
+    def __init__(self, task: int) -> None:
+        super().__init__()
+        self.task = task
+
+
 class ModelProcess:
     """The ``Batcher``'s model (``run``, ``load``, ``trim``, ``shutdown``) in a worker process.
 
@@ -137,14 +145,13 @@ class ModelProcess:
     def pid(self) -> int | None:
         return self._proc.pid
 
-    def _send(self, msg: tuple) -> concurrent.futures.Future:
-        fut: concurrent.futures.Future = concurrent.futures.Future()
+    def _send(self, msg: tuple) -> _Task:
         with self._lock:
             if self._stopping:
                 raise RuntimeError("the model process is shut down")
-            fut.task = next(self._ids)  # type: ignore[attr-defined]
-            self._pending[fut.task] = fut  # type: ignore[attr-defined]
-        self._outbox.put(((msg[0], fut.task, *msg[1:]), fut))  # type: ignore[attr-defined]
+            fut = _Task(next(self._ids))
+            self._pending[fut.task] = fut
+        self._outbox.put(((msg[0], fut.task, *msg[1:]), fut))
         return fut
 
     def _write(self) -> None:
@@ -154,13 +161,14 @@ class ModelProcess:
                 return
             try:
                 self._conn.send(msg)
-            except (OSError, ValueError):  # the worker is gone: its loss answers what it held
-                pass
-            except Exception as e:  # noqa: BLE001 - what cannot be pickled fails its own caller
+            except Exception as e:  # noqa: BLE001 - a message not delivered fails its own caller
+                if fut is None:
+                    continue  # a cancel or the stop: the worker is gone already
                 with self._lock:
-                    self._pending.pop(msg[1], None)
-                if fut is not None and not fut.done():
-                    fut.set_exception(e)
+                    self._pending.pop(fut.task, None)
+                lost = isinstance(e, OSError)  # a closed or broken pipe: the worker died
+                if not fut.done():
+                    fut.set_exception(ModelLost("the model process is not running; retry") if lost else e)
 
     def load(self, warmup: bool) -> concurrent.futures.Future:
         """Load (and warm up) the worker's engine, and meanwhile on a thread this process's (the
@@ -188,8 +196,8 @@ class ModelProcess:
 
     def notify(self, fut: concurrent.futures.Future, answered: Callable[[], bool]) -> None:
         """One of ``fut``'s callers got its answer: cancel the batch if that was the last one."""
-        if not fut.done() and answered():
-            self._outbox.put((("cancel", fut.task), None))  # type: ignore[attr-defined]
+        if isinstance(fut, _Task) and not fut.done() and answered():
+            self._outbox.put((("cancel", fut.task), None))
 
     def trim(self) -> concurrent.futures.Future:
         return self._send(("trim",))
