@@ -23,6 +23,11 @@ def error_body(kind: str, message: str, fields: list[dict] | None = None) -> dic
     return body
 
 
+def headers_too_large(limit: int) -> dict:
+    """The 431's body: from the middleware (a complete header block) or the server (one still arriving)."""
+    return error_body("http_error", f"the headers are over the limit of {limit} bytes")
+
+
 def _loc(loc) -> str:
     out = ""
     for part in loc:

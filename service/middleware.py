@@ -12,7 +12,7 @@ import time
 import uuid
 
 from .auth import DOCS_ASSETS, DOCS_PATHS, key_accepted, path_needs_key
-from .errors import BodyTooLarge, BodyTooSlow, error_body, overloaded, unavailable
+from .errors import BodyTooLarge, BodyTooSlow, error_body, headers_too_large, overloaded, unavailable
 from .state import ServiceState
 from .work import KINDS
 
@@ -60,8 +60,8 @@ class ServiceMiddleware:
             header_bytes = sum(len(k) + len(v) + 4 for k, v in scope.get("headers", []))
             if header_bytes > st.settings.max_header_bytes:
                 m.rejections.labels("headers_too_large").inc()
-                msg = f"the headers are over the limit of {st.settings.max_header_bytes} bytes"
-                await _send_json(send_wrapper, 431, error_body("http_error", msg), {"Connection": "close"})
+                body = headers_too_large(st.settings.max_header_bytes)
+                await _send_json(send_wrapper, 431, body, {"Connection": "close"})
                 return
             if path_needs_key(st.settings, path) and not key_accepted(st.settings, headers):
                 m.rejections.labels("unauthorized").inc()

@@ -1,23 +1,30 @@
-"""The HTTP server around the app: uvicorn with the connection limits of the settings.
+"""The HTTP server around the app: uvicorn, its httptools parser, with the connection limits of the
+settings.
 
 uvicorn's own limits leave gaps a slow or hostile client can use: no time limit on a request's
 headers (a connection that sends a byte every few seconds is held forever), no cap on open
-connections that have not sent a request yet, and a complete header block of any size accepted
-when it arrives in one read. ``GuardedH11`` closes each: headers must arrive within
-``header_timeout_s`` of the connection or of the previous answer, and connections past
-``max_connections`` are closed at once. The header-size limit (431) and the body-read timeout
-(408) are the app middleware's (``service.app``).
+connections that have not sent a request yet, and no limit on the size of a header block (the
+parser keeps what arrives until the block ends). ``GuardedHttp`` closes each: headers must arrive
+within ``header_timeout_s`` of the connection or of the previous answer, connections past
+``max_connections`` are closed at once, and a header block still incomplete past
+``max_header_bytes`` gets a 431 and the connection closes. The limit on a complete header block
+(431) and the body-read timeout (408) are the app middleware's (``service.app``).
+
+httptools rather than h11: a request costs the server about half (a 429 round trip on 127.0.0.1
+0.32-0.39 against 0.73-0.78 ms at the median, ``benchmarks/overload.py``'s note).
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 
 import uvicorn
-from uvicorn.protocols.http.h11_impl import H11Protocol
+from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from .batcher import Draining
+from .errors import headers_too_large
 from .settings import Settings
 
 ABORT_GRACE_S = 2.0  # after the drain grace: time for the 503s of aborted work to go out
@@ -25,12 +32,14 @@ SHUTDOWN_S = 5  # uvicorn's own shutdown, once drained
 TIMEOUT_408 = b"HTTP/1.1 408 Request Timeout\r\ncontent-length: 0\r\nconnection: close\r\n\r\n"
 
 
-class GuardedH11(H11Protocol):
+class GuardedHttp(HttpToolsProtocol):
     header_timeout_s: float = 10.0
     max_connections: int = 256
+    max_header_bytes: int = 16 * 1024
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         self._header_timer: asyncio.TimerHandle | None = None
+        self._head_bytes = 0  # bytes of a request whose header block has not ended yet
         super().connection_made(transport)
         if len(self.connections) > self.max_connections:
             transport.close()
@@ -48,30 +57,46 @@ class GuardedH11(H11Protocol):
             self._header_timer.cancel()
             self._header_timer = None
 
-    def _headers_too_slow(self) -> None:
-        self._header_timer = None
-        if self._idle() and not self.transport.is_closing():
-            self.transport.write(TIMEOUT_408)
+    def _refuse(self, answer: bytes) -> None:
+        if not self.transport.is_closing():
+            self.transport.write(answer)
             self.transport.close()
 
+    def _headers_too_slow(self) -> None:
+        self._header_timer = None
+        if self._idle():
+            self._refuse(TIMEOUT_408)
+
     def data_received(self, data: bytes) -> None:
-        if self._idle() and self._header_timer is None:
+        idle = self._idle()
+        if idle and self._header_timer is None:
             self._arm()  # the next request's headers start arriving
         super().data_received(data)
         if not self._idle():
             self._disarm()
+            self._head_bytes = 0
+        elif idle:
+            self._head_bytes += len(data)
+            if self._head_bytes > self.max_header_bytes:
+                self._refuse(self._too_large())
+
+    def _too_large(self) -> bytes:
+        body = json.dumps(headers_too_large(self.max_header_bytes)).encode()
+        head = "HTTP/1.1 431 Request Header Fields Too Large\r\ncontent-type: application/json\r\n"
+        return f"{head}content-length: {len(body)}\r\nconnection: close\r\n\r\n".encode() + body
+
+    def on_response_complete(self) -> None:
+        self._head_bytes = 0
+        super().on_response_complete()
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._disarm()
         super().connection_lost(exc)
 
 
-def protocol_for(settings: Settings) -> type[GuardedH11]:
-    return type(
-        "GuardedH11",
-        (GuardedH11,),
-        {"header_timeout_s": settings.header_timeout_s, "max_connections": settings.max_connections},
-    )
+def protocol_for(settings: Settings) -> type[GuardedHttp]:
+    limits = ("header_timeout_s", "max_connections", "max_header_bytes")
+    return type("GuardedHttp", (GuardedHttp,), {k: getattr(settings, k) for k in limits})
 
 
 def uvicorn_config(app, settings: Settings, **overrides) -> uvicorn.Config:
@@ -80,7 +105,6 @@ def uvicorn_config(app, settings: Settings, **overrides) -> uvicorn.Config:
         host=settings.host,
         port=settings.port,
         http=protocol_for(settings),
-        h11_max_incomplete_event_size=settings.max_header_bytes,
         timeout_keep_alive=settings.keep_alive_s,
         limit_concurrency=settings.max_connections + 1,  # uvicorn counts the asking connection too
         timeout_graceful_shutdown=SHUTDOWN_S,  # the drain itself is DrainingServer's

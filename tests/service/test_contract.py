@@ -218,6 +218,14 @@ def test_oversized_headers_get_431(tight):
     assert r.status_code in (400, 431), r.status_code
     r = httpx.get(tight.url + "/healthz", headers={"X-Padding": "a" * 3000, "X-More": "b" * 3000})
     assert r.status_code in (400, 431) and r.status_code != 200
+    # a header block that has not ended by the limit: refused (JSON 431) without waiting for its end
+    s = _connect(tight)
+    s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Padding: " + b"a" * 3000)
+    s.sendall(b"a" * 3000)
+    closed, data = _closed_within(s, 2)
+    head, _, body = data.partition(b"\r\n\r\n")
+    assert closed and head.startswith(b"HTTP/1.1 431"), data[:200]
+    assert "4096 bytes" in json.loads(body)["error"]["message"]
 
 
 def test_connections_past_the_cap_are_closed(tight):
