@@ -28,7 +28,6 @@ import threading
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks import write_results  # noqa: E402
 from benchmarks.service import Server, sample_rss  # noqa: E402
+from service.loadclient import Client, HTTPError  # noqa: E402
 from service.loadtest import run_load, synthetic_bodies  # noqa: E402
 
 FILLER_BACKOFF_S = 0.05  # a filler refused waits this long before it tries again
@@ -48,14 +48,14 @@ def _fill(url: str, body: dict, clients: int, stop) -> None:
     set, each backing off ``FILLER_BACKOFF_S`` on a 429, as a client told to retry later would."""
 
     async def run() -> None:
-        limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-        async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as c:
+        data = json.dumps(body).encode()
+        async with Client(url, timeout=120) as c:
 
             async def filler():
                 while not stop.is_set():
                     try:
-                        refused = (await c.post("/v1/plan", json=body)).status_code == 429
-                    except httpx.HTTPError:
+                        refused = (await c.post("/v1/plan", data)).status == 429
+                    except HTTPError:
                         refused = True
                     if refused:
                         await asyncio.sleep(FILLER_BACKOFF_S)
@@ -81,11 +81,12 @@ async def admission(url: str, probes: int) -> dict:
     try:
         await asyncio.sleep(5.0)
         refused, server_ms, answered = [], [], 0
-        async with httpx.AsyncClient(base_url=url, timeout=120) as probe:
+        data = json.dumps(body).encode()
+        async with Client(url, timeout=120) as probe:
             for _ in range(probes):
                 t = time.perf_counter()
-                r = await probe.post("/v1/plan", json=body)
-                if r.status_code == 429:
+                r = await probe.post("/v1/plan", data)
+                if r.status == 429:
                     refused.append(time.perf_counter() - t)
                     server_ms.append(server_total_ms(r.headers.get("server-timing", "")))
                 else:
@@ -120,16 +121,17 @@ def server_total_ms(header: str) -> float:
 
 async def heavy_burst(url: str, heavy: int, counterfactuals: int, plans: int) -> dict:
     """``heavy`` surprises at once, then a light plan (deadline 2 s) every 0.25 s."""
-    async with httpx.AsyncClient(base_url=url, timeout=120) as c:
+    async with Client(url, timeout=120) as c:
         bodies = synthetic_bodies((await c.get("/v1/model")).json())
         offsets = np.linspace(-3.0, 3.0, counterfactuals).round(3).tolist()
         surprise = {**bodies["surprise"], "lateral_offsets": offsets}
         plan = {**bodies["plan"], "deadline_ms": 2000}
 
         async def timed(route: str, body: dict) -> tuple[int, float]:
+            data = json.dumps(body).encode()
             t = time.perf_counter()
-            r = await c.post(f"/v1/{route}", json=body)
-            return r.status_code, time.perf_counter() - t
+            r = await c.post(f"/v1/{route}", data)
+            return r.status, time.perf_counter() - t
 
         heavy_tasks = [asyncio.create_task(timed("surprise", surprise)) for _ in range(heavy)]
         plan_tasks = []

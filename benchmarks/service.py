@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
 import platform
 import signal
@@ -31,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks import write_results  # noqa: E402
 from model_core.checkpoint import read_config  # noqa: E402
+from service.loadclient import Client  # noqa: E402
 from service.loadtest import run_load, synthetic_bodies  # noqa: E402
 
 
@@ -138,15 +140,7 @@ def direct_vs_http(checkpoint: str, server: Server, n: int) -> dict:
         eng.plan([scene] * 32, [opts] * 32)
         batch32.append(32 / (time.perf_counter() - t))
     del eng
-    http = []
-    with httpx.Client(base_url=server.url, timeout=60) as c:
-        for _ in range(3):
-            c.post("/v1/plan", json=body)
-        for _ in range(n):
-            t = time.perf_counter()
-            r = c.post("/v1/plan", json=body)
-            http.append(time.perf_counter() - t)
-            assert r.status_code == 200
+    http = asyncio.run(sequential_plans(server.url, json.dumps(body).encode(), n))
     d, h = 1e3 * np.median(direct), 1e3 * np.median(http)
     return {
         "direct_p50_ms": d,
@@ -155,6 +149,19 @@ def direct_vs_http(checkpoint: str, server: Server, n: int) -> dict:
         "requests": n,
         "engine_batch32_rps": float(np.median(batch32)),
     }
+
+
+async def sequential_plans(url: str, body: bytes, n: int) -> list[float]:
+    """Seconds of each of ``n`` plans sent one after the other (after 3 not timed)."""
+    times = []
+    async with Client(url, timeout=60) as c:
+        for i in range(n + 3):
+            t = time.perf_counter()
+            r = await c.post("/v1/plan", body)
+            assert r.status == 200, r.status
+            if i >= 3:
+                times.append(time.perf_counter() - t)
+    return times
 
 
 def sample_rss(server: Server, stop: threading.Event, out: list, every: float = 1.0) -> None:

@@ -16,8 +16,9 @@ import time
 from collections import Counter, defaultdict
 from pathlib import Path
 
-import httpx
 import numpy as np
+
+from .loadclient import Client, HTTPError
 
 ROUTES = ("plan", "imagine", "surprise")
 
@@ -96,14 +97,14 @@ class Recorder:
         return out
 
 
-async def _one(client: httpx.AsyncClient, route: str, body: dict, rec: Recorder) -> None:
+async def _one(client: Client, route: str, body: bytes, rec: Recorder) -> None:
     t = time.perf_counter()
     try:
-        r = await client.post(f"/v1/{route}", json=body)
-        rec.add(route, r.status_code, time.perf_counter() - t, r.headers.get("server-timing"))
-    except httpx.HTTPError as e:
+        r = await client.post(f"/v1/{route}", body)
+        rec.add(route, r.status, time.perf_counter() - t, r.headers.get("server-timing"))
+    except HTTPError as e:
         rec.add(route, -1, time.perf_counter() - t, None)
-        rec.status[route][type(e).__name__] += 1
+        rec.status[route][type(e.__cause__ or e).__name__] += 1
         rec.status[route][-1] -= 1
 
 
@@ -118,14 +119,16 @@ async def run_load(
     timeout: float = 60.0,
     progress: bool = False,
 ) -> dict:
-    """Run the load for ``duration`` s; with ``progress`` a live line on stderr (``Progress``)."""
+    """Run the load for ``duration`` s; with ``progress`` a live line on stderr (``Progress``).
+    Each route's body is encoded once; requests go over ``service.loadclient``'s keep-alive
+    connections, so the generator's own cost stays small beside the server's."""
     headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
-    limits = httpx.Limits(max_connections=max(concurrency, 64), max_keepalive_connections=max(concurrency, 64))
-    async with httpx.AsyncClient(base_url=url, headers=headers, timeout=timeout, limits=limits) as client:
+    async with Client(url, headers, timeout) as client:
         if body is not None:
             bodies = {route: body}
         else:
             bodies = synthetic_bodies((await client.get("/v1/model")).json())
+        encoded = {r: json.dumps(b).encode() for r, b in bodies.items()}
         routes = list(ROUTES) if route == "mixed" else [route]
         rec = Recorder()
         rnd = random.Random(0)
@@ -137,7 +140,7 @@ async def run_load(
             async def worker():
                 while time.perf_counter() < end:
                     r = rnd.choice(routes)
-                    await _one(client, r, bodies[r], rec)
+                    await _one(client, r, encoded[r], rec)
 
             await asyncio.gather(*(worker() for _ in range(concurrency)))
         else:
@@ -146,7 +149,7 @@ async def run_load(
             while t_next < end:
                 await asyncio.sleep(max(0.0, t_next - time.perf_counter()))
                 r = rnd.choice(routes)
-                task = asyncio.create_task(_one(client, r, bodies[r], rec))
+                task = asyncio.create_task(_one(client, r, encoded[r], rec))
                 tasks.add(task)
                 task.add_done_callback(tasks.discard)
                 t_next += rnd.expovariate(rate)
