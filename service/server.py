@@ -39,15 +39,13 @@ class GuardedHttp(HttpToolsProtocol):
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         self._header_timer: asyncio.TimerHandle | None = None
-        self._head_bytes = 0  # bytes of a request whose header block has not ended yet
+        self._in_head = False  # a request's header block has begun and not ended
+        self._head_bytes = 0  # bytes received meanwhile
         super().connection_made(transport)
         if len(self.connections) > self.max_connections:
             transport.close()
             return
-        self._arm()
-
-    def _idle(self) -> bool:
-        return self.cycle is None or self.cycle.response_complete
+        self._arm()  # the first request's headers: from the connection
 
     def _arm(self) -> None:
         self._header_timer = self.loop.call_later(self.header_timeout_s, self._headers_too_slow)
@@ -64,18 +62,23 @@ class GuardedHttp(HttpToolsProtocol):
 
     def _headers_too_slow(self) -> None:
         self._header_timer = None
-        if self._idle():
-            self._refuse(TIMEOUT_408)
+        self._refuse(TIMEOUT_408)
+
+    # the parser's callbacks (a body still arriving after its answer, as after a 413, is no header)
+    def on_message_begin(self) -> None:
+        if self._header_timer is None:
+            self._arm()  # a later request's headers: from their first byte
+        self._in_head, self._head_bytes = True, 0
+        super().on_message_begin()
+
+    def on_headers_complete(self) -> None:
+        self._in_head = False
+        self._disarm()
+        super().on_headers_complete()
 
     def data_received(self, data: bytes) -> None:
-        idle = self._idle()
-        if idle and self._header_timer is None:
-            self._arm()  # the next request's headers start arriving
         super().data_received(data)
-        if not self._idle():
-            self._disarm()
-            self._head_bytes = 0
-        elif idle:
+        if self._in_head:
             self._head_bytes += len(data)
             if self._head_bytes > self.max_header_bytes:
                 self._refuse(self._too_large())
@@ -84,10 +87,6 @@ class GuardedHttp(HttpToolsProtocol):
         body = json.dumps(headers_too_large(self.max_header_bytes)).encode()
         head = "HTTP/1.1 431 Request Header Fields Too Large\r\ncontent-type: application/json\r\n"
         return f"{head}content-length: {len(body)}\r\nconnection: close\r\n\r\n".encode() + body
-
-    def on_response_complete(self) -> None:
-        self._head_bytes = 0
-        super().on_response_complete()
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._disarm()
