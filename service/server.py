@@ -5,13 +5,13 @@ uvicorn's own limits leave gaps a slow or hostile client can use: no time limit 
 headers (a connection that sends a byte every few seconds is held forever), no cap on open
 connections that have not sent a request yet, and no limit on the size of a header block (the
 parser keeps what arrives until the block ends). ``GuardedHttp`` closes each: headers must arrive
-within ``header_timeout_s`` of the connection or of the previous answer, connections past
+within ``header_timeout_s`` of the connection or of their own first byte, connections past
 ``max_connections`` are closed at once, and a header block still incomplete past
 ``max_header_bytes`` gets a 431 and the connection closes. The limit on a complete header block
 (431) and the body-read timeout (408) are the app middleware's (``service.app``).
 
 httptools rather than h11: a request costs the server about half (a 429 round trip on 127.0.0.1
-0.32-0.39 against 0.73-0.78 ms at the median, ``benchmarks/overload.py``'s note).
+0.32-0.39 against 0.73-0.78 ms at the median; ``docs/experiments.md``).
 """
 
 from __future__ import annotations
@@ -33,9 +33,10 @@ TIMEOUT_408 = b"HTTP/1.1 408 Request Timeout\r\ncontent-length: 0\r\nconnection:
 
 
 class GuardedHttp(HttpToolsProtocol):
-    header_timeout_s: float = 10.0
-    max_connections: int = 256
-    max_header_bytes: int = 16 * 1024
+    # the settings' limits, set by ``protocol_for``
+    header_timeout_s: float
+    max_connections: int
+    max_header_bytes: int
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         self._header_timer: asyncio.TimerHandle | None = None
