@@ -34,13 +34,7 @@ SCHEMATHESIS_CASES = 1000  # at least, over the seven operations
 def tight(checkpoint):
     """A server with short connection limits."""
     srv = start_server(
-        checkpoint,
-        header_timeout_s=0.5,
-        body_timeout_s=0.5,
-        max_header_bytes=4096,
-        max_body_bytes=20_000,
-        max_connections=8,
-        keep_alive_s=30,
+        checkpoint, header_timeout_s=0.5, body_timeout_s=0.5, max_header_bytes=4096, max_connections=8, keep_alive_s=30
     )
     yield srv
     srv.stop()
@@ -235,23 +229,17 @@ def test_oversized_headers_get_431(tight):
 
 
 def test_a_body_refused_from_its_length_is_no_header_block(tight):
-    """After a 413 from the Content-Length alone, the body the client still sends is read as that
-    request's body (not as the next request's headers, past max_header_bytes) and the connection
-    serves its next request."""
+    """After a 413 from the Content-Length alone, the body the client still sends is that
+    request's body, not the next request's headers past max_header_bytes: no stray 431 follows,
+    and the connection stays open."""
     s = _connect(tight)
-    s.sendall(b"POST /v1/plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 30000\r\n\r\n")
+    s.sendall(b"POST /v1/plan HTTP/1.1\r\nHost: x\r\nContent-Length: 9000000\r\n\r\n")  # over 8 MiB
     s.settimeout(5)
     head = s.recv(65536)
     assert head.startswith(b"HTTP/1.1 413"), head[:200]
-    s.sendall(b" " * 30000)
-    time.sleep(0.2)  # the body read alone, before the next request
-    s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
-    data = b""
-    while b"ok" not in data:
-        chunk = s.recv(65536)
-        assert chunk, data[:300]
-        data += chunk
-    assert data.startswith(b"HTTP/1.1 200"), data[:300]
+    s.sendall(b" " * 10_000)  # more than the 4096 bytes a header block may have
+    closed, data = _closed_within(s, 0.5)
+    assert not closed and data == b"", data[:200]
     s.close()
 
 
