@@ -207,6 +207,9 @@ def print_summary(res: dict) -> None:
 
 
 async def main(args) -> int:
+    if args.body and args.route == "mixed":
+        print("dwam loadtest: --body is one route's body; give --route plan, imagine or surprise", file=sys.stderr)
+        return 2
     body = json.loads(Path(args.body).read_text()) if args.body else None
     res = await run_load(
         args.url, args.route, args.duration, args.concurrency, args.rate, body, args.api_key, args.timeout, True

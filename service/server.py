@@ -10,8 +10,8 @@ within ``header_timeout_s`` of the connection or of their own first byte, connec
 ``max_header_bytes`` gets a 431 and the connection closes. The limit on a complete header block
 (431) and the body-read timeout (408) are the app middleware's (``service.app``).
 
-httptools rather than h11: a request costs the server about half (a 429 round trip on 127.0.0.1
-0.32-0.39 against 0.73-0.78 ms at the median; ``docs/experiments.md``).
+httptools rather than h11: a 429 round trip over a kept connection on 127.0.0.1 takes about half
+as long (0.32-0.39 against 0.73-0.78 ms at the median; ``docs/experiments.md``).
 """
 
 from __future__ import annotations

@@ -1,12 +1,13 @@
 """The load generator's lean HTTP/1.1 client and ``dwam loadtest``'s run, against a real server."""
 
+import argparse
 import asyncio
 import json
 
 import pytest
 
 from service.loadclient import Client, HTTPError
-from service.loadtest import run_load
+from service.loadtest import add_arguments, main, run_load
 
 
 def test_run_load_answers_every_route_and_reports_its_figures(server):
@@ -89,3 +90,12 @@ def test_a_server_that_does_not_answer_times_out():
 def test_only_http_urls():
     with pytest.raises(ValueError, match="http:// or https://"):
         Client("ftp://127.0.0.1:21")
+
+
+def test_loadtest_refuses_one_body_for_mixed_routes(tmp_path, capsys):
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    body = tmp_path / "plan.json"
+    body.write_text("{}")
+    assert asyncio.run(main(p.parse_args(["--route", "mixed", "--body", str(body)]))) == 2
+    assert "--body is one route's body" in capsys.readouterr().err
