@@ -8,7 +8,8 @@
   and light plans with a 2 s deadline arrive every 0.25 s behind them; how many plans meet their
   deadline, what the surprises get, the server's RSS at its peak and once idle again;
 - the soak: ``--soak`` seconds of mixed plan / imagine / surprise load at concurrency 4, the RSS
-  sampled every second, its mean over the last minute against the first.
+  sampled every second, its mean over the last minute against the first, and the answers of
+  every minute (a server slowing down over the run shows there).
 
     python benchmarks/overload.py [--checkpoint checkpoints/default] [--soak 600]
 
@@ -215,6 +216,7 @@ def main() -> None:
             result["soak"] = {
                 "seconds": args.soak,
                 "routes": res["routes"],
+                "ok_per_minute": res["ok_per_minute"],
                 "rss_first_min_mib": float(np.mean(per_s[:60])),
                 "rss_last_min_mib": float(np.mean(per_s[-60:])),
                 "rss_max_mib": float(max(per_s)),
@@ -251,6 +253,7 @@ def main() -> None:
                 f"{route:9} {v['ok']:6d} {v['throughput_rps']:7.2f} {v['p50_ms'] or 0:8.0f} "
                 f"{v['p99_ms'] or 0:8.0f}  {v['errors'] or '-'}"
             )
+        print(f"  answers per minute: {', '.join(str(n) for n in s['ok_per_minute'])}")
         minutes = ", ".join(f"{m:.0f}" for m in s["rss_every_minute_mib"])
         print(
             f"  RSS per minute (MiB): {minutes}; last / first minute {s['last_over_first']:.3f}, "

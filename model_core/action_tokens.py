@@ -245,15 +245,16 @@ class ActionTokenizer:
         ``accel`` (inference passes float64)."""
         v = velocity.to(accel.device, accel.dtype).reshape(-1, 2)
         p = torch.zeros_like(v)
-        heading = torch.zeros_like(v[:, 0])
+        heading = _heading_step(v, torch.zeros_like(v[:, 0]))
         poses = []
         for k in range(accel.shape[1]):
-            heading = _heading_step(v, heading)
             c, s = heading.cos(), heading.sin()
             ax, ay = accel[:, k, 0], accel[:, k, 1]
             v = v + torch.stack([c * ax - s * ay, s * ax + c * ay], -1) * self.dt
             p = p + v * self.dt
-            poses.append(torch.cat([p, _heading_step(v, heading)[:, None]], dim=-1))
+            # the heading of the new velocity: the pose's, and the next step's frame
+            heading = _heading_step(v, heading)
+            poses.append(torch.cat([p, heading[:, None]], dim=-1))
         return torch.stack(poses, dim=1)
 
     # ------------------------------------------------------------------ helpers

@@ -66,14 +66,17 @@ def synthetic_bodies(model: dict) -> dict[str, dict]:
 
 class Recorder:
     def __init__(self) -> None:
+        self.start = time.perf_counter()
         self.latency: dict[str, list[float]] = defaultdict(list)
         self.status: dict[str, Counter] = defaultdict(Counter)
         self.server: dict[str, list[float]] = defaultdict(list)
+        self.answered_at: list[float] = []  # seconds from the start at which each 200 came back
 
     def add(self, route: str, status: int, seconds: float, server_timing: str | None) -> None:
         self.status[route][status] += 1
         if status == 200:
             self.latency[route].append(seconds)
+            self.answered_at.append(time.perf_counter() - self.start)
             for part in (server_timing or "").split(","):
                 name, _, dur = part.strip().partition(";dur=")
                 if name == "compute" and dur:
@@ -95,6 +98,12 @@ class Recorder:
                 "errors": {str(k): v for k, v in self.status[route].items() if k != 200},
             }
         return out
+
+    def ok_per_minute(self, elapsed: float) -> list[int]:
+        """Answers (200) in each minute of the run, every route together; a last part-minute is
+        left out. A server that slows down over a long run shows it here."""
+        counts = np.bincount(np.asarray(self.answered_at, dtype=np.int64) // 60, minlength=int(elapsed // 60))
+        return counts[: int(elapsed // 60)].tolist()
 
 
 async def _one(client: Client, route: str, body: bytes, rec: Recorder) -> None:
@@ -132,7 +141,7 @@ async def run_load(
         routes = list(ROUTES) if route == "mixed" else [route]
         rec = Recorder()
         rnd = random.Random(0)
-        start = time.perf_counter()
+        start = rec.start
         end = start + duration
         reporter = asyncio.create_task(Progress(rec, start, duration).run()) if progress else None
         if rate is None:
@@ -166,6 +175,7 @@ async def run_load(
         "rate": rate,
         "duration_s": elapsed,
         "routes": rec.summary(elapsed),
+        "ok_per_minute": rec.ok_per_minute(elapsed),
     }
 
 
@@ -204,6 +214,8 @@ def print_summary(res: dict) -> None:
             f"{route:10} {v['ok']:6d} {v['throughput_rps']:8.1f} {f(v['p50_ms'])} {f(v['p95_ms'])} "
             f"{f(v['p99_ms'])}  {v['errors'] or '-'}"
         )
+    if len(res.get("ok_per_minute", [])) > 1:
+        print(f"answers per minute: {', '.join(str(n) for n in res['ok_per_minute'])}")
 
 
 async def main(args) -> int:

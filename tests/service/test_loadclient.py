@@ -7,7 +7,7 @@ import json
 import pytest
 
 from service.loadclient import Client, HTTPError
-from service.loadtest import add_arguments, main, run_load
+from service.loadtest import Recorder, add_arguments, main, run_load
 
 
 def test_run_load_answers_every_route_and_reports_its_figures(server):
@@ -17,6 +17,17 @@ def test_run_load_answers_every_route_and_reports_its_figures(server):
         assert v["ok"] > 0 and v["errors"] == {}, (route, v)
         assert 0 < v["p50_ms"] <= v["p99_ms"]
         assert v["server_compute_p50_ms"] > 0  # read from the answers' Server-Timing
+    assert res["ok_per_minute"] == []  # no whole minute in two seconds
+
+
+def test_answers_are_counted_by_the_minute_they_came_back_in():
+    rec = Recorder()
+    rec.add("plan", 422, 0.1, None)
+    rec.add("plan", 200, 0.1, None)
+    assert len(rec.answered_at) == 1  # answers only, not refusals
+    rec.answered_at = [1.0, 59.9, 61.0, 130.5]  # the last in the part-minute at the end: left out
+    assert rec.ok_per_minute(150.0) == [2, 1]
+    assert rec.ok_per_minute(30.0) == []
 
 
 def test_open_loop_and_errors_are_counted_by_status(server):
