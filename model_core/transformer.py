@@ -26,8 +26,9 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(dim))
 
     def forward(self, x: Tensor) -> Tensor:
-        # the sum of squares in fp32 straight from bf16 (one pass), then two cheap passes in the
-        # activations' dtype: measured 2.5x faster than F.rms_norm on CPU, rounding as Qwen3 does
+        # the sum of squares in fp32 (vector_norm converts a bf16 input to fp32 first), then two
+        # passes in the activations' dtype: measured 2.5x faster than F.rms_norm on CPU, rounding
+        # as Qwen3 does
         ss = torch.linalg.vector_norm(x, dim=-1, keepdim=True, dtype=torch.float32)
         scale = torch.rsqrt(ss.square() / x.shape[-1] + self.eps).to(x.dtype)
         if torch.is_grad_enabled():
