@@ -27,6 +27,7 @@ import platform
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -120,16 +121,20 @@ def server_total_ms(header: str) -> float:
     return float("nan")
 
 
+def _by_status(answers: list[tuple[int, float]]) -> dict[str, int]:
+    """How many of (status, seconds) answers had each status."""
+    return {str(s): n for s, n in sorted(Counter(status for status, _ in answers).items())}
+
+
 async def heavy_burst(url: str, heavy: int, counterfactuals: int, plans: int) -> dict:
     """``heavy`` surprises at once, then a light plan (deadline 2 s) every 0.25 s."""
     async with Client(url, timeout=120) as c:
         bodies = synthetic_bodies((await c.get("/v1/model")).json())
         offsets = np.linspace(-3.0, 3.0, counterfactuals).round(3).tolist()
-        surprise = {**bodies["surprise"], "lateral_offsets": offsets}
-        plan = {**bodies["plan"], "deadline_ms": 2000}
+        surprise = json.dumps({**bodies["surprise"], "lateral_offsets": offsets}).encode()
+        plan = json.dumps({**bodies["plan"], "deadline_ms": 2000}).encode()
 
-        async def timed(route: str, body: dict) -> tuple[int, float]:
-            data = json.dumps(body).encode()
+        async def timed(route: str, data: bytes) -> tuple[int, float]:
             t = time.perf_counter()
             r = await c.post(f"/v1/{route}", data)
             return r.status, time.perf_counter() - t
@@ -144,11 +149,11 @@ async def heavy_burst(url: str, heavy: int, counterfactuals: int, plans: int) ->
     return {
         "heavy": heavy,
         "counterfactuals": counterfactuals,
-        "heavy_status": {str(s): sum(1 for x, _ in h if x == s) for s in sorted({x for x, _ in h})},
+        "heavy_status": _by_status(h),
         "heavy_seconds_max": max(t for _, t in h),
         "plans": plans,
         "plans_ok": sum(1 for s, _ in p if s == 200),
-        "plan_status": {str(s): sum(1 for x, _ in p if x == s) for s in sorted({x for x, _ in p})},
+        "plan_status": _by_status(p),
         "plan_p50_ms": float(np.median([t for _, t in p]) * 1e3),
         "plan_max_ms": float(max(t for _, t in p) * 1e3),
     }
