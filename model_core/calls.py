@@ -20,6 +20,32 @@ from .config import ModelConfig
 
 MAX_ROUNDS = 30
 MAX_SAMPLES = 16
+# Candidate tokens are sampled at temperatures from this floor up; below it (0 included) they are
+# the argmax, which is what sampling tends to as the temperature falls (and log-probabilities
+# divided by a vanishing temperature would overflow).
+MIN_TEMPERATURE = 1e-3
+MAX_TEMPERATURE = 10.0
+
+# The ego state's physical ranges, each component within +-: a road vehicle's speeds up to 70 m/s
+# (252 km/h), accelerations and yaw rates well past what tyres give. The requests are checked
+# against them, and the logs' and the closed loop's estimates are clipped to them (``ego_range``).
+SPEED_MAX_MPS = 70.0
+ACCEL_MAX_MPS2 = 15.0
+YAW_RATE_MAX_RADPS = 3.0
+
+
+def ego_range(velocity, acceleration, yaw_rate: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """An ego-state estimate clipped to the documented ranges (what a client should send)."""
+    return (
+        np.clip(np.asarray(velocity, dtype=np.float64), -SPEED_MAX_MPS, SPEED_MAX_MPS),
+        np.clip(np.asarray(acceleration, dtype=np.float64), -ACCEL_MAX_MPS2, ACCEL_MAX_MPS2),
+        float(np.clip(yaw_rate, -YAW_RATE_MAX_RADPS, YAW_RATE_MAX_RADPS)),
+    )
+
+
+def sampled(temperature: float) -> bool:
+    """Whether candidates are drawn at this temperature (else they are the argmax)."""
+    return temperature >= MIN_TEMPERATURE
 
 Cancelled = Callable[[], bool]  # asked between editing rounds: True stops the call (``Abandoned``)
 
@@ -77,7 +103,7 @@ class PlanOptions:
     top_d: int | None = None  # None: the config's top_d
     n_samples: int = 1
     decoding: str = "expectation"  # "expectation" | "mode_aware"
-    temperature: float = 0.0  # 0: candidates are the argmax; > 0: sampled at this temperature
+    temperature: float = 0.0  # below MIN_TEMPERATURE (0): candidates are the argmax; else sampled at it
     seed: int = 0
     return_probabilities: bool = False
 
@@ -167,8 +193,8 @@ def check_plan_options(where: str, o: PlanOptions, cfg: ModelConfig) -> None:
         raise InputError(f"{where}.top_d", f"must lie in [1, {cfg.n_decisions}]")
     if o.decoding not in ("expectation", "mode_aware"):
         raise InputError(f"{where}.decoding", "must be 'expectation' or 'mode_aware'")
-    if not np.isfinite(o.temperature) or not 0 <= o.temperature <= 10:
-        raise InputError(f"{where}.temperature", "must lie in [0, 10]")
+    if not np.isfinite(o.temperature) or not 0 <= o.temperature <= MAX_TEMPERATURE:
+        raise InputError(f"{where}.temperature", f"must lie in [0, {MAX_TEMPERATURE:g}]")
 
 
 def check_edit(where: str, scheduler: str, params: dict, rounds: int):

@@ -11,7 +11,7 @@ from torch import Tensor
 
 from schedulers import RoundInput, RoundStats
 
-from .calls import Abandoned, Cancelled, check_edit
+from .calls import Abandoned, Cancelled, check_edit, sampled
 from .runtime import generator
 
 
@@ -28,7 +28,7 @@ class EditGroup:
 
 
 def candidates(probs: Tensor, temperature: float, gen: torch.Generator) -> Tensor:
-    if temperature <= 0:
+    if not sampled(temperature):
         return probs.argmax(-1)
     p = probs.clamp_min(1e-30).log().div(temperature).softmax(-1).reshape(-1, probs.shape[-1])
     return torch.multinomial(p.cpu(), 1, generator=gen).view(probs.shape[:-1]).to(probs.device)
@@ -41,7 +41,7 @@ def edit_groups(row_req: list[int], opts: list, device: torch.device, where: str
     for row, req in enumerate(row_req):
         o = opts[req]
         temperature = getattr(o, "temperature", 0.0)
-        key = (o.scheduler, tuple(sorted(o.scheduler_params.items())), o.rounds) if temperature <= 0 else req
+        key = req if sampled(temperature) else (o.scheduler, tuple(sorted(o.scheduler_params.items())), o.rounds)
         by_key.setdefault(key, []).append(row)
     groups = []
     for rows in by_key.values():

@@ -17,6 +17,9 @@ from model_core import ModelConfig
 from .settings import ROOT, Settings
 
 IMAGE_FORMAT = "image"  # a base64 PNG or JPEG of the model's camera size or aspect
+# base64 (RFC 4648, padded, no line breaks) of a file starting with PNG's or JPEG's magic bytes
+# (``images.PNG_MAGIC``: "iVBORw0KGgo" and a 12th character; ``images.JPEG_MAGIC``: "/9j/")
+IMAGE_PATTERN = r"^(iVBORw0KGgo[A-Za-z0-9+/]|/9j/)([A-Za-z0-9+/]{4})*([A-Za-z0-9+/]{2}==|[A-Za-z0-9+/]{3}=)?$"
 ANSWER_HEADERS = {
     "X-Request-Id": {
         "description": "the request's id: the client's X-Request-Id when well formed, else a new one",
@@ -93,8 +96,10 @@ def tell_the_truth(schema: dict, cfg: ModelConfig, s: Settings) -> None:
     frames["items"].update(
         format=IMAGE_FORMAT,
         contentEncoding="base64",
+        contentMediaType="image/png",
+        pattern=IMAGE_PATTERN,
         maxLength=s.max_body_bytes,
-        description=f"base64 PNG or JPEG, RGB, {cfg.image_width}x{cfg.image_height} or the same aspect ratio, "
+        description=f"base64 PNG (or JPEG), RGB, {cfg.image_width}x{cfg.image_height} or the same aspect ratio, "
         f"at most {s.max_image_pixels} pixels",
     )
     tokens = c["SceneIn"]["properties"]["frame_tokens"]

@@ -12,7 +12,15 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
-from model_core.calls import MAX_ROUNDS, MAX_SAMPLES
+from model_core.calls import (
+    ACCEL_MAX_MPS2,
+    MAX_ROUNDS,
+    MAX_SAMPLES,
+    MAX_TEMPERATURE,
+    MIN_TEMPERATURE,
+    SPEED_MAX_MPS,
+    YAW_RATE_MAX_RADPS,
+)
 from schedulers import DEFAULT_SCHEDULER, REGISTRY, make_scheduler
 
 from .settings import LIST_MAX
@@ -60,12 +68,8 @@ def check_exactly_one(model: BaseModel, names: tuple[str, ...]) -> None:
 
 EXAMPLE_SCENE = {"frame_tokens": [[0] * 128] * 3, "ego": {"velocity": [12.0, 0.0]}, "command": "straight"}
 
-# Physical ranges (the request limits; one place). A road vehicle: speeds up to 70 m/s (252 km/h),
-# accelerations and yaw rates well past what tyres give; a 4 s trajectory at 70 m/s stays within
-# 300 m. Token ids are int32.
-SPEED_MAX_MPS = 70.0
-ACCEL_MAX_MPS2 = 15.0
-YAW_RATE_MAX_RADPS = 3.0
+# Physical ranges (the request limits): the ego state's are the model's (``model_core.calls``); a
+# 4 s trajectory at 70 m/s stays within 300 m. Token ids are int32.
 EXTENT_MAX_M = 300.0
 INT32_MAX = 2**31 - 1
 SEED_MAX = 2**53 - 1  # exact as a JSON number in every client
@@ -109,7 +113,9 @@ class Ego(BaseModel):
     velocity: Velocity = Field(description=f"(vx, vy) in m/s, ego frame; each within +-{SPEED_MAX_MPS:g}")
     acceleration: Acceleration = Field(
         default_factory=lambda: [0.0, 0.0],
-        description=f"(ax, ay) in m/s^2, ego frame; each within +-{ACCEL_MAX_MPS2:g}",
+        description=f"(ax, ay) in m/s^2, ego frame; each within +-{ACCEL_MAX_MPS2:g}. An estimate beyond the range "
+        "(a finite difference of positions, which a kinematic bicycle's slip angle makes jump when the wheel turns) "
+        "belongs clipped to it: the model was trained on estimates so clipped",
     )
     yaw_rate: float = Field(
         0.0,
@@ -242,7 +248,13 @@ class PlanOptionsIn(EditIn):
     decoding: Literal["expectation", "mode_aware"] = Field(
         "expectation", description="how a token's distribution becomes a control: its mean, or its main mode's"
     )
-    temperature: float = Field(0.0, ge=0.0, le=10.0, description="0: argmax candidates; >0: sampled")
+    temperature: float = Field(
+        0.0,
+        ge=0.0,
+        le=MAX_TEMPERATURE,
+        description=f"the candidate tokens' sampling temperature; below {MIN_TEMPERATURE:g} (0 included) the "
+        "candidates are the argmax",
+    )
 
 
 class PlanInclude(BaseModel):

@@ -1,5 +1,5 @@
 """Reward-guided post-training (paper section 3.2, "Post Training"): GRPO over the engine's own
-token-edit plans, rewarded by the scorer's PDMS, with decisions that steer the plans.
+token-edit plans, rewarded by the scorer's PDMS.
 
     python -m training.grpo --init checkpoints/stage3 --states data/grpo/states0 --run runs/grpo \\
         --out runs/grpo/checkpoint
@@ -36,11 +36,6 @@ decision the clipped surrogate with rho = pi_theta / pi_old against the policy t
 group (the paper's equation writes pi_ref in the ratio; we clip against the sampling policy, as GRPO
 does, and keep the reference in the KL term), minus beta KL to the frozen initial (stage-3) model.
 
-Decisions that steer (``--follow``, ``grpo_follow``): the stage-3 model ignores its decision token;
-this term trains the actions under forced decisions (the reference's argmax, others from the
-top-D, ``--follow-profiles`` speed profiles) toward decision-consistent targets around the
-reference's argmax plan, alone for the first ``--follow-steps`` steps.
-
 Decisions chosen by what they lead to (``--decide``): each state planned under each of its top-D
 decisions as served (``grpo_sampling.decision_groups``), p(D | C) moved by the group-relative
 advantages over that enumerated group, with the KL to the reference.
@@ -74,7 +69,6 @@ from model_core.layouts import Special, policy_layout
 
 from .common import RunLog, cosine_lr, load_state, plot_curves, save_state, seed_everything
 from .grpo_config import GRPOConfig, config_arguments, config_of
-from .grpo_follow import DecisionEmbedding, follow_loss, follow_targets
 from .grpo_objective import (
     Batch,
     decision_level_loss,
@@ -116,10 +110,6 @@ class PostTrainer:
         for p in heads:
             p.requires_grad_(c.heads_lr > 0)
         groups = [{"params": heads, "scale": c.heads_lr}] if c.heads_lr not in (0, 1) else []  # 1: in the adapters'
-        if c.decision_factors:
-            self.model.decision_embed = DecisionEmbedding(self.model.decision_embed, self.cfg)
-            factors = [self.model.decision_embed.lateral, self.model.decision_embed.longitudinal]
-            groups.append({"params": factors, "scale": c.decision_factors_lr})
         self.params = [p for p in self.model.parameters() if p.requires_grad]
         rest = [p for p in self.params if not any(p is f for g in groups for f in g["params"])]
         groups = [{"params": rest, "scale": 1.0}, *groups]
@@ -135,8 +125,6 @@ class PostTrainer:
             follow_s=c.sim_follow,
         )
         self.reward = reward or (lambda states, poses: self.judge(states, poses)[0])
-        self.ref_engine = WorldActionModel(self.ref)
-        self.reference_plans: dict[str, object] = {}  # state name -> the reference's argmax plan
         self.gen = torch.Generator().manual_seed(c.seed)
         self.step = 0
         self.last_rewards: Tensor | None = None  # (S, G) of the last step's groups
@@ -164,33 +152,16 @@ class PostTrainer:
 
     # -- one step
     def train_step(self, states: list[State]) -> dict[str, float]:
-        """One update from these states: the decision-following term alone for the first
-        ``follow_steps`` steps, then groups sampled, rewarded and ``inner`` GRPO updates."""
+        """One update from these states: groups sampled, rewarded and ``inner`` GRPO updates."""
         c, n = self.c, len(states)
         lr = cosine_lr(self.step, c.steps, c.lr, c.warmup)
         for g in self.opt.param_groups:
             g["lr"] = lr * g["scale"]
         frames, ego, nav = scene_tensors([s.scene for s in states], self.cfg)
         log: dict[str, float] = {"lr": lr}
-        following = c.follow > 0 or self.step < c.follow_steps
-        if following or c.decide > 0:  # p(D | C) before this step's updates, for both terms
+        if c.decide > 0:  # p(D | C) before this step's updates
             with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
                 dprobs = self._decision_probs(frames, ego, nav)
-        if following:
-            pairs, follow_t = self._follow_rows(states, dprobs)
-            fb = Batch(frames[pairs[:, 0]], ego[pairs[:, 0]], nav[pairs[:, 0]], pairs[:, 1], follow_t.argmax(-1))
-            anchor = None  # while the term runs alone, the decision is held at the reference's
-            if self.step < c.follow_steps:
-                with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-                    ref = self._decision_probs(frames, ego, nav, self.ref)
-                anchor = ref.clone()[pairs[:, 0]]  # out of inference mode
-            follow = partial(follow_loss, self.model, self.layout, fb, follow_t, self.gen, anchor)
-        if self.step < c.follow_steps:
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                fl = follow()
-            self._update(c.follow * fl)
-            self.step += 1
-            return {**log, "follow": fl.item()}
         decision_level = [bool(x >= c.argmax_share) for x in torch.rand(n, generator=self.gen)]
         decisions, tokens, poses = plan_groups(self.engine, states, decision_level, c, self.step + c.seed * 7919)
         R = self.reward(states, poses)  # (S, G)
@@ -209,10 +180,6 @@ class PostTrainer:
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 cur = policy_logprobs(self.model, self.layout, b, inputs)
                 loss, parts = grpo_loss(cur, old, ref, mask, adv, c.clip, c.kl)
-                if c.follow > 0:
-                    fl = follow()
-                    loss = loss + c.follow * fl
-                    parts["follow"] = fl.item()
                 if c.decide > 0:
                     dl, dlog = decide()
                     loss = loss + c.decide * dl
@@ -264,33 +231,6 @@ class PostTrainer:
         h = m.hidden(x, L.positions()[:, :end], L.mask()[:end, :end])
         return torch.softmax(m.logits(m.decision_head, h[:, -1]), -1).float()
 
-    def _follow_rows(self, states: list[State], dprobs: Tensor) -> tuple[Tensor, Tensor]:
-        """(state, decision) rows for the decision-following term: the reference's argmax decision,
-        ``follow_profiles`` of its path with a speed profile drawn uniformly (the top-D rarely
-        holds a hard brake, so those profiles would never be taught), and the rest of the
-        ``follow_decisions`` drawn from the policy's top-D, with their decision-consistent targets
-        around the reference's argmax plan (``follow_targets``)."""
-        c, vocab = self.c, self.engine.decisions
-        rows, targets = [], []
-        for i, s in enumerate(states):
-            base = self._reference_plan(s)
-            top = [d for d in torch.topk(dprobs[i], c.top_d).indices.tolist() if d != base.decision_index]
-            order = torch.randperm(len(top), generator=self.gen)[: c.follow_decisions - 1 - c.follow_profiles].tolist()
-            lateral = vocab.split(base.decision_index)[0]
-            profiles = torch.randint(0, vocab.n_lon, (c.follow_profiles,), generator=self.gen).tolist()
-            pick = [base.decision_index, *(top[k] for k in order), *(vocab.index(lateral, j) for j in profiles)]
-            rows += [(i, d) for d in pick]
-            targets.append(follow_targets(self.engine, s.velocity, pick, base.accelerations, base.decision_index))
-        return torch.tensor(rows), torch.cat(targets)
-
-    def _reference_plan(self, s: State):
-        """The frozen reference's argmax plan of a state, as served (made once per state)."""
-        if s.name not in self.reference_plans:
-            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-                result = self.ref_engine.plan([s.scene], PlanOptions(rounds=self.c.rounds))[0]
-            self.reference_plans[s.name] = result.samples[0]
-        return self.reference_plans[s.name]
-
     # -- evaluation and export
     def held_out(self, states: list[State]) -> dict[str, float]:
         """The argmax plans (temperature 0), decoded as served, on these states: their mean PDMS
@@ -308,9 +248,6 @@ class PostTrainer:
     def export(self, out: Path, card: dict) -> Path:
         """The post-trained checkpoint: the initial weights and the LoRA adapter (merged at load), bf16."""
         adapter = remove_lora(self.model, self.wrapped)
-        trained_embed = self.model.decision_embed
-        if isinstance(trained_embed, DecisionEmbedding):
-            self.model.decision_embed = trained_embed.materialise()
         try:
             return save_checkpoint(
                 self.model,
@@ -322,13 +259,12 @@ class PostTrainer:
             )
         finally:
             self.wrapped = add_lora_back(self.model, self.wrapped)
-            self.model.decision_embed = trained_embed
 
 
 PLOT = [  # the curves of ``<run>/grpo.png``, a panel per tuple
     ("reward", "reward_best", "held_out_reward", "held_out_run_reward", "decide_reward_served", "decide_reward_best"),
     ("kl_actions", "kl_decision"),
-    ("follow", "decide", "held_out_failure", "screen_failure"),
+    ("decide", "held_out_failure", "screen_failure"),
     ("clip_frac",),
 ]
 
@@ -379,7 +315,7 @@ def main(argv: list[str] | None = None) -> None:
 
     if trainer.step == 0:
         log.write(0, **trainer.held_out(held), **(screened() if screen else {}))
-    refreshes = Refreshes(run, st is not None, c.refresh_every, c.follow_steps)
+    refreshes = Refreshes(run, st is not None, c.refresh_every)
     pool = refreshes.replay(pool, trainer.step)
     while trainer.step < c.steps:
         if (r := refreshes.round_at(trainer.step)) is not None:

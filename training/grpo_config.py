@@ -20,10 +20,6 @@ class GRPOConfig:
     penalty: float = 0.0  # subtracted per collision and per leaving the drivable area
     normalise: bool = False  # advantages over the group's standard deviation
     inner: int = 2  # updates per sampled batch
-    follow: float = 1.0  # weight of the decision-following term
-    follow_decisions: int = 4  # forced decisions per state in that term
-    follow_steps: int = 40  # steps of the decision-following term alone, first
-    follow_profiles: int = 0  # of those, the argmax path with a speed profile drawn from all
     lr: float = 2e-4
     warmup: int = 10
     seed: int = 0
@@ -32,8 +28,6 @@ class GRPOConfig:
     refresh_episodes: int = 1  # per scenario
     expert: bool = False  # the expert's plan replaces a group's last sample (an off-policy candidate)
     estimator_full: float = 0.0  # share of the estimator's rows with every action token corrupted
-    decision_factors: bool = False  # learn a vector per path primitive and per speed profile (``DecisionEmbedding``)
-    decision_factors_lr: float = 10.0  # their learning rate, times ``lr``
     heads_lr: float = 1.0  # the heads' and the decision embedding's learning rate, times lr (0: frozen, LoRA alone)
     decide: float = 0.0  # weight of the decision-level term over every top-D decision planned (``decision_groups``)
     simulate: bool = False  # the reward's NC and DAC from each plan driven in the simulator (``rewards``)

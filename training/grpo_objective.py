@@ -5,8 +5,7 @@ for k in (actions, decision) mean_i min(rho_i^k A_i, clip(rho_i^k, 1 - eps, 1 + 
 beta KL(pi^k || pi^k_ref), the KL by the k3 estimator per action token and for the decision; the one-step reconstruction
 estimator of the action tokens' log-probability (d1, Zhao et al.: the sampled tokens with a causal
 suffix replaced by uniform noise, scored in one forward pass of the policy sequence), and the
-decision's log-probability at the decision query. ``training.grpo`` runs them; the
-decision-following term is ``grpo_follow``'s.
+decision's log-probability at the decision query. ``training.grpo`` runs them.
 """
 
 from __future__ import annotations

@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from model_core.calls import ego_range
+
 DT = 0.1
 FRAME_EVERY = 5
 RASTER = {"raster_x0": -40.0, "raster_y0": -60.0, "raster_res": 0.5, "raster_nx": 360, "raster_ny": 240}
@@ -83,11 +85,16 @@ def ego_motion(xy: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, np.ndar
     0.1 s apart. The velocity is the motion over the last step, not speed times heading:
     highway-env's bicycle moves along its heading plus a slip angle, so in a curve the two differ
     by up to 0.2 rad, and a trajectory starting from the wrong velocity would need a jump in
-    lateral acceleration (beyond the action grid) at its first step."""
+    lateral acceleration (beyond the action grid) at its first step. That slip follows the steering
+    at once, so where the wheel turns the second difference jumps (lateral "accelerations" of up
+    to 55 m/s^2 in the expert's lane changes, in 0.5-2% of steps): the estimate is clipped to the
+    ego state's documented ranges (``model_core.calls.ego_range``), in the logs, the closed loop
+    and ``dwam drive`` alike, so the model is served what it was trained on and no request of
+    the project's own clients is refused."""
     prev, before = to_ego(xy[1], xy[2], heading[1]), to_ego(xy[0], xy[2], heading[1])
     velocity = -prev / DT
     acceleration = (velocity - (prev - before) / DT) / DT
-    return velocity, acceleration, float(-_wrap(heading[1] - heading[0]) / DT)
+    return ego_range(velocity, acceleration, float(-_wrap(heading[1] - heading[0]) / DT))
 
 
 def ego_heading(world_heading, ego_world_heading: float):

@@ -56,12 +56,18 @@ class ScoringScene:
 
     @classmethod
     def from_record(cls, rec) -> ScoringScene:
-        """From a logged scene; the raster is grown by DAC_TOLERANCE_M, which closes the slivers
-        between joined lane polygons (roundabout entries) that the log's own car cuts across."""
-        g = rec.raster_geometry
-        grow = max(0, round(DAC_TOLERANCE_M / g["raster_res"]))
-        raster = binary_dilation(rec.raster, iterations=grow) if grow else rec.raster
-        return cls(rec.agents, raster, g["raster_x0"], g["raster_y0"], g["raster_res"], rec.future, rec.velocity)
+        """From a logged scene (``logs.SceneRecord``)."""
+        return cls.from_arrays(rec.agents, rec.raster, rec.raster_geometry, rec.future, rec.velocity)
+
+    @classmethod
+    def from_arrays(cls, agents, raster, geometry: dict, reference, velocity) -> ScoringScene:
+        """From the scene's arrays and its raster's geometry (``logs.RASTER``'s keys); the raster is
+        grown by DAC_TOLERANCE_M, which closes the slivers between joined lane polygons (roundabout
+        entries) that the log's own car cuts across."""
+        grow = max(0, round(DAC_TOLERANCE_M / geometry["raster_res"]))
+        raster = binary_dilation(raster, iterations=grow) if grow else raster
+        g = geometry
+        return cls(agents, raster, g["raster_x0"], g["raster_y0"], g["raster_res"], reference, velocity)
 
 
 def box_corners(x, y, heading, length, width) -> np.ndarray:
@@ -96,9 +102,13 @@ def _velocities(poses: np.ndarray, v0: np.ndarray) -> np.ndarray:
     return np.diff(xy, axis=1) / DT
 
 
-def _contacts(poses: np.ndarray, agents: np.ndarray, t_agent: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Ego boxes at poses (N, T) against agents at times t_agent (T,): overlap (N, T, K) and
-    whether each agent's centre is ahead of the ego in the ego's own frame at that pose."""
+def _contacts(
+    poses: np.ndarray, agents: np.ndarray, t_agent: np.ndarray, margin: tuple[float, float] = (0.0, 0.0)
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ego boxes at poses (N, T), grown by ``margin`` (m ahead and behind, m to either side),
+    against agents at times t_agent (T,): overlap (N, T, K) and whether each agent's centre is
+    ahead of the ego in the ego's own frame at that pose."""
+    length, width = EGO_LENGTH + 2 * margin[0], EGO_WIDTH + 2 * margin[1]
     N, T = poses.shape[:2]
     ag = agents[t_agent]  # (T, K, 5)
     valid = ~np.isnan(ag[..., 0])  # (T, K)
@@ -108,19 +118,20 @@ def _contacts(poses: np.ndarray, agents: np.ndarray, t_agent: np.ndarray) -> tup
     dx = agf[None, ..., 0] - poses[..., None, 0]
     dy = agf[None, ..., 1] - poses[..., None, 1]
     ahead = dx * c[..., None] + dy * s[..., None] > 0
-    near = valid[None] & (np.hypot(dx, dy) < 0.5 * (EGO_LENGTH + agf[None, ..., 3]) + 1.0)
+    near = valid[None] & (np.hypot(dx, dy) < 0.5 * (length + agf[None, ..., 3]) + 1.0)
     if near.any():
-        ego_c = box_corners(poses[..., 0], poses[..., 1], poses[..., 2], EGO_LENGTH, EGO_WIDTH)  # (N, T, 4, 2)
+        ego_c = box_corners(poses[..., 0], poses[..., 1], poses[..., 2], length, width)  # (N, T, 4, 2)
         ag_c = box_corners(agf[..., 0], agf[..., 1], agf[..., 2], agf[..., 3], agf[..., 4])  # (T, K, 4, 2)
         n, t, k = np.nonzero(near)
         hit[n, t, k] = boxes_overlap(ego_c[n, t], ag_c[t, k])
     return hit, ahead
 
 
-def no_collision(poses: np.ndarray, scene: ScoringScene) -> np.ndarray:
-    """At fault: at the first moment of contact with a vehicle, that vehicle was ahead of the ego."""
+def no_collision(poses: np.ndarray, scene: ScoringScene, margin: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """At fault: at the first moment of contact with a vehicle, that vehicle was ahead of the ego
+    (the ego box grown by ``margin``, m ahead and behind, m to either side)."""
     T = poses.shape[1]
-    hit, ahead = _contacts(poses, scene.agents, np.arange(1, T + 1))
+    hit, ahead = _contacts(poses, scene.agents, np.arange(1, T + 1), margin)
     first = hit.argmax(axis=1)  # (N, K) first contact time (0 where none)
     ahead_at_first = np.take_along_axis(ahead, first[:, None, :], axis=1)[:, 0]
     return ~(hit.any(axis=1) & ahead_at_first).any(-1)
@@ -142,13 +153,7 @@ def time_to_collision(poses: np.ndarray, scene: ScoringScene) -> np.ndarray:
 
 def drivable_area(poses: np.ndarray, scene: ScoringScene) -> np.ndarray:
     corners = box_corners(poses[..., 0], poses[..., 1], poses[..., 2], EGO_LENGTH, EGO_WIDTH)  # (N, T, 4, 2)
-    ix = np.floor((corners[..., 0] - scene.raster_x0) / scene.raster_res).astype(int)
-    iy = np.floor((corners[..., 1] - scene.raster_y0) / scene.raster_res).astype(int)
-    nx, ny = scene.raster.shape
-    inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
-    on = np.zeros_like(inside)
-    on[inside] = scene.raster[ix[inside], iy[inside]]
-    return on.all(axis=(1, 2))
+    return _on_raster(corners, scene).all(axis=(1, 2))
 
 
 def arc_length(path: np.ndarray) -> np.ndarray:
@@ -211,6 +216,48 @@ def comfort(poses: np.ndarray, scene: ScoringScene) -> np.ndarray:
     return ok.all(-1)
 
 
+def _on_raster(xy: np.ndarray, scene: ScoringScene) -> np.ndarray:
+    """(..., 2) ego-frame points -> (...,) whether each lies on the scene's drivable raster."""
+    ix = np.floor((xy[..., 0] - scene.raster_x0) / scene.raster_res).astype(int)
+    iy = np.floor((xy[..., 1] - scene.raster_y0) / scene.raster_res).astype(int)
+    nx, ny = scene.raster.shape
+    inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+    on = np.zeros(xy.shape[:-1], dtype=bool)
+    on[inside] = scene.raster[ix[inside], iy[inside]]
+    return on
+
+
+# The ranking of candidates for a policy that replans every 0.5 s (the oracle's): what the closed
+# loop punishes, graded where PDMS is all-or-nothing.
+ROAD_MARGIN_M = 0.5  # the car's centre and the points this far to either side of it on the road
+COLLISION_MARGIN_M = (0.5, 0.3)  # the ego box grown by this much ahead and behind, to either side
+
+
+def time_on_road(poses: np.ndarray, scene: ScoringScene) -> np.ndarray:
+    """(N,) the share of the 4 s before the car first leaves the road, squared: 1 for a plan that
+    stays on it, 0.56 for one that leaves at 3 s, 0.06 at 1 s. On the road: the car's centre and
+    the points ``ROAD_MARGIN_M`` to either side (the closed loop's rule is the centre on a lane;
+    the raster is grown by ``DAC_TOLERANCE_M``). Graded so that, where no candidate stays on the
+    road for 4 s (a roundabout's entry, a track's changing curve), the one that stays longest
+    wins, and the next replan finds the way on."""
+    h = poses[..., 2]
+    side = ROAD_MARGIN_M * np.stack([-np.sin(h), np.cos(h)], axis=-1)  # (N, T, 2) to the left
+    on = _on_raster(poses[..., :2], scene) & _on_raster(poses[..., :2] + side, scene)
+    on &= _on_raster(poses[..., :2] - side, scene)
+    T = poses.shape[1]
+    first_off = np.where(on.all(1), T, np.argmin(on, axis=1))  # poses before the first one off
+    return (first_off / T) ** 2
+
+
+def rank(trajectories: np.ndarray, scene: ScoringScene) -> np.ndarray:
+    """(N, 40, 3) -> (N,) the ranking score: NC with a margin x time on the road x the weighted
+    sum of PDMS (EP, TTC, comfort). In [0, 1]."""
+    poses = np.asarray(trajectories, dtype=np.float64)
+    s = score(poses, scene)
+    nc = no_collision(poses, scene, COLLISION_MARGIN_M).astype(float)  # a grazing pass collides
+    return nc * time_on_road(poses, scene) * pdms(1.0, 1.0, s["ttc"], s["ep"], s["c"])
+
+
 def score(trajectories: np.ndarray, scene: ScoringScene) -> dict[str, np.ndarray]:
     """(N, 40, 3) or (40, 3) trajectories -> {"nc", "dac", "ttc", "ep", "c", "pdms"} arrays (N,)."""
     poses = np.asarray(trajectories, dtype=np.float64)
@@ -229,15 +276,20 @@ def pdms(nc, dac, ttc, ep, c):
     return nc * dac * (WEIGHTS["ep"] * ep + WEIGHTS["ttc"] * ttc + WEIGHTS["c"] * c) / sum(WEIGHTS.values())
 
 
-def label_decision(vocab, scene: ScoringScene, speed: float, candidates: int | None = None) -> tuple[int, np.ndarray]:
-    """Winner-take-all decision label (paper appendix): the best PDMS among the vocabulary's
-    coarse trajectories; ties (common: many decisions score 1) go to the one closest to the log.
-    ``candidates`` limits the scoring to that many decisions nearest the log (mean L2), a 6x
-    cheaper approximation for labelling large datasets; the others get PDMS -1 in the result."""
+def label_decision(
+    vocab, scene: ScoringScene, speed: float, candidates: int | None = None, by: str = "pdms"
+) -> tuple[int, np.ndarray]:
+    """Winner-take-all decision label (paper appendix): the best PDMS (``by="rank"``: the best
+    ``rank``) among the vocabulary's coarse trajectories; ties (common: many decisions score 1)
+    go to the one closest to the log. ``candidates`` limits the scoring to that many decisions
+    nearest the log (mean L2), a 6x cheaper approximation for labelling large datasets; the others
+    get -1 in the result."""
+    if by not in ("pdms", "rank"):
+        raise ValueError(f"by must be 'pdms' or 'rank', got {by!r}")
     trajs = vocab.trajectories(speed)
     l2 = np.linalg.norm(trajs[..., :2] - scene.reference[None, :, :2], axis=-1).mean(-1)
     pool = np.arange(len(trajs)) if candidates is None else np.argsort(l2, kind="stable")[:candidates]
     pdms = np.full(len(trajs), -1.0)
-    pdms[pool] = score(trajs[pool], scene)["pdms"]
+    pdms[pool] = score(trajs[pool], scene)["pdms"] if by == "pdms" else rank(trajs[pool], scene)
     best = np.flatnonzero(pdms >= pdms.max() - 1e-9)
     return int(best[np.argmin(l2[best])]), pdms

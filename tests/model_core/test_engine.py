@@ -14,6 +14,7 @@ from model_core import (
     inputs,
 )
 from model_core.autoregressive import plan_autoregressive
+from model_core.calls import MIN_TEMPERATURE
 from tests.conftest import make_scene
 
 
@@ -290,3 +291,17 @@ def test_frame_tokens_do_not_depend_on_the_batch():
     ctx = inputs.context(eng, scenes)
     for k in range(len(scenes)):
         assert np.array_equal(ctx.frame_tokens[k].cpu().numpy(), alone[k : k + F].reshape(-1))
+
+
+@pytest.mark.parametrize("temperature", [1.3954e-45, 2.2e-311, 1e-20, MIN_TEMPERATURE / 2])
+def test_a_vanishing_temperature_is_the_argmax(engine, test_cfg, temperature):
+    """Temperatures below the floor (down to the smallest float, where log-probabilities over the
+    temperature overflow) plan exactly as temperature 0; at the floor the candidates are drawn."""
+    scene = make_scene(test_cfg, 6)
+    opts = dict(rounds=3, scheduler="replace_js_freeze", decision="sample", top_d=164, n_samples=3, seed=9)
+    (tiny,) = engine.plan([scene], PlanOptions(temperature=temperature, **opts))
+    (zero,) = engine.plan([scene], PlanOptions(temperature=0.0, **opts))
+    for a, b in zip(tiny.samples, zero.samples, strict=True):
+        assert np.array_equal(a.action_tokens, b.action_tokens) and np.isfinite(a.poses).all()
+    (floor,) = engine.plan([scene], PlanOptions(temperature=MIN_TEMPERATURE, **opts))
+    assert all(np.isfinite(s.poses).all() for s in floor.samples)

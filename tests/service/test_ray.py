@@ -24,20 +24,42 @@ CFG = ModelConfig.from_name("test")
 pytestmark = pytest.mark.ray
 
 
-@pytest.fixture(scope="module")
-def ray_url(checkpoint):
-    port = free_port()
-    settings = Settings(checkpoint=checkpoint, dtype="fp32", port=port, warmup=False, max_batch_size=8, max_wait_ms=5)
-    launch.start_local(settings, replicas=2, threads_per_replica=1)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.time() + 120
+START_TRIES, READY_S = 2, 180  # a loaded 2-core machine can start Ray's processes slowly
+
+
+def _ready(url: str, deadline: float) -> bool:
     while time.time() < deadline:
         try:
-            if httpx.get(url + "/readyz").status_code == 200:
-                break
+            if httpx.get(url + "/readyz", timeout=10).status_code == 200:
+                return True
         except httpx.HTTPError:
             pass
         time.sleep(0.2)
+    return False
+
+
+@pytest.fixture(scope="module")
+def ray_url(checkpoint):
+    """The app on a local Ray instance, ready (``/readyz`` 200). A start that fails or never gets
+    ready (Ray's own start-up timeouts on a loaded machine) is torn down and tried once more, on
+    a new port; the error of the last try is the fixture's."""
+    errors = []
+    for _ in range(START_TRIES):
+        port = free_port()
+        settings = Settings(
+            checkpoint=checkpoint, dtype="fp32", port=port, warmup=False, max_batch_size=8, max_wait_ms=5
+        )
+        url = f"http://127.0.0.1:{port}"
+        try:
+            launch.start_local(settings, replicas=2, threads_per_replica=1)
+            if _ready(url, time.time() + READY_S):
+                break
+            errors.append(f"not ready within {READY_S} s")
+        except Exception as e:  # noqa: BLE001 - Ray's start-up raises many kinds; all are retried once
+            errors.append(repr(e))
+        launch.stop_local()
+    else:
+        pytest.fail(f"the Ray app did not start: {errors}")
     yield url
     launch.stop_local()
 

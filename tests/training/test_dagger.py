@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from training.logs import Episode, scene_at, to_ego
+from training.scoring import rank
 
 pytest.importorskip("highway_env")
 
@@ -15,6 +16,7 @@ from training.sim import driver as sim_driver  # noqa: E402
 from training.sim import env as sim_env  # noqa: E402
 from training.sim import expert as sim_expert  # noqa: E402
 from training.sim import forks as sim_forks  # noqa: E402
+from training.sim.oracle import OracleChoice, privileged_scene  # noqa: E402
 
 
 def _lane_offset(vehicle) -> tuple[float, float]:
@@ -246,3 +248,27 @@ def test_drive_with_the_experts_plans(engine):
     assert not out["collision"] and not out["offroad"] and out["seconds"] == 4.0 and out["mean_speed"] > 15
     with pytest.raises(ValueError, match="policy"):
         sim_driver.drive(engine, "merge", 2, "autopilot", seconds=1.0)
+
+
+def test_the_oracle_follows_the_best_decision_against_the_privileged_future(engine):
+    """The ``oracle`` policy: at each replan the scene it judges holds the other cars now and over
+    the next 4 s and the expert's own path, without moving the simulator; it drives merge on the
+    road and without a collision, picking the best-ranked decision of the vocabulary."""
+    env, _ = sim_env.make_env("merge")
+    env.reset(seed=2)
+    expert = sim_expert.install_expert(env)
+    for _ in range(10):
+        env.step(np.zeros(2, dtype=np.float32))
+    u = env.unwrapped
+    before = (u.vehicle.position.copy(), u.time)
+    scene = privileged_scene(env, list(expert.route or []), expert.target_speed)
+    assert np.array_equal(u.vehicle.position, before[0]) and u.time == before[1]  # a fork: nothing moved
+    assert scene.agents.shape[0] == 41 and scene.reference.shape == (40, 3)
+    assert 0 < scene.reference[-1, 0] and np.isfinite(scene.agents[:, 0, :2]).all()  # a car near, every step
+    choice = OracleChoice(engine.decisions)
+    plan = choice(env, list(expert.route or []), expert.target_speed)
+    ranks = rank(engine.decisions.trajectories(float(u.vehicle.speed)), scene)
+    assert plan.shape == (40, 3) and choice.history[-1]["score"] == pytest.approx(ranks.max())
+    env.close()
+    out = sim_driver.drive(engine, "merge", 2, "oracle", seconds=4.0)
+    assert not out["collision"] and not out["offroad"] and out["mean_speed"] > 15

@@ -12,7 +12,7 @@ from model_core.action_tokens import ActionTokenizer
 from model_core.checkpoint import load_model
 from model_core.layouts import policy_layout
 from model_core.runtime import generator
-from training import grpo, grpo_follow, grpo_sampling, grpo_states
+from training import grpo, grpo_sampling, grpo_states
 from training import grpo_objective as objective
 from training.common import load_state
 
@@ -109,7 +109,7 @@ def _final_lateral(trainer, states, seed=0):
 def test_a_toy_reward_moves_the_sampled_plans(checkpoint):
     """reward = -(lateral position at 4 s): a few GRPO steps move the sampled plans to the right."""
     cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(steps=30, follow=0.0, follow_steps=0, rounds=1, lr=1e-2, warmup=1, normalise=True, kl=0.0)
+    c = grpo.GRPOConfig(steps=30, rounds=1, lr=1e-2, warmup=1, normalise=True, kl=0.0)
     trainer = grpo.PostTrainer(checkpoint, c, reward=lambda s, p: -torch.tensor(p[:, :, -1, 1]).float())
     states = toy_states(cfg)
     before = np.mean([_final_lateral(trainer, states, k) for k in range(3)])
@@ -120,71 +120,10 @@ def test_a_toy_reward_moves_the_sampled_plans(checkpoint):
     assert log["reward"] > -before and 0.0 <= log["clip_frac"] <= 1.0
 
 
-def test_the_follow_term_makes_forced_decisions_steer(checkpoint):
-    """The decision-following term alone: plans under forced decisions (hard right braking to hard
-    left accelerating) come nearer their decision-consistent targets, the reference's argmax plan
-    shifted by the difference between the forced decision's coarse controls and its decision's."""
-    cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(
-        steps=80, follow_steps=80, top_d=4, follow_decisions=4, lr=1e-2, warmup=1, decision_factors=True
-    )
-    trainer = grpo.PostTrainer(checkpoint, c)
-    decisions = [0, 199, 200, 399]
-    fixed = torch.zeros(cfg.n_decisions)
-    fixed[decisions] = torch.tensor([0.4, 0.3, 0.2, 0.1])
-    policy_probs = trainer._decision_probs  # the reference's stay its own
-
-    def top_d_fixed(frames, ego, nav, model=None):  # these are the policy's top-D
-        return fixed.expand(len(frames), -1) if model is None else policy_probs(frames, ego, nav, model)
-
-    trainer._decision_probs = top_d_fixed
-    states = toy_states(cfg)
-    tok = trainer.engine.tokenizer
-
-    def distance() -> float:
-        errs = []
-        for s in states:
-            opts = [PlanOptions(rounds=c.rounds, decision=d) for d in decisions]
-            res = [r.samples[0] for r in trainer.engine.plan([s.scene] * 4, opts)]
-            served = trainer._reference_plan(s)
-            targets = grpo_follow.follow_targets(
-                trainer.engine, s.velocity, decisions, served.accelerations, served.decision_index
-            )
-            vel = torch.tensor(s.velocity, dtype=torch.float64).expand(len(decisions), 2)
-            want = tok.integrate(targets.double() @ tok.prototypes, vel).numpy()[:, -1, :2]
-            errs += [np.linalg.norm(r.poses[-1, :2] - w) for r, w in zip(res, want, strict=False)]
-        return float(np.mean(errs))
-
-    before = distance()
-    for _ in range(c.steps):
-        trainer.train_step(states)
-    assert distance() < 0.6 * before
-
-
-def test_follow_targets_shift_the_served_plan_by_the_decisions_difference():
-    """Decision-consistent targets: the base decision's target is the base plan; another decision
-    adds the difference of the two decisions' coarse controls (clipped to the grid)."""
-    cfg = ModelConfig.from_name("test")
-    engine = WorldActionModel(build_model(cfg, seed=0))
-    v = np.array([10.0, 0.0])
-    base = np.stack([np.full(40, -0.5), np.full(40, 0.3)], axis=-1)
-    acc = engine.decisions.accelerations(10.0)
-    hold, brake = 0 * 20 + 13, 0 * 20 + 6  # the hardest right arc at two speed profiles
-    keep_hold = 10 * 20 + 13
-    t = (
-        grpo_follow.follow_targets(engine, v, [keep_hold, brake], base, keep_hold).double()
-        @ engine.tokenizer.prototypes
-    )
-    assert torch.allclose(t[0], torch.from_numpy(base), atol=1e-9)
-    want = np.clip(base + acc[brake] - acc[keep_hold], -cfg.accel_max, cfg.accel_max)
-    assert torch.allclose(t[1], torch.from_numpy(want), atol=1e-9)
-    assert acc[hold][0, 1] < 0 and t[1][:, 0].mean() < base[:, 0].mean() - 1.0  # brakes harder
-
-
 def test_resuming_continues_the_same_run(checkpoint, tmp_path):
     """Four steps in one go equal two, a save, a fresh trainer loading it, and two more."""
     cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(steps=4, follow_steps=1, group=4, rounds=1, states_per_step=2, follow_decisions=2)
+    c = grpo.GRPOConfig(steps=4, group=4, rounds=1, states_per_step=2)
     states = toy_states(cfg, 2)
     reward = lambda s, p: -torch.tensor(np.abs(p[:, :, -1, 1])).float()  # noqa: E731
     a = grpo.PostTrainer(checkpoint, c, reward)
@@ -207,7 +146,7 @@ def test_frozen_heads_leave_the_heads_and_decision_embedding_as_they_were(checkp
     """``heads_lr=0``: the adapters alone learn; the output heads and the decision embedding keep
     the initial weights through the updates, and only the adapters are the run's trainable state."""
     cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(steps=2, follow=0.0, follow_steps=0, group=4, rounds=1, states_per_step=2, heads_lr=0.0)
+    c = grpo.GRPOConfig(steps=2, group=4, rounds=1, states_per_step=2, heads_lr=0.0)
     trainer = grpo.PostTrainer(checkpoint, c, lambda s, p: -torch.tensor(np.abs(p[:, :, -1, 1])).float())
     heads = {k: v.detach().clone() for k, v in trainer.model.named_parameters() if "lora" not in k}
     adapters = trainer.trainable_state()
@@ -304,7 +243,7 @@ def test_the_decision_level_term_plans_every_top_d_decision(checkpoint):
     """With ``decide``, a step plans each state under each of its top-D decisions, rewards the
     plans, and logs the term with the served decision's reward and the best one's."""
     cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(group=2, rounds=1, top_d=4, follow=0.0, follow_steps=0, inner=1, decide=1.0, kl=0.1)
+    c = grpo.GRPOConfig(group=2, rounds=1, top_d=4, inner=1, decide=1.0, kl=0.1)
     trainer = grpo.PostTrainer(checkpoint, c, reward=lambda s, p: -torch.tensor(np.abs(p[:, :, -1, 1])).float())
     states = toy_states(cfg, 2)
     with torch.inference_mode():
@@ -322,7 +261,7 @@ def test_screening_keeps_the_weights_that_drove_best(checkpoint, tmp_path):
     the policy as exported (a loadable checkpoint holding the weights of that moment), and the
     export's directory is removed after it."""
     cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(steps=4, follow_steps=0, follow=0.0, group=4, rounds=1, states_per_step=2, lr=1e-2)
+    c = grpo.GRPOConfig(steps=4, group=4, rounds=1, states_per_step=2, lr=1e-2)
     states = toy_states(cfg, 2)
     trainer = grpo.PostTrainer(checkpoint, c, lambda s, p: -torch.tensor(np.abs(p[:, :, -1, 1])).float())
     figures = iter([(0.5, 10.0), (0.3, 12.0), (0.3, 11.0), (0.6, 20.0)])

@@ -100,3 +100,27 @@ def test_decision_label_avoids_the_blocked_lane():
     traj = vocab.trajectories(10.0)[label]
     assert pdms[label] == pdms.max() > 0
     assert score(traj, scene)["nc"][0] == 1.0
+
+
+def test_rank_grades_leaving_the_road_by_when():
+    """``rank``: a plan that leaves the road late ranks above one that leaves it early (PDMS gives
+    both 0), and one that stays on it above both; on the road it is PDMS without the gates."""
+    from training.scoring import rank, time_on_road
+
+    scene = road_scene(half_width=3.0)
+    stay, late, early = straight(), straight(lateral=4.5), straight(lateral=12.0)
+    share = time_on_road(np.stack([stay, late, early]), scene)
+    assert share[0] == 1.0 and 0.0 < share[2] < share[1] < 1.0
+    r = rank(np.stack([stay, late, early]), scene)
+    assert r[0] > r[1] > r[2] > 0.0
+    assert score(late, scene)["pdms"][0] == score(early, scene)["pdms"][0] == 0.0
+    assert r[0] == pytest.approx(score(stay, scene)["pdms"][0])
+
+
+def test_rank_counts_a_grazing_pass_as_a_collision():
+    """Overtaking a car 2.3 m to the side: no overlap for NC (PDMS keeps it), a collision with the
+    margin (rank 0)."""
+    from training.scoring import rank
+
+    scene = road_scene([(5.0, 2.3, 5.0)], speed=10.0)
+    assert score(straight(), scene)["nc"][0] == 1.0 and rank(straight()[None], scene)[0] == 0.0

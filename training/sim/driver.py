@@ -11,15 +11,17 @@ from collections import deque
 import numpy as np
 
 from model_core import PlanOptions, Scene
+from model_core.decisions import DecisionVocabulary
 
 from ..logs import ego_motion, from_ego, to_ego
 from .env import EGO_COLOUR, SCENARIOS, ego_frame_image, make_env, on_road
 from .expert import bicycle_steering, expert_future, install_expert, route_ahead
+from .oracle import OracleChoice
 
 FRAME_S = 0.5  # camera frames at 2 Hz
 
 
-POLICIES = ("model", "expert", "expert_plans", "constant_velocity")  # the closed loop's
+POLICIES = ("model", "expert", "expert_plans", "oracle", "constant_velocity")  # the closed loop's
 
 
 def pure_pursuit(path: np.ndarray, speed: float, length: float, elapsed: int = 0) -> tuple[float, float]:
@@ -140,6 +142,19 @@ class ExpertPlans(PlanFollower):
         return np.concatenate([xy, np.repeat(xy[-1:], 40 - len(xy), axis=0)])  # held where the log ends
 
 
+class OraclePlans(PlanFollower):
+    """The oracle's plans (``oracle``): at each replan the best decision of the vocabulary by the
+    scorer against the other cars' privileged next 4 s, its coarse trajectory followed by the
+    model's controller. ``choice.history`` keeps every pick."""
+
+    def __init__(self, env, route: list, target_speed: float, choice: OracleChoice) -> None:
+        super().__init__(route)
+        self.env, self.target_speed, self.choice = env, target_speed, choice
+
+    def plan(self, road, vehicle) -> np.ndarray:
+        return self.choice(self.env, self.route, self.target_speed)
+
+
 def warmup_steps(cfg) -> int:
     """The steps the expert drives before a policy takes over: until the context frames fill."""
     return round((cfg.n_context_frames - 1) * FRAME_S / 0.1)
@@ -150,8 +165,8 @@ def drive(
 ) -> dict:
     """One closed-loop episode. Every policy starts the same way: the expert drives the first
     second, while the model's context frames fill (the logs' scenes have that history too); then
-    the policy takes the wheel: the model replanning every 0.5 s, the expert's own plans
-    (``expert_plans``) followed by the model's controller, constant velocity holding speed and
+    the policy takes the wheel: the model replanning every 0.5 s, the oracle's plans (``OraclePlans``)
+    or the expert's own (``expert_plans``) followed by the model's controller, constant velocity holding speed and
     heading, or the expert going on. ``observer(env, step, frame)``, where given, sees every step
     before the policy acts (``frame``: the camera frame, every 0.5 s, else None).
     ``make_driver(env, route) -> PlanFollower`` puts another source of plans at the wheel (the
@@ -172,6 +187,8 @@ def drive(
         driver = ModelDriver(engine, route)
     elif policy == "expert_plans":
         driver = ExpertPlans(env, route, expert.target_speed)
+    elif policy == "oracle":
+        driver = OraclePlans(env, route, expert.target_speed, OracleChoice(DecisionVocabulary(cfg)))
     camera = policy == "model" or observer is not None or make_driver is not None
     warmup = warmup_steps(cfg)
     crashed = offroad = False

@@ -29,9 +29,7 @@ import numpy as np
 from ..logs import DT, FRAME_EVERY
 from .driver import ModelDriver, PlanFollower
 from .env import ego_frame_image, no_rewards, on_road
-from .expert import install_expert, route_ahead
-
-SIM_RADIUS_M = 120.0  # cars farther from the ego are dropped from the copy: none reaches it within 6 s
+from .expert import install_expert, lean_step, near_cars_only, route_ahead
 
 
 def snapshot(env, route: list, target_speed: float) -> bytes:
@@ -54,17 +52,8 @@ def _load(snap: bytes):
     """(simulator, route, target speed) of a snapshot, the cars beyond ``SIM_RADIUS_M`` dropped."""
     u, route, target_speed = pickle.loads(snap)
     no_rewards(type(u))  # in a process that never made this scenario's environment too
-    ego = u.vehicle
-    u.road.vehicles = [
-        v for v in u.road.vehicles if v is ego or np.linalg.norm(v.position - ego.position) <= SIM_RADIUS_M
-    ]
+    near_cars_only(u)
     return u, route, target_speed
-
-
-def _step(u, action: np.ndarray) -> None:
-    """``step`` without the observation, reward and info that nothing here reads (3-4 ms a step)."""
-    u.time += 1 / u.config["policy_frequency"]
-    u._simulate(action)
 
 
 def drive_plan(snap: bytes, poses: np.ndarray, after_s: float = 2.0) -> dict:
@@ -84,7 +73,7 @@ def drive_plan(snap: bytes, poses: np.ndarray, after_s: float = 2.0) -> dict:
                 )
             car = u.vehicle
             action = follower.act(u.road, car, k, replan=k == 0) if k < n_plan else np.zeros(2, np.float32)
-            _step(u, action)
+            lean_step(u, action)
             car = u.vehicle
             if k < n_plan:
                 progress += car.speed * DT
@@ -150,7 +139,7 @@ def drive_on(
                     r["driver"].next = result.samples[0].poses
             for r in live:
                 u = r["u"]
-                _step(u, r["driver"].act(u.road, u.vehicle, k, replan=k == 0 or replan))
+                lean_step(u, r["driver"].act(u.road, u.vehicle, k, replan=k == 0 or replan))
                 car = u.vehicle
                 r["progress_m"] += car.speed * DT
                 r["collision"] |= bool(car.crashed)
