@@ -42,8 +42,8 @@ def closed_loop(
     out = {}
     for policy in policies:
         out[policy] = {
-            **_closed_summary([runs[policy, sc, seed] for sc in SCENARIOS for seed in seeds]),
-            "by_scenario": {sc: _closed_summary([runs[policy, sc, seed] for seed in seeds]) for sc in SCENARIOS},
+            **closed_summary([runs[policy, sc, seed] for sc in SCENARIOS for seed in seeds]),
+            "by_scenario": {sc: closed_summary([runs[policy, sc, seed] for seed in seeds]) for sc in SCENARIOS},
             "seeds": seeds,
             "per_episode": {sc: [runs[policy, sc, seed] for seed in seeds] for sc in SCENARIOS},
         }
@@ -63,7 +63,7 @@ def _drive_job(job: tuple[str, str, int]) -> dict:
     return drive(_worker_engine, scenario, seed, policy)
 
 
-def _closed_summary(runs: list[dict]) -> dict:
+def closed_summary(runs: list[dict]) -> dict:
     return {
         "episodes": len(runs),
         "collision_rate": float(np.mean([r["collision"] for r in runs])),

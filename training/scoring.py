@@ -127,11 +127,16 @@ def _contacts(
     return hit, ahead
 
 
-def no_collision(poses: np.ndarray, scene: ScoringScene, margin: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+def no_collision(
+    poses: np.ndarray, scene: ScoringScene, margin: tuple[float, float] = (0.0, 0.0), at_fault: bool = True
+) -> np.ndarray:
     """At fault: at the first moment of contact with a vehicle, that vehicle was ahead of the ego
-    (the ego box grown by ``margin``, m ahead and behind, m to either side)."""
+    (the ego box grown by ``margin``, m ahead and behind, m to either side); without
+    ``at_fault``, any contact."""
     T = poses.shape[1]
     hit, ahead = _contacts(poses, scene.agents, np.arange(1, T + 1), margin)
+    if not at_fault:
+        return ~hit.any(axis=(1, 2))
     first = hit.argmax(axis=1)  # (N, K) first contact time (0 where none)
     ahead_at_first = np.take_along_axis(ahead, first[:, None, :], axis=1)[:, 0]
     return ~(hit.any(axis=1) & ahead_at_first).any(-1)
@@ -229,7 +234,7 @@ def _on_raster(xy: np.ndarray, scene: ScoringScene) -> np.ndarray:
 
 # The ranking of candidates for a policy that replans every 0.5 s (the oracle's): what the closed
 # loop punishes, graded where PDMS is all-or-nothing.
-ROAD_MARGIN_M = 0.5  # the car's centre and the points this far to either side of it on the road
+ROAD_MARGIN_M = 1.5  # the car's centre and the points this far to either side of it on the road
 COLLISION_MARGIN_M = (0.5, 0.3)  # the ego box grown by this much ahead and behind, to either side
 
 
@@ -250,11 +255,13 @@ def time_on_road(poses: np.ndarray, scene: ScoringScene) -> np.ndarray:
 
 
 def rank(trajectories: np.ndarray, scene: ScoringScene) -> np.ndarray:
-    """(N, 40, 3) -> (N,) the ranking score: NC with a margin x time on the road x the weighted
-    sum of PDMS (EP, TTC, comfort). In [0, 1]."""
+    """(N, 40, 3) -> (N,) the ranking score: no contact of any kind within a margin x time on the
+    road x the weighted sum of PDMS (EP, TTC, comfort). In [0, 1]."""
     poses = np.asarray(trajectories, dtype=np.float64)
     s = score(poses, scene)
-    nc = no_collision(poses, scene, COLLISION_MARGIN_M).astype(float)  # a grazing pass collides
+    # a grazing pass collides, and so does a car that drives into the ego's side at a junction (the
+    # closed loop counts every collision; the other cars here do not react to the candidate)
+    nc = no_collision(poses, scene, COLLISION_MARGIN_M, at_fault=False).astype(float)
     return nc * time_on_road(poses, scene) * pdms(1.0, 1.0, s["ttc"], s["ep"], s["c"])
 
 

@@ -81,3 +81,30 @@ def test_index_inverts_split():
     assert all(vocab.index(*vocab.split(d)) == d for d in range(vocab.size))
     with pytest.raises(ValueError):
         vocab.index(vocab.n_lat, 0)
+
+
+def test_curvature_profiles_drive_their_curvature_along_the_path():
+    """A vocabulary of curvature profiles: a profile that holds one curvature drives that arc (the
+    arcs' own trajectories, to rounding); one that eases from a 20 m radius to straight turns by
+    the profile's integral and ends heading as it turned; the controls' a_y is speed^2 x the
+    curvature where the car is; the meaning reads from start to end; bad profiles are refused."""
+    cfg = ModelConfig.from_name("tiny")
+    arcs = DecisionVocabulary(cfg)
+    held = DecisionVocabulary(cfg, np.repeat(arcs.curvatures[:, None], 3, axis=1))
+    assert np.allclose(held.trajectories(8.0), arcs.trajectories(8.0), atol=1e-9)
+    assert np.allclose(held.accelerations(8.0), arcs.accelerations(8.0), atol=1e-12)
+    profiles = np.zeros((20, 2))
+    profiles[0] = [1 / 20, 0.0]  # left 20 m, easing to straight
+    eased = DecisionVocabulary(cfg, profiles)
+    j = eased.n_lon // 2  # a speed profile near holding speed
+    d = eased.index(0, j)
+    traj = eased.trajectories(8.0)[d]
+    length = np.sum(np.maximum(0.0, 8.0 + eased.longitudinal_accels[j] * 0.1 * np.arange(1, 41)) * 0.1)
+    assert np.isclose(traj[-1, 2], length / 20 / 2, rtol=1e-3)  # the mean curvature times the length
+    ay = eased.accelerations(8.0)[d][:, 1]
+    assert ay[0] > ay[20] > ay[-1] >= 0 and np.isclose(ay[0], 8.0**2 / 20, rtol=1e-6)
+    assert eased.meaning(d).lateral == "left, radius 20 m to keep, drifting right"
+    with pytest.raises(ValueError, match="path_profiles"):
+        DecisionVocabulary(cfg, np.zeros((19, 2)))
+    with pytest.raises(ValueError, match="path_profiles"):
+        DecisionVocabulary(cfg, np.full((20, 2), 0.2))
