@@ -3,6 +3,7 @@
 import asyncio
 import concurrent.futures
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -162,9 +163,10 @@ def test_client_gone_cancels_its_work(checkpoint):
             for f in futs:
                 with pytest.raises(httpx.TimeoutException):
                     f.result()
-        time.sleep(1.5)
-        text = httpx.get(srv.url + "/metrics").text
-        assert 'dwam_rejections_total{reason="client_gone"}' in text
+        deadline = time.time() + 30  # until the server has seen the clients go
+        while 'dwam_rejections_total{reason="client_gone"}' not in (text := httpx.get(srv.url + "/metrics").text):
+            assert time.time() < deadline, text[-2000:]
+            time.sleep(0.05)
     finally:
         srv.stop()
 
@@ -389,6 +391,18 @@ def _serve_subprocess(checkpoint, grace_s: float):
     return proc, url
 
 
+def _wait_in_flight(url: str, n: int = 1, timeout_s: float = 60.0) -> None:
+    """Until the server is handling ``n`` requests besides this scrape of its metrics (a request
+    sent from another thread has arrived): no fixed sleep, which a loaded machine outlasts."""
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        m = re.search(r"^dwam_in_flight_requests (\S+)", httpx.get(url + "/metrics", timeout=5).text, re.M)
+        if m and float(m.group(1)) >= n + 1:
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"fewer than {n} requests in flight after {timeout_s} s")
+
+
 LONG_PLAN = {
     "scenes": [scene_body(CFG, k) for k in range(4)],  # about 2 s of model work
     "options": {"rounds": 30, "n_samples": 16, "scheduler": "full_replace"},
@@ -402,10 +416,11 @@ def test_sigterm_drains_and_exits_zero(checkpoint):
     try:
         with concurrent.futures.ThreadPoolExecutor(1) as ex:
             long = ex.submit(lambda: httpx.post(url + "/v1/plan", json=LONG_PLAN, timeout=60))
-            time.sleep(0.3)
+            _wait_in_flight(url)
             proc.send_signal(signal.SIGTERM)
-            time.sleep(0.3)
-            ready = httpx.get(url + "/readyz", timeout=5)
+            deadline = time.time() + 30  # until the signal is handled
+            while (ready := httpx.get(url + "/readyz", timeout=5)).status_code != 503 and time.time() < deadline:
+                time.sleep(0.02)
             assert ready.status_code == 503 and ready.json()["status"] == "draining"
             new = httpx.post(url + "/v1/plan", json={"scene": scene_body(CFG)}, timeout=5)
             assert new.status_code == 503 and new.headers["retry-after"] == "1"
@@ -424,7 +439,7 @@ def test_work_past_the_drain_grace_gets_a_json_503(checkpoint):
         with concurrent.futures.ThreadPoolExecutor(1) as ex:
             body = {**LONG_PLAN, "scenes": LONG_PLAN["scenes"] * 4}
             long = ex.submit(lambda: httpx.post(url + "/v1/plan", json=body, timeout=60))
-            time.sleep(0.5)
+            _wait_in_flight(url)
             proc.send_signal(signal.SIGTERM)
             r = long.result()
             assert r.status_code == 503 and r.headers["retry-after"] == "1", r.text
