@@ -159,6 +159,30 @@ class ActionTokenizer:
             out[..., h] = idx[..., 0] * self.grid + idx[..., 1]
         return out
 
+    def tube(self, controls: Tensor, half_width: float) -> tuple[Tensor, Tensor]:
+        """The grid's prototypes within ``half_width`` m/s^2 of ``controls`` (..., 2) in a_x and
+        in a_y, after clipping them to the grid: (lo, hi) (..., 2) long, the first and last grid
+        index on each axis. A tube narrower than the grid's step holds the nearest prototype."""
+        a = controls.to(torch.float64).clamp(-self.accel_max, self.accel_max)
+        u = (a + self.accel_max) / self.step
+        near = u.round()
+        lo = torch.minimum(torch.ceil(u - half_width / self.step - 1e-9), near).clamp(0, self.grid - 1)
+        hi = torch.maximum(torch.floor(u + half_width / self.step + 1e-9), near).clamp(0, self.grid - 1)
+        return lo.long(), hi.long()
+
+    def tube_mask(self, lo: Tensor, hi: Tensor) -> Tensor:
+        """(..., 2) grid bounds (``tube``) -> (..., V) bool: which prototypes lie inside."""
+        g = torch.arange(self.grid, device=lo.device)
+        ix = (g >= lo[..., :1]) & (g <= hi[..., :1])  # (..., G)
+        iy = (g >= lo[..., 1:]) & (g <= hi[..., 1:])
+        return (ix[..., :, None] & iy[..., None, :]).flatten(-2)
+
+    def draw_in_tube(self, lo: Tensor, hi: Tensor, gen: torch.Generator) -> Tensor:
+        """One prototype id per step drawn uniformly inside the tube (``tube``'s bounds (n, 2))."""
+        u = torch.rand(lo.shape, generator=gen, dtype=torch.float64)
+        idx = lo + (u * (hi - lo + 1).double()).long().clamp_max(hi - lo)
+        return idx[..., 0] * self.grid + idx[..., 1]
+
     def encode(self, poses, velocity) -> tuple[Tensor, Tensor]:
         """Trajectory -> (ids (n_steps, 4), weights (n_steps, 4))."""
         return self.soft_labels(torch.from_numpy(self.trajectory_to_accelerations(poses, velocity)))

@@ -152,9 +152,9 @@ def read_config(path: str | Path) -> tuple[ModelConfig, dict]:
     if not isinstance(raw, dict):
         raise CheckpointError(f"{cfile}: must be a JSON object")
     version = raw.get("format_version")
-    if version != CONFIG_VERSION or isinstance(version, bool):
+    if not isinstance(version, int) or isinstance(version, bool) or not 1 <= version <= CONFIG_VERSION:
         raise CheckpointError(
-            f"{cfile}: format_version: {version!r} is not a known version (this build reads {CONFIG_VERSION})"
+            f"{cfile}: format_version: {version!r} is not a known version (this build reads 1 to {CONFIG_VERSION})"
         )
     preset = raw.get("preset")
     if preset is not None and preset not in PRESETS:
@@ -164,7 +164,7 @@ def read_config(path: str | Path) -> tuple[ModelConfig, dict]:
     if "model" not in raw:
         raise CheckpointError(f"{cfile}: model: missing")
     try:
-        cfg = ModelConfig.from_dict(raw["model"])
+        cfg = ModelConfig.from_dict(ModelConfig.upgrade(raw["model"], version))
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{cfile}: model: {e}") from None
     return cfg, raw

@@ -14,7 +14,16 @@ import typing
 from dataclasses import dataclass
 from typing import Any
 
-CONFIG_VERSION = 1
+CONFIG_VERSION = 2
+# Named path-primitive sets of the decision vocabulary (``decision_paths``), each the tightest
+# curvature of its quadratically spaced arcs (``decisions.arc_profiles``), 1/m: "arcs-15m" is the
+# first checkpoints'; "arcs-8m" reaches an 8 m radius, which the racetrack's 15 m curves need to
+# come back from their outside (the oracle, ``training.oracle``: off the track in 5% of validation
+# episodes against 100%)
+PATH_SETS: dict[str, float] = {"arcs-15m": 1.0 / 15.0, "arcs-8m": 1.0 / 8.0}
+# the fields each format version added, with the value that reads an older checkpoint as it was
+# served: version 2 added the decision vocabulary's path set and the actions' tube around it
+ADDED_FIELDS: dict[int, dict[str, Any]] = {2: {"decision_paths": "arcs-15m", "decision_tube_mps2": None}}
 
 
 @dataclass
@@ -57,6 +66,11 @@ class ModelConfig:
     n_lateral: int = 20
     n_longitudinal: int = 20
     top_d: int = 16
+    # the lateral path primitives: a named set of arcs (``PATH_SETS``)
+    decision_paths: str = "arcs-15m"
+    # the action tokens a plan may take: within this many m/s^2 of its decision's own controls, in
+    # a_x and a_y at every step (``decisions.DecisionVocabulary.tube``); None: any token (the paper's)
+    decision_tube_mps2: float | None = None
     # factorised position heads (ego frame, metres)
     pos_x_range: tuple[float, float] = (-2.0, 65.0)
     pos_y_range: tuple[float, float] = (-25.0, 25.0)
@@ -94,6 +108,12 @@ class ModelConfig:
         if self.image_height % self.patch_size or self.image_width % self.patch_size:
             raise ValueError(
                 f"image {self.image_height}x{self.image_width} is not divisible by patch_size={self.patch_size}"
+            )
+        if self.decision_paths not in PATH_SETS:
+            raise ValueError(f"decision_paths={self.decision_paths!r} is not a known path set: {sorted(PATH_SETS)}")
+        if self.decision_tube_mps2 is not None and not 0.0 <= self.decision_tube_mps2 <= 2 * self.accel_max:
+            raise ValueError(
+                f"decision_tube_mps2={self.decision_tube_mps2} must lie in [0, {2 * self.accel_max}] (or be null)"
             )
         if self.n_action_tokens % self.n_future_frames:
             raise ValueError(
@@ -142,6 +162,17 @@ class ModelConfig:
     # (de)serialisation ---------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    @classmethod
+    def upgrade(cls, values: dict[str, Any], version: int) -> dict[str, Any]:
+        """A config of an older format version with the fields added since (``ADDED_FIELDS``)."""
+        if not isinstance(values, dict):
+            return values
+        out = dict(values)
+        for v in range(version + 1, CONFIG_VERSION + 1):
+            for name, value in ADDED_FIELDS.get(v, {}).items():
+                out.setdefault(name, value)
+        return out
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> ModelConfig:

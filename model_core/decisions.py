@@ -26,9 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import ModelConfig
+from .config import PATH_SETS, ModelConfig
 
-MAX_CURVATURE = 1.0 / 15.0  # 1/m: a 15 m radius, tighter than a roundabout lane (the arcs' tightest)
+MAX_CURVATURE = PATH_SETS["arcs-15m"]  # 1/m: a 15 m radius, tighter than a roundabout lane
 # a profile's tightest: the racetrack's 15 m curves, and the way back from outside them
 PROFILE_MAX_CURVATURE = 1.0 / 8.0
 KEEP_CURVATURE = 1.0 / 1000.0  # 1/m: below this an arc reads as keeping the path
@@ -42,10 +42,6 @@ def arc_profiles(n_lat: int, max_curvature: float) -> np.ndarray:
     return (max_curvature * u * np.abs(u))[:, None]
 
 
-# Named path-primitive sets: "arcs-15m" is every checkpoint's so far (``path_profiles=None``);
-# "arcs-8m" reaches an 8 m radius, which the racetrack's 15 m curves need to come back from their
-# outside (the oracle, ``training.oracle``: off the track in 5% of validation episodes against 100%)
-PATH_SETS: dict[str, float] = {"arcs-15m": MAX_CURVATURE, "arcs-8m": 1.0 / 8.0}
 
 
 @dataclass(frozen=True)
@@ -62,15 +58,18 @@ class DecisionMeaning:
 class DecisionVocabulary:
     def __init__(self, cfg: ModelConfig, path_profiles=None) -> None:
         """``path_profiles`` (n_lateral, P >= 2), 1/m: the path primitives' curvature profiles (see
-        the module's docstring), or the name of a set of arcs (``PATH_SETS``); None: "arcs-15m"."""
+        the module's docstring), or the name of a set of arcs (``PATH_SETS``); None: the config's
+        (``ModelConfig.decision_paths``)."""
         self.n_lat, self.n_lon = cfg.n_lateral, cfg.n_longitudinal
         self.size = cfg.n_decisions
         self.top_d_default = cfg.top_d
         self.dt, self.n_steps = cfg.action_dt, cfg.n_action_tokens
-        if path_profiles is None or isinstance(path_profiles, str):
-            if path_profiles not in (None, *PATH_SETS):
+        if path_profiles is None:
+            path_profiles = cfg.decision_paths
+        if isinstance(path_profiles, str):
+            if path_profiles not in PATH_SETS:
                 raise ValueError(f"unknown path set {path_profiles!r}; known: {sorted(PATH_SETS)}")
-            self.profiles = arc_profiles(self.n_lat, PATH_SETS[path_profiles or "arcs-15m"])
+            self.profiles = arc_profiles(self.n_lat, PATH_SETS[path_profiles])
             self.curvatures = self.profiles[:, 0]
         else:
             self.profiles = np.asarray(path_profiles, dtype=np.float64)

@@ -1,5 +1,7 @@
 """The policy's call (``WorldActionModel.plan`` delegates here): the hierarchical decision, then
-the 40 action tokens edited in parallel from seeded noise, decoded into a trajectory.
+the 40 action tokens edited in parallel from seeded noise, decoded into a trajectory. With a
+decision tube (``ModelConfig.decision_tube_mps2``) the noise and every edit stay within that many
+m/s^2 of the decision's own controls, so that the plan follows the decision it reports.
 Functions of the engine (``eng``: a ``WorldActionModel``, not imported here so that the engine can
 import this module), which keeps the model, the layouts and the prefill."""
 
@@ -24,6 +26,13 @@ TOPK_DECISIONS = 5  # the most probable decisions every answer reports
 def decision_prefix(eng, L: Layout, ctx: Context, use_cache: bool = True) -> tuple[Tensor, KVCache | None, Tensor]:
     """The policy prefix [task, frames, ego, nav, decision query] of layout ``L`` and the decision
     head on it: (prefix embeddings, its KV cache or None, p(D | C) (B, n_decisions) fp32)."""
+    x_ctx, cache, h = decision_hidden(eng, L, ctx, use_cache)
+    return x_ctx, cache, eng.probs(eng.model.decision_head, h)
+
+
+def decision_hidden(eng, L: Layout, ctx: Context, use_cache: bool = True) -> tuple[Tensor, KVCache | None, Tensor]:
+    """``decision_prefix`` before the head: (prefix embeddings, KV cache or None, the decision
+    query's hidden state (B, d))."""
     B = ctx.nav.shape[0]
     x_ctx = torch.cat([eng.segment_embeds(L, ctx), eng.special(B, Special.DECISION_QUERY)], dim=1)
     cache = None
@@ -31,7 +40,7 @@ def decision_prefix(eng, L: Layout, ctx: Context, use_cache: bool = True) -> tup
         cache, h = eng.prefill(L, x_ctx, "decision_query")
     else:
         h = eng.run(L, x_ctx, "task", "decision_query", None)
-    return x_ctx, cache, eng.probs(eng.model.decision_head, h[:, -1])
+    return x_ctx, cache, h[:, -1]
 
 
 def plan(
@@ -66,12 +75,14 @@ def plan(
         else:
             step_fn = _action_step_full(eng, L, torch.cat([x_ctx.index_select(0, rows), x_dec], dim=1))
         n, V = cfg.n_action_tokens, cfg.action_vocab
-        init = torch.stack(
-            [
-                torch.randint(0, V, (n,), generator=generator(opts[i].seed, "plan-noise", s))
-                for i, s in zip(row_req, row_sample, strict=True)
-            ]
-        ).to(eng.device)
+        gens = [generator(opts[i].seed, "plan-noise", s) for i, s in zip(row_req, row_sample, strict=True)]
+        if cfg.decision_tube_mps2 is None:
+            init = torch.stack([torch.randint(0, V, (n,), generator=g) for g in gens]).to(eng.device)
+        else:
+            lo, hi = decision_tube(eng, ctx.velocity.index_select(0, rows.cpu()), decisions)
+            init = torch.stack([eng.tokenizer.draw_in_tube(a, b, g) for a, b, g in zip(lo, hi, gens, strict=True)])
+            step_fn = _in_tube(step_fn, eng.tokenizer.tube_mask(lo, hi).to(eng.device))
+            init = init.to(eng.device)
         tokens, committed, stats = edit(step_fn, init, edit_groups(row_req, opts, eng.device), cancelled)
         return _results(eng, opts, ctx, dprobs, rows, row_req, decisions, tokens, committed, stats)
 
@@ -86,6 +97,27 @@ def choose_decisions(eng, probs: Tensor, o: PlanOptions) -> list[int]:
     p = probs[top].double()
     draws = torch.multinomial(p / p.sum(), o.n_samples, replacement=True, generator=generator(o.seed, "decision"))
     return top[draws].tolist()
+
+
+def decision_tube(eng, velocity: Tensor, decisions: list[int]) -> tuple[Tensor, Tensor]:
+    """Each row's tube of action tokens (``ModelConfig.decision_tube_mps2``): around its
+    decision's own controls at the row's speed (``DecisionVocabulary.accelerations``), the grid
+    bounds (R, 40, 2) of ``ActionTokenizer.tube``."""
+    speeds = velocity.double().norm(dim=-1).tolist()
+    controls = torch.stack(
+        [torch.from_numpy(eng.decisions.accelerations(v)[d]) for v, d in zip(speeds, decisions, strict=True)]
+    )
+    return eng.tokenizer.tube(controls, eng.cfg.decision_tube_mps2)
+
+
+def _in_tube(step_fn, allowed: Tensor):
+    """The editing step with each position's distribution renormalised over its tube."""
+
+    def step(tokens: Tensor) -> Tensor:
+        p = step_fn(tokens) * allowed
+        return p / p.sum(-1, keepdim=True).clamp_min(1e-30)
+
+    return step
 
 
 def _action_step_cached(eng, L: Layout, cache: KVCache):

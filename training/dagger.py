@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from .common import load_worker_engine
-from .logs import DT, split_of, split_seeds
+from .logs import DT, SPLITS, split_of, split_seeds
 from .sim.driver import drive, warmup_steps
 from .sim.env import SCENARIOS
 from .sim.forks import HISTORY_S, ForkRecorder
@@ -97,7 +97,10 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, help="the model that drives")
     ap.add_argument("--out", default="data/dagger")
-    ap.add_argument("--episodes", type=int, default=30, help="training seeds per scenario")
+    ap.add_argument("--episodes", type=int, default=30, help="seeds of the split per scenario")
+    ap.add_argument(
+        "--split", default="train", choices=SPLITS, help="whose seeds it drives (val: states to measure on, never to train)"
+    )
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
     ap.add_argument("--seconds", type=float, default=20.0, help="of driving per episode (at most the scenario's)")
@@ -117,7 +120,7 @@ def main(argv: list[str] | None = None) -> None:
 
     jobs = [
         (sc, seed, args.out, args.seconds, args.fork_every, args.fork_off_road, not args.keep_lane)
-        for seed in split_seeds("train", args.episodes, args.first_seed)
+        for seed in split_seeds(args.split, args.episodes, args.first_seed)
         for sc in args.scenarios
     ]
     threads = max(1, (os.cpu_count() or 2) // args.workers)

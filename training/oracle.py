@@ -8,7 +8,7 @@ each replan the best decision of the vocabulary by the scorer against the other 
 next 4 s (``sim.oracle``), its coarse trajectory followed by the model's controller. Collisions,
 off-road, either (failure), progress and mean speed per scenario, as ``training.evaluate``'s
 closed loop reports them; with ``--expert`` the expert's own drive of the same episodes beside it.
-No model is loaded: the vocabulary is a ``model_core.decisions.PATH_SETS`` name or a JSON file of
+No model is loaded: the vocabulary is a ``model_core.config.PATH_SETS`` name or a JSON file of
 curvature profiles (``training.vocabulary``).
 """
 
@@ -20,7 +20,8 @@ import multiprocessing as mp
 from pathlib import Path
 
 from model_core import ModelConfig
-from model_core.decisions import PATH_SETS, DecisionVocabulary
+from model_core.config import PATH_SETS
+from model_core.decisions import DecisionVocabulary
 
 from .closed_loop import closed_summary
 from .logs import SPLITS, split_seeds

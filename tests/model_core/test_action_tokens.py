@@ -136,3 +136,18 @@ def test_lateral_shift_moves_only_sideways(tok):
     p = tok.shift_laterally(TRAJECTORIES["straight"], 2.0)
     assert abs(p[-1, 1] - 2.0) < 1e-9 and abs(p[0, 1]) < 1e-3
     assert np.allclose(p[:, 0], TRAJECTORIES["straight"][:, 0])
+
+
+def test_the_tube_holds_the_prototypes_near_the_controls():
+    """``tube``: the grid's prototypes within the half-width of the controls on both axes (the
+    nearest one where the tube is narrower than a step); ``draw_in_tube`` draws inside it."""
+    tok = ActionTokenizer(ModelConfig.from_name("test"))
+    controls = torch.tensor([[0.02, -0.5], [-9.0, 1.3], [3.95, -2.21]], dtype=torch.float64)
+    for w in (0.0, 0.05, 0.3, 1.0):
+        lo, hi = tok.tube(controls, w)
+        mask = tok.tube_mask(lo, hi)
+        gap = (tok.centres[None, :, None] - controls.clamp(-tok.accel_max, tok.accel_max)[:, None]).abs()  # (3, G, 2)
+        axis = (gap <= w + 1e-9) | (gap == gap.min(1, keepdim=True).values)  # per axis: within w, or the nearest
+        assert torch.equal(mask, (axis[:, :, None, 0] & axis[:, None, :, 1]).flatten(1))
+        drawn = tok.draw_in_tube(lo, hi, torch.Generator().manual_seed(0))
+        assert mask[torch.arange(3), drawn].all()

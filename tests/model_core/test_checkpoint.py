@@ -194,3 +194,22 @@ def test_unexpected_tensor_is_named(tmp_path, model):
     _rewrite_manifest(d)
     with pytest.raises(CheckpointError, match="unexpected tensor 'extra.weight'"):
         load_model(d)
+
+
+def test_a_version_1_config_reads_as_it_was_served(tmp_path, model):
+    """Format version 1 predates the decision vocabulary's path set and tube: such a checkpoint
+    loads with the arcs it was trained on and no tube; an unknown path set is named."""
+    d = tmp_path / "ck"
+    save_checkpoint(model, d)
+
+    def to_v1(r):
+        r["format_version"] = 1
+        for name in ("decision_paths", "decision_tube_mps2"):
+            r["model"].pop(name)
+
+    _edit_config(d, to_v1)
+    loaded, _ = load_model(d)
+    assert loaded.cfg.decision_paths == "arcs-15m" and loaded.cfg.decision_tube_mps2 is None
+    _edit_config(d, lambda r: r["model"].update(decision_paths="clothoids"))
+    with pytest.raises(CheckpointError, match="model: decision_paths='clothoids' is not a known path set"):
+        load_model(d)

@@ -305,3 +305,26 @@ def test_a_vanishing_temperature_is_the_argmax(engine, test_cfg, temperature):
         assert np.array_equal(a.action_tokens, b.action_tokens) and np.isfinite(a.poses).all()
     (floor,) = engine.plan([scene], PlanOptions(temperature=MIN_TEMPERATURE, **opts))
     assert all(np.isfinite(s.poses).all() for s in floor.samples)
+
+
+def test_a_decision_tube_keeps_the_plan_on_its_decision(test_cfg):
+    """With ``decision_tube_mps2`` every token and the decoded accelerations of a plan lie within
+    the tube around its decision's own controls (clipped to the grid), for a forced decision and
+    the argmax alike: a forced braking decision brakes; the answer is batch-invariant."""
+    import dataclasses
+
+    cfg = dataclasses.replace(test_cfg, decision_tube_mps2=0.3)
+    eng = WorldActionModel(build_model(cfg, seed=1))
+    scene = make_scene(cfg, 3, speed=12.0)
+    vocab, tok = eng.decisions, eng.tokenizer
+    brake = vocab.index(10, 0)
+    opts = [PlanOptions(decision=brake, seed=1), PlanOptions(seed=2), PlanOptions(decision=17, n_samples=2, seed=3)]
+    results = eng.plan([scene] * 3, opts)
+    for r in results:
+        for s in r.samples:
+            want = np.clip(vocab.accelerations(12.0)[s.decision_index], -tok.accel_max, tok.accel_max)
+            assert np.abs(tok.prototypes[s.action_tokens].numpy() - want).max() <= 0.3 + tok.step / 2 + 1e-9
+            assert np.abs(s.accelerations - want).max() <= 0.3 + tok.step / 2 + 1e-9
+    assert results[0].samples[0].accelerations[:, 0].mean() < -2.5  # -4 m/s^2 until it stops at 3 s
+    (alone,) = eng.plan([scene], [opts[2]])
+    assert all(np.array_equal(a.action_tokens, b.action_tokens) for a, b in zip(alone.samples, results[2].samples))

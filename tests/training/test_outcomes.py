@@ -1,0 +1,88 @@
+"""The decision head fitted to every decision's outcome (``training.outcomes``)."""
+
+import dataclasses
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from model_core import load_checkpoint, save_checkpoint
+from model_core.decisions import DecisionVocabulary
+
+pytest.importorskip("highway_env")
+
+from training import outcomes  # noqa: E402
+
+
+def test_agreement_and_informative_states():
+    """Agreement: the argmax decision within the tolerance of the best; states whose decisions all
+    score alike are left out."""
+    R = np.array([[0.0, 1.0, 0.97], [0.5, 0.5, 0.5], [1.0, 0.0, 0.0]])
+    logits = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    assert outcomes.agreement(logits, R) == pytest.approx(2 / 3)  # 0.97 is within 0.05 of 1; 0 is not
+    assert outcomes.informative(R).tolist() == [True, False, True]
+    p = outcomes.soft_targets(R, 0.02)
+    assert torch.allclose(p.sum(-1), torch.ones(3)) and p[0].argmax() == 1 and torch.allclose(p[1], p[1].mean())
+
+
+def test_the_soft_targets_teach_a_head_every_decisions_outcome():
+    """Fitted to soft targets of outcomes that a linear head can rank, the head picks a decision
+    within the tolerance of the best on held-out states, where the initial head picks at chance."""
+    g = torch.Generator().manual_seed(0)
+    N, d, D = 1000, 8, 400
+    H = torch.randn(N, d, generator=g)
+    z = (H @ torch.randn(D, d, generator=g).T).double().numpy()
+    R = ((z - z.min(1, keepdims=True)) / np.ptp(z, 1, keepdims=True)) ** 8  # in [0, 1], a few near the best
+    w0 = torch.randn(D, d, generator=g) * 0.02
+    before = outcomes.agreement(H[750:] @ w0.T, R[750:])
+    w = outcomes.fit_head(H[:750], R[:750], w0, tau=0.02, steps=300, lr=0.05, decay=0.0, log=lambda *_: None)
+    after = outcomes.agreement(H[750:] @ w.T, R[750:])
+    assert before < 0.1 and after > 0.6, (before, after)  # 0.004 and 0.75 here
+
+
+@pytest.fixture(scope="module")
+def recorded(engine):
+    """The random-weight test model driving 3 s of merge, the oracle's pick at half of the replans."""
+    states, outcome = outcomes.record_episode(engine, "merge", 2, 3.0, 0.5, "arcs-8m")
+    return states, outcome
+
+
+def test_every_replan_keeps_its_scene_and_the_privileged_future(recorded, engine):
+    """A state per replan (every 0.5 s after the first second): the scene the model is asked and
+    the scorer's view of the next 4 s; every decision's outcome in [0, 1], not all alike."""
+    states, outcome = recorded
+    assert len(states) == 4 and outcome["seconds"] == pytest.approx(3.0)
+    for s in states:
+        assert s.name.startswith("merge-00002@")
+        assert s.scene.frame_tokens.shape == (engine.cfg.n_context_frames, engine.cfg.tokens_per_frame)
+        assert s.scoring.agents.shape[0] == 41 and s.scoring.reference.shape == (40, 3)
+    R = outcomes.outcomes(DecisionVocabulary(engine.cfg, "arcs-8m"), states)
+    assert R.shape == (4, engine.cfg.n_decisions) and R.min() >= 0 and R.max() <= 1
+    assert outcomes.informative(R).all()
+    H = outcomes.hidden_states(engine, states, batch=3)
+    assert H.shape == (4, engine.cfg.d_model) and H.dtype == torch.float32
+
+
+def test_fit_writes_a_checkpoint_with_the_head_the_paths_and_the_tube(recorded, engine, tmp_path):
+    """``fit``: the initial weights with the fitted head; its config serves the path set and the
+    tube; the report gives the agreement before and after on both splits."""
+    states, outcome = recorded
+    for split in ("train", "val"):
+        (tmp_path / "states" / split).mkdir(parents=True)
+        with (tmp_path / "states" / split / "merge-00002.pkl").open("wb") as f:
+            pickle.dump({"states": states, "outcome": outcome}, f)
+    save_checkpoint(engine.model, tmp_path / "init")
+    out = tmp_path / "run" / "checkpoint"
+    outcomes.main(
+        ["fit", "--init", str(tmp_path / "init"), "--states", str(tmp_path / "states"), "--steps", "50",
+         "--lr", "0.01", "--tube", "0.5", "--out", str(out)]
+    )  # fmt: skip
+    fitted = load_checkpoint(out)
+    assert fitted.cfg == dataclasses.replace(engine.cfg, decision_paths="arcs-8m", decision_tube_mps2=0.5)
+    assert not torch.equal(fitted.model.decision_head.weight, engine.model.decision_head.weight)
+    kept = fitted.model.action_head.weight  # the rest as it was, stored in bf16
+    assert torch.equal(kept, engine.model.action_head.weight.to(torch.bfloat16).to(kept.dtype))
+    report = fitted.card["decision_head"]
+    assert report["train"]["states"] == 4 and 0 <= report["val"]["agreement"] <= 1
+    assert report["train"]["agreement"] >= report["train"]["initial_agreement"]

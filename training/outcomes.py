@@ -1,0 +1,253 @@
+"""The decision head learns every decision's outcome: the paper's decision-level GRPO (section 3.2,
+"group sampling specific for each decision token") with the whole vocabulary as the group, exact.
+
+    python -m training.outcomes states --checkpoint checkpoints/default --out data/outcomes --split train --episodes 10
+    python -m training.outcomes fit --init checkpoints/default --states data/outcomes --paths arcs-8m \\
+        --tube 0.3 --out runs/outcomes/checkpoint
+
+States (``states``): a model drives episodes of a split (``sim.driver.drive``); at every replan
+the scene it is asked (frame tokens, ego motion, command) is kept with the scorer's view of the
+next 4 s, the other cars' privileged future from a fork of the simulator with the expert at the
+wheel (``sim.oracle.privileged_scene``). With ``--beta`` the oracle's pick is followed at that
+share of the replans (DAgger's mixture): states near the road the oracle keeps as well as where
+the model's own driving drifts. One pickle of ``grpo_states.State`` per episode,
+``<out>/<split>/<scenario>-<seed:05d>.pkl`` (written last: a resumed run skips it).
+
+Outcomes (``fit``): every decision's coarse trajectory scored by ``scoring.rank`` (what the
+closed loop punishes: contact within a margin, time on the road, PDMS's progress, TTC and
+comfort), R (states, decisions), at each state's speed. The objective: the decision-level
+objective regularised by entropy, max_p E_p[R] + tau H(p), has its optimum at p* = softmax(R /
+tau); the head is fitted to p* by cross-entropy, whose gradient p - p* reaches every decision of
+every state in one pass, with no sampled plan and no sampling noise. States whose decisions all
+score within ``MIN_SPREAD`` of each other carry no preference and are left out.
+The backbone is kept: the decision query's hidden state (``policy.decision_hidden``) is computed
+once per state and only the head (d x decisions) is fitted, in seconds, from the initial model's
+own head. Agreement (``agreement``): the share of states whose argmax decision scores within
+``AGREEMENT_TOL`` of the best; reported on the validation split's states before and after.
+The checkpoint: the initial weights with the fitted head, its config naming the path set and
+the decision tube the plans are served with (``ModelConfig.decision_paths``, ``decision_tube_mps2``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pickle
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from model_core import WorldActionModel, load_checkpoint, save_checkpoint
+from model_core.config import PATH_SETS
+from model_core.decisions import DecisionVocabulary
+from model_core.inputs import context
+from model_core.policy import decision_hidden
+
+from .grpo_states import State
+from .logs import SPLITS, split_seeds
+from .scoring import rank
+from .sim.driver import ModelDriver, drive
+from .sim.env import SCENARIOS
+from .sim.oracle import privileged_scene
+
+AGREEMENT_TOL = 0.05  # a served decision agrees with the oracle within this much of the best score
+MIN_SPREAD = 1e-3  # states whose decisions' scores all lie within this carry no preference
+
+
+# ----------------------------------------------------------------------------- states
+class StateRecorder(ModelDriver):
+    """The model at the wheel (or, at a share ``beta`` of the replans, the oracle's pick), keeping
+    at each replan the scene it is asked and the scorer's privileged view of the next 4 s."""
+
+    def __init__(self, engine, env, route, target_speed: float, vocab: DecisionVocabulary, beta: float, seed: int):
+        super().__init__(engine, route)
+        self.env, self.target_speed, self.vocab, self.beta = env, target_speed, vocab, beta
+        self.rng = np.random.default_rng(seed)
+        self.states: list[State] = []
+
+    def plan(self, road, vehicle) -> np.ndarray:
+        scene = self.scene(road, vehicle)
+        scoring = privileged_scene(self.env, self.route, self.target_speed)
+        self.states.append(State(f"{len(self.states)}", scene, scoring, np.asarray(scene.velocity)))
+        if self.rng.random() < self.beta:
+            speed = float(np.hypot(*scene.velocity))
+            trajectories = self.vocab.trajectories(speed)
+            return trajectories[int(np.argmax(rank(trajectories, scoring)))]
+        return self.engine.plan([scene], self.options)[0].samples[0].poses
+
+
+def record_episode(engine, scenario: str, seed: int, seconds: float, beta: float, paths: str) -> tuple[list, dict]:
+    """One episode's states (``StateRecorder``) and its outcome; the oracle's picks from ``paths``."""
+    vocab = DecisionVocabulary(engine.cfg, paths)
+    box: dict = {}
+
+    def make(env, route):
+        target = env.unwrapped.vehicle.target_speed
+        box["r"] = StateRecorder(engine, env, route, target, vocab, beta, seed)
+        return box["r"]
+
+    outcome = drive(engine, scenario, seed, "model", seconds, make_driver=make)
+    states = box["r"].states
+    for s in states:
+        s.name = f"{scenario}-{seed:05d}@{s.name}"
+    return states, outcome
+
+
+def load_states(root: str | Path, split: str) -> list[State]:
+    out: list[State] = []
+    for path in sorted((Path(root) / split).glob("*.pkl")):
+        with path.open("rb") as f:
+            out += pickle.load(f)["states"]
+    return out
+
+
+def record(args) -> None:
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    engine = load_checkpoint(args.checkpoint)
+    root = Path(args.out) / args.split
+    root.mkdir(parents=True, exist_ok=True)
+    for seed in split_seeds(args.split, args.episodes, args.first_seed):
+        for sc in args.scenarios:
+            path = root / f"{sc}-{seed:05d}.pkl"
+            if path.exists():
+                continue
+            t0 = time.perf_counter()
+            np.random.seed(seed)
+            states, outcome = record_episode(engine, sc, seed, args.seconds, args.beta, args.paths)
+            tmp = path.with_suffix(".tmp")
+            with tmp.open("wb") as f:
+                pickle.dump({"checkpoint": engine.checkpoint_id, "beta": args.beta, "outcome": outcome, "states": states}, f)
+            tmp.replace(path)
+            print(f"{sc}-{seed}: {len(states)} states, {outcome}, {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+# ----------------------------------------------------------------------------- outcomes
+def outcomes(vocab: DecisionVocabulary, states: list[State]) -> np.ndarray:
+    """R (states, decisions): ``scoring.rank`` of every decision's coarse trajectory at the state's speed."""
+    return np.stack([rank(vocab.trajectories(float(np.hypot(*s.scene.velocity))), s.scoring) for s in states])
+
+
+def hidden_states(engine: WorldActionModel, states: list[State], batch: int = 32) -> Tensor:
+    """The decision query's hidden state of every state's scene (states, d), fp32."""
+    out = []
+    with torch.inference_mode():
+        for k in range(0, len(states), batch):
+            ctx = context(engine, [s.scene for s in states[k : k + batch]])
+            out.append(decision_hidden(engine, engine.policy_layout, ctx, use_cache=False)[2].float())
+    return torch.cat(out)
+
+
+def informative(R: np.ndarray) -> np.ndarray:
+    """The states whose decisions do not all score alike."""
+    return (R.max(1) - R.min(1)) > MIN_SPREAD
+
+
+def agreement(logits: Tensor, R: np.ndarray, tol: float = AGREEMENT_TOL) -> float:
+    """The share of states whose argmax decision scores within ``tol`` of their best."""
+    best = logits.argmax(-1).numpy()
+    return float(np.mean(R[np.arange(len(R)), best] >= R.max(1) - tol))
+
+
+def soft_targets(R: np.ndarray, tau: float) -> Tensor:
+    """p* = softmax(R / tau) per state: the optimum of E_p[R] + tau H(p)."""
+    return torch.softmax(torch.from_numpy(R / tau), -1).float()
+
+
+def fit_head(
+    H: Tensor, R: np.ndarray, weight: Tensor, tau: float, steps: int, lr: float, decay: float, log=print
+) -> Tensor:
+    """The head's weight (decisions, d) fitted from ``weight`` to the soft targets of ``R``:
+    full-batch AdamW on the cross-entropy, decoupled weight decay toward the initial head."""
+    target = soft_targets(R, tau)
+    w0 = weight.detach().float().clone()
+    w = w0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([w], lr=lr)
+    for step in range(steps):
+        loss = -(target * F.log_softmax(H @ w.T, -1)).sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            w -= lr * decay * (w - w0)
+        if step % max(1, steps // 10) == 0 or step == steps - 1:
+            log(f"step {step}: cross-entropy {loss.item():.4f}")
+    return w.detach()
+
+
+def fit(args) -> None:
+    torch.manual_seed(0)
+    engine = load_checkpoint(args.init)
+    cfg = dataclasses.replace(engine.cfg, decision_paths=args.paths, decision_tube_mps2=args.tube)
+    vocab, old_vocab = DecisionVocabulary(cfg), engine.decisions
+    run = Path(args.out).parent
+    run.mkdir(parents=True, exist_ok=True)
+    data = {}
+    for split in ("train", "val"):
+        states = load_states(args.states, split)
+        if not states:
+            raise SystemExit(f"no states under {Path(args.states) / split}")
+        t0 = time.perf_counter()
+        R, R_old, H = outcomes(vocab, states), outcomes(old_vocab, states), hidden_states(engine, states)
+        print(f"{split}: {len(states)} states scored and encoded in {time.perf_counter() - t0:.0f} s", flush=True)
+        data[split] = (states, R, R_old, H)
+    _, R, _, H = data["train"]
+    keep = informative(R)
+    print(f"train: {int(keep.sum())} of {len(R)} states carry a preference")
+    head = engine.model.decision_head.weight
+    w = fit_head(H[keep], R[keep], head, args.tau, args.steps, args.lr, args.decay)
+    w = w.to(head.dtype).float()  # as the checkpoint will hold it
+    report = {"tau": args.tau, "steps": args.steps, "lr": args.lr, "decay": args.decay, "paths": args.paths}
+    for split, (states, R, R_old, H) in data.items():
+        k = informative(R)
+        report[split] = {
+            "states": len(states),
+            "informative": int(k.sum()),
+            "agreement": agreement(H[k] @ w.T, R[k]),
+            "initial_agreement_own_paths": agreement(H[k] @ head.float().T, R_old[k]),
+            "initial_agreement": agreement(H[k] @ head.float().T, R[k]),
+        }
+        print(split, report[split], flush=True)
+    with torch.no_grad():
+        engine.model.decision_head.weight.copy_(w.to(head.dtype))
+    engine.model.cfg = cfg
+    card = {**engine.card, "decision_head": report}
+    save_checkpoint(engine.model, args.out, dtype=torch.bfloat16, card=card)
+    (run / "outcomes.json").write_text(json.dumps(report, indent=1))
+    print(f"wrote {args.out}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True)
+    st = sub.add_parser("states", help="drive episodes and keep every replan's state")
+    st.add_argument("--checkpoint", required=True, help="the model that drives")
+    st.add_argument("--out", default="data/outcomes")
+    st.add_argument("--split", default="train", choices=SPLITS)
+    st.add_argument("--episodes", type=int, default=10, help="seeds of the split per scenario")
+    st.add_argument("--first-seed", type=int, default=0)
+    st.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
+    st.add_argument("--seconds", type=float, default=20.0)
+    st.add_argument("--beta", type=float, default=0.5, help="share of the replans where the oracle's pick is followed")
+    st.add_argument("--paths", default="arcs-8m", choices=sorted(PATH_SETS), help="the oracle's path set")
+    ft = sub.add_parser("fit", help="fit the decision head to every decision's outcome")
+    ft.add_argument("--init", required=True)
+    ft.add_argument("--states", default="data/outcomes")
+    ft.add_argument("--paths", default="arcs-8m", choices=sorted(PATH_SETS))
+    ft.add_argument("--tube", type=float, default=0.3, help="the decision tube, m/s^2 (ModelConfig.decision_tube_mps2)")
+    ft.add_argument("--tau", type=float, default=0.02, help="the soft targets' temperature")
+    ft.add_argument("--steps", type=int, default=500)
+    ft.add_argument("--lr", type=float, default=1e-3)
+    ft.add_argument("--decay", type=float, default=0.0, help="decay toward the initial head per step")
+    ft.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    record(args) if args.command == "states" else fit(args)
+
+
+if __name__ == "__main__":
+    main()
