@@ -47,6 +47,7 @@ def sampled(temperature: float) -> bool:
     """Whether candidates are drawn at this temperature (else they are the argmax)."""
     return temperature >= MIN_TEMPERATURE
 
+
 Cancelled = Callable[[], bool]  # asked between editing rounds: True stops the call (``Abandoned``)
 
 

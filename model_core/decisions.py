@@ -42,8 +42,6 @@ def arc_profiles(n_lat: int, max_curvature: float) -> np.ndarray:
     return (max_curvature * u * np.abs(u))[:, None]
 
 
-
-
 @dataclass(frozen=True)
 class DecisionMeaning:
     index: int

@@ -98,9 +98,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--checkpoint", required=True, help="the model that drives")
     ap.add_argument("--out", default="data/dagger")
     ap.add_argument("--episodes", type=int, default=30, help="seeds of the split per scenario")
-    ap.add_argument(
-        "--split", default="train", choices=SPLITS, help="whose seeds it drives (val: states to measure on, never to train)"
-    )
+    ap.add_argument("--split", default="train", choices=SPLITS, help="whose seeds it drives (val: to measure on)")
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
     ap.add_argument("--seconds", type=float, default=20.0, help="of driving per episode (at most the scenario's)")

@@ -121,8 +121,9 @@ def record(args) -> None:
             np.random.seed(seed)
             states, outcome = record_episode(engine, sc, seed, args.seconds, args.beta, args.paths)
             tmp = path.with_suffix(".tmp")
+            kept = {"checkpoint": engine.checkpoint_id, "beta": args.beta, "outcome": outcome, "states": states}
             with tmp.open("wb") as f:
-                pickle.dump({"checkpoint": engine.checkpoint_id, "beta": args.beta, "outcome": outcome, "states": states}, f)
+                pickle.dump(kept, f)
             tmp.replace(path)
             print(f"{sc}-{seed}: {len(states)} states, {outcome}, {time.perf_counter() - t0:.0f} s", flush=True)
 

@@ -327,4 +327,6 @@ def test_a_decision_tube_keeps_the_plan_on_its_decision(test_cfg):
             assert np.abs(s.accelerations - want).max() <= 0.3 + tok.step / 2 + 1e-9
     assert results[0].samples[0].accelerations[:, 0].mean() < -2.5  # -4 m/s^2 until it stops at 3 s
     (alone,) = eng.plan([scene], [opts[2]])
-    assert all(np.array_equal(a.action_tokens, b.action_tokens) for a, b in zip(alone.samples, results[2].samples))
+    assert all(
+        np.array_equal(a.action_tokens, b.action_tokens) for a, b in zip(alone.samples, results[2].samples, strict=True)
+    )
