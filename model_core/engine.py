@@ -45,7 +45,7 @@ from .calls import (
     pair,
 )
 from .checkpoint import checkpoint_hash, load_model
-from .config import ModelConfig
+from .config import CONFIG_VERSION, ModelConfig
 from .decisions import DecisionVocabulary
 from .inputs import Context
 from .layouts import TASK_TOKEN, Kind, Layout, policy_layout, world_layout
@@ -220,6 +220,7 @@ class WorldActionModel:
             "device": str(self.device),
             "dtype": str(self.dtype).replace("torch.", ""),
             "config": self.cfg.to_dict(),
+            "config_version": CONFIG_VERSION,
             "card": self.card,
         }
 

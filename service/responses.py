@@ -167,6 +167,7 @@ class ModelInfoResponse(BaseModel):
     device: str = Field(description="where the model runs")
     dtype: str = Field(description="the model's compute dtype")
     config: dict = Field(description="the model config (config.json's model)")
+    config_version: int = Field(description="the config's format version (config.json's format_version)")
     card: dict = Field(description="the checkpoint's card")
     presets: list[str] = Field(description="the model presets this build knows")
     schedulers: dict[str, SchedulerOut] = Field(description="by name")

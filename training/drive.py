@@ -30,12 +30,18 @@ from service.pictures import plan_picture
 from .sim.driver import SceneDriver, drive
 
 
+def served_config(model: dict) -> ModelConfig:
+    """The model config a server reports (``/v1/model``), read as this build's: a server of an
+    older format version (none reported: 1) gets the fields added since."""
+    return ModelConfig.from_dict(ModelConfig.upgrade(model["config"], model.get("config_version", 1)))
+
+
 class ServiceDriver(SceneDriver):
     """Plans asked of a running server; keeps each plan's picture for the GIF."""
 
     def __init__(self, client: Client, model: dict, route: list, options: dict) -> None:
         self.model_config = model["config"]
-        super().__init__(ModelConfig.from_dict(self.model_config), route)
+        super().__init__(served_config(model), route)
         self.client, self.options = client, options
         self.latency_ms: list[float] = []
         self.pictures: list = []
@@ -90,7 +96,7 @@ def run(args) -> int:
                     args.seconds,
                     observer=lambda env, step, frame: bar.update(1),
                     make_driver=make_driver,
-                    cfg=ModelConfig.from_dict(model["config"]),
+                    cfg=served_config(model),
                 )
             except APIError as e:
                 print(f"dwam drive: {args.url}: {e}", file=sys.stderr)

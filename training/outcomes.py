@@ -181,11 +181,24 @@ def fit_head(
     return w.detach()
 
 
+def _scored(engine, vocab: DecisionVocabulary, states: list[State], cache: Path) -> tuple:
+    """(R under ``vocab``, R under the engine's own vocabulary, hidden states), kept in ``cache``
+    for the same states, vocabulary and initial model (a fit again with other settings reuses them)."""
+    key = {"states": [s.name for s in states], "paths": vocab.profiles.tolist(), "init": engine.checkpoint_id}
+    if cache.exists() and (kept := torch.load(cache, weights_only=False))["key"] == key:
+        return kept["R"], kept["R_old"], kept["H"]
+    t0 = time.perf_counter()
+    R, R_old, H = outcomes(vocab, states), outcomes(engine.decisions, states), hidden_states(engine, states)
+    print(f"{len(states)} states scored and encoded in {time.perf_counter() - t0:.0f} s", flush=True)
+    torch.save({"key": key, "R": R, "R_old": R_old, "H": H}, cache)
+    return R, R_old, H
+
+
 def fit(args) -> None:
     torch.manual_seed(0)
     engine = load_checkpoint(args.init)
     cfg = dataclasses.replace(engine.cfg, decision_paths=args.paths, decision_tube_mps2=args.tube)
-    vocab, old_vocab = DecisionVocabulary(cfg), engine.decisions
+    vocab = DecisionVocabulary(cfg)
     run = Path(args.out).parent
     run.mkdir(parents=True, exist_ok=True)
     data = {}
@@ -193,10 +206,7 @@ def fit(args) -> None:
         states = load_states(args.states, split)
         if not states:
             raise SystemExit(f"no states under {Path(args.states) / split}")
-        t0 = time.perf_counter()
-        R, R_old, H = outcomes(vocab, states), outcomes(old_vocab, states), hidden_states(engine, states)
-        print(f"{split}: {len(states)} states scored and encoded in {time.perf_counter() - t0:.0f} s", flush=True)
-        data[split] = (states, R, R_old, H)
+        data[split] = (states, *_scored(engine, vocab, states, run / f"outcomes-{split}.pt"))
     _, R, _, H = data["train"]
     keep = informative(R)
     print(f"train: {int(keep.sum())} of {len(R)} states carry a preference")
