@@ -23,6 +23,7 @@ runs); the cost of a round does not depend on what it accepts.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import subprocess
@@ -125,6 +126,25 @@ def bench_preset(name: str, dtype: torch.dtype, repeats: int, batches=(1, 8, 32)
         out["throughput"][b] = {"seconds": t, "plans_per_s": b / t, "tflops": plan_flops(cfg, 3, b) / t / 1e12}
     if 1 in out["throughput"] and 32 in out["throughput"]:
         out["batch32_over_batch1"] = out["throughput"][32]["plans_per_s"] / out["throughput"][1]["plans_per_s"]
+    return out
+
+
+def bench_tube(dtype: torch.dtype, repeats: int, tube: float = 0.3) -> dict:
+    """A 3-round plan at batch 1 and 8 with and without a decision tube (``decision_tube_mps2``),
+    the same weights, timed in turn (ABAB...) so that drift falls on both."""
+    cfg = ModelConfig.from_name("tiny")
+    free = WorldActionModel(build_model(cfg, dtype=dtype))
+    held = WorldActionModel(build_model(dataclasses.replace(cfg, decision_tube_mps2=tube), dtype=dtype))
+    opt = PlanOptions(rounds=3, scheduler="full_replace")
+    out: dict = {"tube_mps2": tube}
+    for b in (1, 8):
+        batch = scenes(cfg, b, seed=b)
+        times: dict[str, list[float]] = {"no_tube_ms": [], "tube_ms": []}
+        for _ in range(repeats):
+            for key, eng in (("no_tube_ms", free), ("tube_ms", held)):
+                times[key].append(1e3 * median_time(lambda e=eng, bb=batch: e.plan(bb, opt), 1))
+        row = {k: float(np.median(v)) for k, v in times.items()}
+        out[b] = {**row, "ratio": row["tube_ms"] / row["no_tube_ms"]}
     return out
 
 
@@ -258,6 +278,12 @@ def main() -> None:
     )
     tiny = bench_preset("tiny", dtype, args.repeats)
     result["tiny"] = tiny
+    result["tiny_decision_tube"] = tube = bench_tube(dtype, args.repeats)
+    print_table(
+        f"tiny: 3-round plan with the decision tube ({tube['tube_mps2']} m/s^2) and without, ms",
+        ["batch", "no tube", "tube", "ratio"],
+        [[b, f"{tube[b]['no_tube_ms']:.1f}", f"{tube[b]['tube_ms']:.1f}", f"{tube[b]['ratio']:.2f}"] for b in (1, 8)],
+    )
     with tempfile.TemporaryDirectory() as tmp:
         result["tiny"]["memory"] = bench_memory("tiny", Path(tmp), plan=True)
         if args.paper:

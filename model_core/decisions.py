@@ -1,8 +1,9 @@
 """The decision vocabulary D = P x S (paper appendix "Decision token configuration").
 
 N_lat lateral path primitives times N_lon longitudinal speed profiles: 20 x 20 = 400 decisions.
-A path primitive is a circular arc of signed curvature (left positive), from keeping straight to a
-15 m radius, spaced quadratically so that gentle lane changes and tight roundabout turns both have
+A path primitive is a circular arc of signed curvature (left positive), from keeping straight to
+the path set's tightest radius (``ModelConfig.decision_paths``, ``config.PATH_SETS``: 15 m or 8 m),
+spaced quadratically so that gentle lane changes and tight roundabout turns both have
 primitives near them; a speed profile is a constant acceleration, speed floored at zero. The
 coarse trajectory of a decision drives its speed profile along its arc, so the same path
 primitive means the same road geometry at any speed (an arc, not an end offset, is what a

@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import multiprocessing as mp
 import os
 import pickle
 import time
@@ -40,7 +41,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from model_core import WorldActionModel, load_checkpoint, save_checkpoint
@@ -55,6 +55,7 @@ from .scoring import rank
 from .sim.driver import ModelDriver, drive
 from .sim.env import SCENARIOS
 from .sim.oracle import privileged_scene
+from .train import soft_ce
 
 AGREEMENT_TOL = 0.05  # a served decision agrees with the oracle within this much of the best score
 MIN_SPREAD = 1e-3  # states whose decisions' scores all lie within this carry no preference
@@ -129,9 +130,19 @@ def record(args) -> None:
 
 
 # ----------------------------------------------------------------------------- outcomes
-def outcomes(vocab: DecisionVocabulary, states: list[State]) -> np.ndarray:
-    """R (states, decisions): ``scoring.rank`` of every decision's coarse trajectory at the state's speed."""
-    return np.stack([rank(vocab.trajectories(float(np.hypot(*s.scene.velocity))), s.scoring) for s in states])
+def outcomes(vocab: DecisionVocabulary, states: list[State], workers: int = 1) -> np.ndarray:
+    """R (states, decisions): ``scoring.rank`` of every decision's coarse trajectory at the
+    state's speed; in ``workers`` processes where more than one."""
+    jobs = [(vocab, s) for s in states]
+    if workers <= 1:
+        return np.stack([_outcome(j) for j in jobs])
+    with mp.get_context("spawn").Pool(workers) as pool:
+        return np.stack(pool.map(_outcome, jobs, chunksize=16))
+
+
+def _outcome(job: tuple[DecisionVocabulary, State]) -> np.ndarray:
+    vocab, s = job
+    return rank(vocab.trajectories(float(np.hypot(*s.scene.velocity))), s.scoring)
 
 
 def hidden_states(engine: WorldActionModel, states: list[State], batch: int = 32) -> Tensor:
@@ -170,7 +181,7 @@ def fit_head(
     w = w0.clone().requires_grad_(True)
     opt = torch.optim.Adam([w], lr=lr)
     for step in range(steps):
-        loss = -(target * F.log_softmax(H @ w.T, -1)).sum(-1).mean()
+        loss = soft_ce(H @ w.T, target)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -181,14 +192,15 @@ def fit_head(
     return w.detach()
 
 
-def _scored(engine, vocab: DecisionVocabulary, states: list[State], cache: Path) -> tuple:
+def _scored(engine, vocab: DecisionVocabulary, states: list[State], cache: Path, workers: int) -> tuple:
     """(R under ``vocab``, R under the engine's own vocabulary, hidden states), kept in ``cache``
     for the same states, vocabulary and initial model (a fit again with other settings reuses them)."""
     key = {"states": [s.name for s in states], "paths": vocab.profiles.tolist(), "init": engine.checkpoint_id}
     if cache.exists() and (kept := torch.load(cache, weights_only=False))["key"] == key:
         return kept["R"], kept["R_old"], kept["H"]
     t0 = time.perf_counter()
-    R, R_old, H = outcomes(vocab, states), outcomes(engine.decisions, states), hidden_states(engine, states)
+    R, R_old = outcomes(vocab, states, workers), outcomes(engine.decisions, states, workers)
+    H = hidden_states(engine, states)
     print(f"{len(states)} states scored and encoded in {time.perf_counter() - t0:.0f} s", flush=True)
     torch.save({"key": key, "R": R, "R_old": R_old, "H": H}, cache)
     return R, R_old, H
@@ -206,7 +218,7 @@ def fit(args) -> None:
         states = load_states(args.states, split)
         if not states:
             raise SystemExit(f"no states under {Path(args.states) / split}")
-        data[split] = (states, *_scored(engine, vocab, states, run / f"outcomes-{split}.pt"))
+        data[split] = (states, *_scored(engine, vocab, states, run / f"outcomes-{split}.pt", args.workers))
     _, R, _, H = data["train"]
     keep = informative(R)
     print(f"train: {int(keep.sum())} of {len(R)} states carry a preference")
@@ -255,6 +267,7 @@ def main(argv: list[str] | None = None) -> None:
     ft.add_argument("--steps", type=int, default=500)
     ft.add_argument("--lr", type=float, default=1e-3)
     ft.add_argument("--decay", type=float, default=0.0, help="decay toward the initial head per step")
+    ft.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="processes that score")
     ft.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     record(args) if args.command == "states" else fit(args)

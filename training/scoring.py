@@ -21,6 +21,7 @@ Frames: the scene's ego frame, x forward, y left, metres, 10 Hz poses at 0.1 .. 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -189,16 +190,28 @@ def ego_progress(poses: np.ndarray, scene: ScoringScene) -> np.ndarray:
     return np.clip(prog / total, 0.0, 1.0)
 
 
+@functools.lru_cache(maxsize=32)
+def _savgol_matrix(n: int, win: int, order: int, deriv: int) -> np.ndarray:
+    """``savgol_filter`` over n samples 0.1 s apart (its default edge fit) as the linear map it
+    is: (n, n), made once per shape."""
+    return savgol_filter(np.eye(n), win, order, deriv=deriv, delta=DT, axis=0)
+
+
+def _savgol(x: np.ndarray, win: int, order: int, deriv: int) -> np.ndarray:
+    """``savgol_filter(x, win, order, deriv, delta=DT, axis=1)`` for x (N, n, ...)."""
+    return np.einsum("ij,nj...->ni...", _savgol_matrix(x.shape[1], win, order, deriv), x)
+
+
 def comfort(poses: np.ndarray, scene: ScoringScene) -> np.ndarray:
     N, T = poses.shape[:2]
     xy = np.concatenate([np.zeros((N, 1, 2)), poses[..., :2]], axis=1)  # the current state, then the plan
     heading = np.concatenate([np.zeros((N, 1)), poses[..., 2]], axis=1)
     win = min(15, T + 1 - (T % 2))  # NAVSIM's Savitzky-Golay window
-    vel = savgol_filter(xy, win, 2, deriv=1, delta=DT, axis=1)
-    acc = savgol_filter(xy, win, 2, deriv=2, delta=DT, axis=1)
-    jerk = savgol_filter(xy, win, 3, deriv=3, delta=DT, axis=1)
-    yaw_rate = savgol_filter(np.unwrap(heading, axis=1), win, 2, deriv=1, delta=DT, axis=1)
-    yaw_acc = savgol_filter(np.unwrap(heading, axis=1), win, 2, deriv=2, delta=DT, axis=1)
+    vel = _savgol(xy, win, 2, 1)
+    acc = _savgol(xy, win, 2, 2)
+    jerk = _savgol(xy, win, 3, 3)
+    yaw_rate = _savgol(np.unwrap(heading, axis=1), win, 2, 1)
+    yaw_acc = _savgol(np.unwrap(heading, axis=1), win, 2, 2)
     speed = np.hypot(vel[..., 0], vel[..., 1])
     direction = np.where(
         speed[..., None] > 0.2,
@@ -258,11 +271,11 @@ def rank(trajectories: np.ndarray, scene: ScoringScene) -> np.ndarray:
     """(N, 40, 3) -> (N,) the ranking score: no contact of any kind within a margin x time on the
     road x the weighted sum of PDMS (EP, TTC, comfort). In [0, 1]."""
     poses = np.asarray(trajectories, dtype=np.float64)
-    s = score(poses, scene)
     # a grazing pass collides, and so does a car that drives into the ego's side at a junction (the
     # closed loop counts every collision; the other cars here do not react to the candidate)
     nc = no_collision(poses, scene, COLLISION_MARGIN_M, at_fault=False).astype(float)
-    return nc * time_on_road(poses, scene) * pdms(1.0, 1.0, s["ttc"], s["ep"], s["c"])
+    ttc, ep, c = time_to_collision(poses, scene), ego_progress(poses, scene), comfort(poses, scene)
+    return nc * time_on_road(poses, scene) * pdms(1.0, 1.0, ttc.astype(float), ep, c.astype(float))
 
 
 def score(trajectories: np.ndarray, scene: ScoringScene) -> dict[str, np.ndarray]:
