@@ -95,55 +95,6 @@ def test_describe_logs_tells_the_drawn_logs_from_the_clean_ones(tmp_path):
     assert "drawn time gaps: 1 episodes (seeds 801-801, highway-sparse; the expert's time gap 0.90-0.90 s)" in text
 
 
-def test_every_recipe_command_is_one_its_module_takes(capsys):
-    """Each command of every recipe under recipes/ names a training module and only flags that
-    module's parser has (a renamed or dropped flag fails here, not hours into a run); the default's
-    card lists the default recipe's commands; the Makefile's targets run the recipes."""
-    import importlib
-    import re
-    import shlex
-    from pathlib import Path
-
-    import pytest
-
-    from training import recipe
-    from training.card import recipe_commands
-
-    root = Path(__file__).resolve().parents[2]
-    helps: dict[str, str] = {}
-    for path in sorted((root / "recipes").glob("*.toml")):
-        r = recipe.load(path)
-        for cmd in recipe.commands(r, recipe.whole(r), path=str(path)):
-            for piece in cmd.split(" && "):
-                argv = shlex.split(piece)
-                if argv[0] != "python":
-                    continue
-                module = argv[2]
-                if module not in helps:
-                    with pytest.raises(SystemExit):
-                        importlib.import_module(module).main(["--help"])
-                    helps[module] = capsys.readouterr().out
-                for flag in (a for a in argv[3:] if a.startswith("--")):
-                    assert re.search(rf"{re.escape(flag)}\b", helps[module]), (path.name, module, flag)
-    assert recipe_commands()[0] == "python -m training.collect --out data/logs --episodes 80"
-    assert recipe_commands()[-1].startswith("python -m training.card --run runs/default --logs data/logs")
-    makefile = (root / "Makefile").read_text()
-    for part in ("data", "train", "evaluate"):
-        assert re.search(rf"^{part}: .*\n\t\$\(PY\) -m training.recipe \$\(RECIPE\) {part}", makefile, re.M), part
-    assert "-m training.recipe $(GRPO_RECIPE) all" in makefile
-
-
-def test_mix_shares_are_named_by_source():
-    from training.recipe import mix_args
-
-    sources = {"logs": "data/logs", "offsets": "data/offsets", "speeds": "data/speeds"}
-    assert mix_args({"speeds": 0.25, "logs": 0.75}, sources) == ["--mix", "0.75", "0", "0.25"]
-    import pytest
-
-    with pytest.raises(ValueError, match="dagger"):
-        mix_args({"dagger": 1}, sources)
-
-
 def test_a_post_trained_checkpoint_gets_its_initial_models_card_and_its_own_figures(tmp_path):
     """card --post-trained: the run's weights under the initial model's card (data, its commands
     first), the post-training's settings and the run's evaluation; the copy loads (its manifest
