@@ -22,8 +22,10 @@ every state in one pass, with no sampled plan and no sampling noise. States whos
 score within ``MIN_SPREAD`` of each other carry no preference and are left out.
 The backbone is kept: the decision query's hidden state (``policy.decision_hidden``) is computed
 once per state and only the head (d x decisions) is fitted, in seconds, from the initial model's
-own head. Agreement (``agreement``): the share of states whose argmax decision scores within
-``AGREEMENT_TOL`` of the best; reported on the validation split's states before and after.
+own head; by default on a smooth basis over the decision grid (``decision_basis``: neighbouring
+decisions have neighbouring outcomes), which generalises to the validation states better than
+400 free rows (``docs/experiments.md``). Agreement (``agreement``): the share of states whose
+argmax decision scores within ``AGREEMENT_TOL`` of the best; reported on the validation split's states before and after.
 The checkpoint: the initial weights with the fitted head, its config naming the path set and
 the decision tube the plans are served with (``ModelConfig.decision_paths``, ``decision_tube_mps2``).
 """
@@ -59,6 +61,7 @@ from .train import soft_ce
 
 AGREEMENT_TOL = 0.05  # a served decision agrees with the oracle within this much of the best score
 MIN_SPREAD = 1e-3  # states whose decisions' scores all lie within this carry no preference
+BASIS_WIDTH = 0.7  # the basis bumps' width, in their spacing (``decision_basis``)
 
 
 # ----------------------------------------------------------------------------- states
@@ -171,25 +174,41 @@ def soft_targets(R: np.ndarray, tau: float) -> Tensor:
     return torch.softmax(torch.from_numpy(R / tau), -1).float()
 
 
+def decision_basis(n_lat: int, n_lon: int, centres: int, width: float = BASIS_WIDTH) -> Tensor:
+    """Smooth functions over the decision grid (n_lat x n_lon, ``DecisionVocabulary.index``'s
+    order): Gaussian bumps on ``centres`` x ``centres`` points spread evenly over it, ``width``
+    times their spacing wide: (n_lat * n_lon, centres**2)."""
+    i, j = np.meshgrid(np.arange(n_lat), np.arange(n_lon), indexing="ij")
+    ci, cj = np.meshgrid(np.linspace(0, n_lat - 1, centres), np.linspace(0, n_lon - 1, centres), indexing="ij")
+    si, sj = width * (n_lat - 1) / (centres - 1), width * (n_lon - 1) / (centres - 1)
+    d2 = ((i.reshape(-1, 1) - ci.reshape(1, -1)) / si) ** 2 + ((j.reshape(-1, 1) - cj.reshape(1, -1)) / sj) ** 2
+    return torch.from_numpy(np.exp(-0.5 * d2)).float()
+
+
 def fit_head(
-    H: Tensor, R: np.ndarray, weight: Tensor, tau: float, steps: int, lr: float, decay: float, log=print
+    H: Tensor, R: np.ndarray, weight: Tensor, tau: float, steps: int, lr: float, basis: Tensor | None = None, log=print
 ) -> Tensor:
-    """The head's weight (decisions, d) fitted from ``weight`` to the soft targets of ``R``:
-    full-batch AdamW on the cross-entropy, decoupled weight decay toward the initial head."""
+    """The head's weight (decisions, d) fitted to the soft targets of ``R`` by full-batch Adam on
+    the cross-entropy. With a ``basis`` (decisions, k; ``decision_basis``) the weight is basis @ M:
+    each decision's row a smooth function of its place in the grid (neighbouring decisions have
+    neighbouring outcomes), M fitted from the least-squares fit of ``weight``; without, every row
+    is free, from ``weight``."""
     target = soft_targets(R, tau)
-    w0 = weight.detach().float().clone()
-    w = w0.clone().requires_grad_(True)
-    opt = torch.optim.Adam([w], lr=lr)
+    w0 = weight.detach().float()
+    if basis is None:
+        param, make = w0.clone().requires_grad_(True), lambda p: p
+    else:
+        param = torch.linalg.lstsq(basis, w0).solution.detach().clone().requires_grad_(True)
+        make = lambda p: basis @ p  # noqa: E731
+    opt = torch.optim.Adam([param], lr=lr)
     for step in range(steps):
-        loss = soft_ce(H @ w.T, target)
+        loss = soft_ce(H @ make(param).T, target)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        with torch.no_grad():
-            w -= lr * decay * (w - w0)
         if step % max(1, steps // 10) == 0 or step == steps - 1:
             log(f"step {step}: cross-entropy {loss.item():.4f}")
-    return w.detach()
+    return make(param).detach()
 
 
 def _scored(engine, vocab: DecisionVocabulary, states: list[State], cache: Path, workers: int) -> tuple:
@@ -223,9 +242,10 @@ def fit(args) -> None:
     keep = informative(R)
     print(f"train: {int(keep.sum())} of {len(R)} states carry a preference")
     head = engine.model.decision_head.weight
-    w = fit_head(H[keep], R[keep], head, args.tau, args.steps, args.lr, args.decay)
+    basis = decision_basis(cfg.n_lateral, cfg.n_longitudinal, args.basis) if args.basis else None
+    w = fit_head(H[keep], R[keep], head, args.tau, args.steps, args.lr, basis)
     w = w.to(head.dtype).float()  # as the checkpoint will hold it
-    report = {"tau": args.tau, "steps": args.steps, "lr": args.lr, "decay": args.decay, "paths": args.paths}
+    report = {"tau": args.tau, "steps": args.steps, "lr": args.lr, "basis": args.basis, "paths": args.paths}
     for split, (states, R, R_old, H) in data.items():
         k = informative(R)
         report[split] = {
@@ -263,10 +283,10 @@ def main(argv: list[str] | None = None) -> None:
     ft.add_argument("--states", default="data/outcomes")
     ft.add_argument("--paths", default="arcs-8m", choices=sorted(PATH_SETS))
     ft.add_argument("--tube", type=float, default=0.3, help="the decision tube, m/s^2 (ModelConfig.decision_tube_mps2)")
-    ft.add_argument("--tau", type=float, default=0.02, help="the soft targets' temperature")
-    ft.add_argument("--steps", type=int, default=500)
-    ft.add_argument("--lr", type=float, default=1e-3)
-    ft.add_argument("--decay", type=float, default=0.0, help="decay toward the initial head per step")
+    ft.add_argument("--tau", type=float, default=0.05, help="the soft targets' temperature")
+    ft.add_argument("--steps", type=int, default=200)
+    ft.add_argument("--lr", type=float, default=3e-3)
+    ft.add_argument("--basis", type=int, default=10, help="basis centres per axis (decision_basis); 0: free")
     ft.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="processes that score")
     ft.add_argument("--out", required=True)
     args = ap.parse_args(argv)

@@ -36,9 +36,26 @@ def test_the_soft_targets_teach_a_head_every_decisions_outcome():
     R = ((z - z.min(1, keepdims=True)) / np.ptp(z, 1, keepdims=True)) ** 8  # in [0, 1], a few near the best
     w0 = torch.randn(D, d, generator=g) * 0.02
     before = outcomes.agreement(H[750:] @ w0.T, R[750:])
-    w = outcomes.fit_head(H[:750], R[:750], w0, tau=0.02, steps=300, lr=0.05, decay=0.0, log=lambda *_: None)
+    w = outcomes.fit_head(H[:750], R[:750], w0, tau=0.02, steps=300, lr=0.05, log=lambda *_: None)
     after = outcomes.agreement(H[750:] @ w.T, R[750:])
     assert before < 0.1 and after > 0.6, (before, after)  # 0.004 and 0.75 here
+
+
+def test_a_head_on_the_smooth_basis_stays_in_it_and_learns():
+    """With ``decision_basis`` every decision's row is a smooth function of its place in the grid
+    (the fitted weight lies in the basis' span) and the head still learns outcomes that vary
+    smoothly over the grid."""
+    g = torch.Generator().manual_seed(1)
+    basis = outcomes.decision_basis(20, 20, 10)
+    assert basis.shape == (400, 100) and torch.allclose(basis[0, 0], torch.tensor(1.0))
+    H = torch.randn(800, 16, generator=g)
+    z = (H @ (basis @ torch.randn(100, 16, generator=g)).T).double().numpy()
+    R = ((z - z.min(1, keepdims=True)) / np.ptp(z, 1, keepdims=True)) ** 8
+    w0 = torch.randn(400, 16, generator=g) * 0.02
+    w = outcomes.fit_head(H[:600], R[:600], w0, 0.02, 200, 0.05, basis, log=lambda *_: None)
+    residual = w - basis @ torch.linalg.lstsq(basis, w).solution
+    assert residual.abs().max() < 1e-3 * w.abs().max()
+    assert outcomes.agreement(H[600:] @ w.T, R[600:]) > 0.5 > outcomes.agreement(H[600:] @ w0.T, R[600:])
 
 
 @pytest.fixture(scope="module")
