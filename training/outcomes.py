@@ -18,8 +18,10 @@ closed loop punishes: contact within a margin, time on the road, PDMS's progress
 comfort), R (states, decisions), at each state's speed. The objective: the decision-level
 objective regularised by entropy, max_p E_p[R] + tau H(p), has its optimum at p* = softmax(R /
 tau); the head is fitted to p* by cross-entropy, whose gradient p - p* reaches every decision of
-every state in one pass, with no sampled plan and no sampling noise. States whose decisions all
-score within ``MIN_SPREAD`` of each other carry no preference and are left out.
+every state in one pass, with no sampled plan and no sampling noise. Ties (common: progress is
+capped at the expert's) are broken toward the expert's own path (``targets``), as the oracle's.
+States whose decisions all score within ``MIN_SPREAD`` of each other carry no preference and are
+left out.
 The backbone is kept: the decision query's hidden state (``policy.decision_hidden``) is computed
 once per state and only the head (d x decisions) is fitted, in seconds, from the initial model's
 own head; by default on a smooth basis over the decision grid (``decision_basis``: neighbouring
@@ -61,6 +63,11 @@ from .train import soft_ce
 
 AGREEMENT_TOL = 0.05  # a served decision agrees with the oracle within this much of the best score
 MIN_SPREAD = 1e-3  # states whose decisions' scores all lie within this carry no preference
+# the targets' tie-break: score per metre of mean distance from the expert's own path. Many
+# decisions score alike (on the highway often 40 at 1.0: progress is capped at the expert's), and
+# the oracle breaks such ties toward the expert (``scoring.label_decision``); without it the head
+# chose among them at random and drove 2 m/s^2 faster each replan (docs/experiments.md)
+TIE_BREAK_PER_M = 0.01
 BASIS_WIDTH = 0.7  # the basis bumps' width, in their spacing (``decision_basis``)
 
 
@@ -158,6 +165,21 @@ def hidden_states(engine: WorldActionModel, states: list[State], batch: int = 32
     return torch.cat(out)
 
 
+def reference_distance(vocab: DecisionVocabulary, states: list[State]) -> np.ndarray:
+    """(states, decisions) the mean distance (m) of each decision's coarse trajectory from the
+    expert's own path over the 4 s (``ScoringScene.reference``)."""
+    out = []
+    for s in states:
+        trajectories = vocab.trajectories(float(np.hypot(*s.scene.velocity)))
+        out.append(np.linalg.norm(trajectories[..., :2] - s.scoring.reference[None, :, :2], axis=-1).mean(-1))
+    return np.stack(out)
+
+
+def targets(vocab: DecisionVocabulary, states: list[State], R: np.ndarray) -> np.ndarray:
+    """What the head is fitted to: the outcomes with ties broken toward the expert's path."""
+    return R - TIE_BREAK_PER_M * reference_distance(vocab, states)
+
+
 def informative(R: np.ndarray) -> np.ndarray:
     """The states whose decisions do not all score alike."""
     return (R.max(1) - R.min(1)) > MIN_SPREAD
@@ -238,20 +260,24 @@ def fit(args) -> None:
         if not states:
             raise SystemExit(f"no states under {Path(args.states) / split}")
         data[split] = (states, *_scored(engine, vocab, states, run / f"outcomes-{split}.pt", args.workers))
-    _, R, _, H = data["train"]
+    states, R, _, H = data["train"]
     keep = informative(R)
     print(f"train: {int(keep.sum())} of {len(R)} states carry a preference")
     head = engine.model.decision_head.weight
     basis = decision_basis(cfg.n_lateral, cfg.n_longitudinal, args.basis) if args.basis else None
-    w = fit_head(H[keep], R[keep], head, args.tau, args.steps, args.lr, basis)
+    w = fit_head(H[keep], targets(vocab, states, R)[keep], head, args.tau, args.steps, args.lr, basis)
     w = w.to(head.dtype).float()  # as the checkpoint will hold it
     report = {"tau": args.tau, "steps": args.steps, "lr": args.lr, "basis": args.basis, "paths": args.paths}
+    report["tie_break_per_m"] = TIE_BREAK_PER_M
     for split, (states, R, R_old, H) in data.items():
         k = informative(R)
         report[split] = {
             "states": len(states),
             "informative": int(k.sum()),
             "agreement": agreement(H[k] @ w.T, R[k]),
+            "mean_speed_change_mps2": float(
+                vocab.longitudinal_accels[(H @ w.T).argmax(-1).numpy() % cfg.n_longitudinal].mean()
+            ),
             "initial_agreement_own_paths": agreement(H[k] @ head.float().T, R_old[k]),
             "initial_agreement": agreement(H[k] @ head.float().T, R[k]),
         }
