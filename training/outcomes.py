@@ -55,7 +55,7 @@ from model_core.policy import decision_hidden
 
 from .grpo_states import State
 from .logs import SPLITS, split_seeds
-from .scoring import rank
+from .scoring import label_decision, rank, reference_distance
 from .sim.driver import ModelDriver, drive
 from .sim.env import SCENARIOS
 from .sim.oracle import privileged_scene
@@ -86,10 +86,9 @@ class StateRecorder(ModelDriver):
         scene = self.scene(road, vehicle)
         scoring = privileged_scene(self.env, self.route, self.target_speed)
         self.states.append(State(f"{len(self.states)}", scene, scoring, np.asarray(scene.velocity)))
-        if self.rng.random() < self.beta:
-            speed = float(np.hypot(*scene.velocity))
-            trajectories = self.vocab.trajectories(speed)
-            return trajectories[int(np.argmax(rank(trajectories, scoring)))]
+        if self.rng.random() < self.beta:  # the oracle's pick, its ties broken toward the expert
+            speed = _speed(self.states[-1])
+            return self.vocab.trajectories(speed)[label_decision(self.vocab, scoring, speed, by="rank")[0]]
         return self.engine.plan([scene], self.options)[0].samples[0].poses
 
 
@@ -152,7 +151,12 @@ def outcomes(vocab: DecisionVocabulary, states: list[State], workers: int = 1) -
 
 def _outcome(job: tuple[DecisionVocabulary, State]) -> np.ndarray:
     vocab, s = job
-    return rank(vocab.trajectories(float(np.hypot(*s.scene.velocity))), s.scoring)
+    return rank(vocab.trajectories(_speed(s)), s.scoring)
+
+
+def _speed(s: State) -> float:
+    """The speed every decision's coarse trajectory starts from: the scene's, as the model is served."""
+    return float(np.hypot(*s.scene.velocity))
 
 
 def hidden_states(engine: WorldActionModel, states: list[State], batch: int = 32) -> Tensor:
@@ -165,19 +169,15 @@ def hidden_states(engine: WorldActionModel, states: list[State], batch: int = 32
     return torch.cat(out)
 
 
-def reference_distance(vocab: DecisionVocabulary, states: list[State]) -> np.ndarray:
+def expert_distances(vocab: DecisionVocabulary, states: list[State]) -> np.ndarray:
     """(states, decisions) the mean distance (m) of each decision's coarse trajectory from the
     expert's own path over the 4 s (``ScoringScene.reference``)."""
-    out = []
-    for s in states:
-        trajectories = vocab.trajectories(float(np.hypot(*s.scene.velocity)))
-        out.append(np.linalg.norm(trajectories[..., :2] - s.scoring.reference[None, :, :2], axis=-1).mean(-1))
-    return np.stack(out)
+    return np.stack([reference_distance(vocab.trajectories(_speed(s)), s.scoring) for s in states])
 
 
 def targets(vocab: DecisionVocabulary, states: list[State], R: np.ndarray) -> np.ndarray:
     """What the head is fitted to: the outcomes with ties broken toward the expert's path."""
-    return R - TIE_BREAK_PER_M * reference_distance(vocab, states)
+    return R - TIE_BREAK_PER_M * expert_distances(vocab, states)
 
 
 def informative(R: np.ndarray) -> np.ndarray:

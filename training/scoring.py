@@ -296,6 +296,11 @@ def pdms(nc, dac, ttc, ep, c):
     return nc * dac * (WEIGHTS["ep"] * ep + WEIGHTS["ttc"] * ttc + WEIGHTS["c"] * c) / sum(WEIGHTS.values())
 
 
+def reference_distance(trajectories: np.ndarray, scene: ScoringScene) -> np.ndarray:
+    """(N, 40, 3) -> (N,) the mean distance (m) of each trajectory from the log's own path."""
+    return np.linalg.norm(trajectories[..., :2] - scene.reference[None, :, :2], axis=-1).mean(-1)
+
+
 def label_decision(
     vocab, scene: ScoringScene, speed: float, candidates: int | None = None, by: str = "pdms"
 ) -> tuple[int, np.ndarray]:
@@ -307,7 +312,7 @@ def label_decision(
     if by not in ("pdms", "rank"):
         raise ValueError(f"by must be 'pdms' or 'rank', got {by!r}")
     trajs = vocab.trajectories(speed)
-    l2 = np.linalg.norm(trajs[..., :2] - scene.reference[None, :, :2], axis=-1).mean(-1)
+    l2 = reference_distance(trajs, scene)
     pool = np.arange(len(trajs)) if candidates is None else np.argsort(l2, kind="stable")[:candidates]
     pdms = np.full(len(trajs), -1.0)
     pdms[pool] = score(trajs[pool], scene)["pdms"] if by == "pdms" else rank(trajs[pool], scene)
