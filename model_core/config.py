@@ -14,7 +14,7 @@ import typing
 from dataclasses import dataclass
 from typing import Any
 
-CONFIG_VERSION = 2
+CONFIG_VERSION = 3
 # Named path-primitive sets of the decision vocabulary (``decision_paths``), each the tightest
 # curvature of its quadratically spaced arcs (``decisions.arc_profiles``), 1/m: "arcs-15m" is the
 # first checkpoints'; "arcs-8m" reaches an 8 m radius, which the racetrack's 15 m curves need to
@@ -22,8 +22,12 @@ CONFIG_VERSION = 2
 # episodes against 100%)
 PATH_SETS: dict[str, float] = {"arcs-15m": 1.0 / 15.0, "arcs-8m": 1.0 / 8.0}
 # the fields each format version added, with the value that reads an older checkpoint as it was
-# served: version 2 added the decision vocabulary's path set and the actions' tube around it
-ADDED_FIELDS: dict[int, dict[str, Any]] = {2: {"decision_paths": "arcs-15m", "decision_tube_mps2": None}}
+# served: version 2 added the decision vocabulary's path set and the actions' tube around it,
+# version 3 the decision tower
+ADDED_FIELDS: dict[int, dict[str, Any]] = {
+    2: {"decision_paths": "arcs-15m", "decision_tube_mps2": None},
+    3: {"decision_tower": False},
+}
 
 
 @dataclass
@@ -71,6 +75,9 @@ class ModelConfig:
     # the action tokens a plan may take: within this many m/s^2 of its decision's own controls, in
     # a_x and a_y at every step (``decisions.DecisionVocabulary.tube``); None: any token (the paper's)
     decision_tube_mps2: float | None = None
+    # the decision query's own copy of every block (``transformer.DecisionTower``), reading the
+    # context's keys and values that the backbone computed; False: the backbone's own state
+    decision_tower: bool = False
     # factorised position heads (ego frame, metres)
     pos_x_range: tuple[float, float] = (-2.0, 65.0)
     pos_y_range: tuple[float, float] = (-25.0, 25.0)

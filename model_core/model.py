@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from .config import ModelConfig
 from .layouts import N_SPECIAL, Kind
-from .transformer import KVCache, Transformer
+from .transformer import ContextKV, DecisionTower, KVCache, Transformer
 from .vision import VQVAE
 
 # rough scales of the ego-state features so the MLP sees O(1) inputs
@@ -33,6 +33,7 @@ class DiscreteWAM(nn.Module):
         self.decision_embed = nn.Embedding(cfg.n_decisions, d)
         self.ego_mlp = nn.Sequential(nn.Linear(cfg.ego_state_dim, d), nn.SiLU(), nn.Linear(d, d))
         self.backbone = Transformer(cfg)
+        self.decision_tower = DecisionTower(cfg) if cfg.decision_tower else None
         self.vision_head = nn.Linear(d, cfg.codebook_size, bias=False)
         self.action_head = nn.Linear(d, cfg.action_vocab, bias=False)
         self.decision_head = nn.Linear(d, cfg.n_decisions, bias=False)
@@ -99,6 +100,14 @@ class DiscreteWAM(nn.Module):
         cache_pos: int = 0,
     ) -> Tensor:
         return self.backbone(x, positions, mask, cache, cache_pos)
+
+    def tower_hidden(self, x: Tensor, positions: Tensor, context: ContextKV) -> Tensor:
+        """The decision tower's hidden states of embeddings ``x`` at ``positions`` (3, T) after
+        the context (``DecisionTower``)."""
+        if self.decision_tower is None:
+            raise AssertionError("this model has no decision tower (ModelConfig.decision_tower)")
+        cos, sin = self.backbone.rotary(positions, x.dtype)
+        return self.decision_tower(x, cos, sin, context)
 
     @staticmethod
     def logits(head: nn.Linear, h: Tensor) -> Tensor:

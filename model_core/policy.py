@@ -18,7 +18,7 @@ from .editing import edit, edit_groups
 from .inputs import Context
 from .layouts import Kind, Layout, Special
 from .runtime import generator
-from .transformer import KVCache
+from .transformer import ContextKV, KVCache
 
 TOPK_DECISIONS = 5  # the most probable decisions every answer reports
 
@@ -35,12 +35,17 @@ def decision_hidden(eng, L: Layout, ctx: Context, use_cache: bool = True) -> tup
     query's hidden state (B, d))."""
     B = ctx.nav.shape[0]
     x_ctx = torch.cat([eng.segment_embeds(L, ctx), eng.special(B, Special.DECISION_QUERY)], dim=1)
+    tower = eng.model.decision_tower is not None
     cache = None
-    if use_cache:
+    if use_cache or tower:  # the tower reads the context's keys and values
         cache, h = eng.prefill(L, x_ctx, "decision_query")
     else:
         h = eng.run(L, x_ctx, "task", "decision_query", None)
-    return x_ctx, cache, h[:, -1]
+    if tower:
+        q = L.starts["decision_query"]
+        pos = L.positions()[:, q : x_ctx.shape[1]].to(eng.device)
+        h = eng.model.tower_hidden(x_ctx[:, q:], pos, ContextKV(cache, q))
+    return x_ctx, cache if use_cache else None, h[:, -1]
 
 
 def plan(

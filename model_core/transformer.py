@@ -128,6 +128,22 @@ class KVCache:
         )
 
 
+class ContextKV:
+    """The keys and values of a cache's first ``length`` positions, read and never written: a
+    block run against it attends to them and to its own keys and values, appended after. A second
+    set of weights (``DecisionTower``) reads a prefill the backbone made without changing what
+    the backbone's later rounds see."""
+
+    def __init__(self, cache: KVCache, length: int) -> None:
+        self.k, self.v, self.length = cache.k, cache.v, length
+
+    def update(self, layer: int, pos: int, k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+        if pos != self.length:
+            raise ValueError(f"a block after a context of {self.length} positions runs at {self.length}, not {pos}")
+        n = self.length
+        return torch.cat([self.k[layer][:, :, :n], k], dim=2), torch.cat([self.v[layer][:, :, :n], v], dim=2)
+
+
 class Attention(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -146,7 +162,7 @@ class Attention(nn.Module):
         cos: Tensor,
         sin: Tensor,
         mask: Tensor | None,
-        cache: KVCache | None,
+        cache: KVCache | ContextKV | None,
         layer: int,
         cache_pos: int,
     ) -> Tensor:
@@ -224,4 +240,29 @@ class Transformer(nn.Module):
                 mask = "causal"  # type: ignore[assignment]
         for i, layer in enumerate(self.layers):
             x = layer(x, cos, sin, mask, cache, i, cache_pos)
+        return self.norm(x)
+
+
+class DecisionTower(nn.Module):
+    """The decision query's own blocks (``ModelConfig.decision_tower``): the query runs through
+    a copy of every block of the backbone, attending at each layer to the context's keys and
+    values as the backbone computed them (``ContextKV``) and to its own. The decision head reads
+    its state; the backbone's own state at the query, which the action tokens attend to, is
+    unchanged. Its cost is one token's pass against the prefill. Initialised as the backbone's
+    copy (``from_backbone``) it gives the backbone's own state."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
+        self.norm = RMSNorm(cfg.d_model, cfg.rms_eps)
+
+    def from_backbone(self, backbone: Transformer) -> DecisionTower:
+        self.load_state_dict({k: v for k, v in backbone.state_dict().items() if k.startswith(("layers.", "norm."))})
+        return self
+
+    def forward(self, x: Tensor, cos: Tensor, sin: Tensor, context: ContextKV) -> Tensor:
+        """x: (B, T, d) the query's embeddings; cos, sin: its rotary tables; returns the
+        final-normed hidden states (B, T, d)."""
+        for i, layer in enumerate(self.layers):
+            x = layer(x, cos, sin, None, context, i, context.length)
         return self.norm(x)

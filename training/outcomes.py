@@ -53,6 +53,7 @@ from model_core.decisions import DecisionVocabulary
 from model_core.inputs import context
 from model_core.policy import decision_hidden
 
+from .decision_tower import TowerInput, contexts, fit_tower, initial_tower, tower_states
 from .grpo_states import State
 from .logs import SPLITS, split_seeds
 from .scoring import label_decision, rank, reference_distance
@@ -118,7 +119,7 @@ def load_states(root: str | Path, split: str) -> list[State]:
 
 
 def record(args) -> None:
-    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    torch.set_num_threads(args.threads)
     engine = load_checkpoint(args.checkpoint)
     root = Path(args.out) / args.split
     root.mkdir(parents=True, exist_ok=True)
@@ -234,59 +235,83 @@ def fit_head(
 
 
 def _scored(engine, vocab: DecisionVocabulary, states: list[State], cache: Path, workers: int) -> tuple:
-    """(R under ``vocab``, R under the engine's own vocabulary, hidden states), kept in ``cache``
-    for the same states, vocabulary and initial model (a fit again with other settings reuses them)."""
-    key = {"states": [s.name for s in states], "paths": vocab.profiles.tolist(), "init": engine.checkpoint_id}
+    """(R under ``vocab``, R under the engine's own vocabulary), kept in ``cache`` for the same
+    states and vocabularies (a fit again with other settings or from another model reuses them)."""
+    key = {"states": [s.name for s in states], "paths": vocab.profiles.tolist()}
+    key["own"] = engine.decisions.profiles.tolist()
     if cache.exists() and (kept := torch.load(cache, weights_only=False))["key"] == key:
-        return kept["R"], kept["R_old"], kept["H"]
+        return kept["R"], kept["R_old"]
     t0 = time.perf_counter()
     R, R_old = outcomes(vocab, states, workers), outcomes(engine.decisions, states, workers)
-    H = hidden_states(engine, states)
-    print(f"{len(states)} states scored and encoded in {time.perf_counter() - t0:.0f} s", flush=True)
-    torch.save({"key": key, "R": R, "R_old": R_old, "H": H}, cache)
-    return R, R_old, H
+    print(f"{len(states)} states scored in {time.perf_counter() - t0:.0f} s", flush=True)
+    torch.save({"key": key, "R": R, "R_old": R_old}, cache)
+    return R, R_old
 
 
 def fit(args) -> None:
     torch.manual_seed(0)
     engine = load_checkpoint(args.init)
     cfg = dataclasses.replace(engine.cfg, decision_paths=args.paths, decision_tube_mps2=args.tube)
+    cfg = dataclasses.replace(cfg, decision_tower=cfg.decision_tower or args.tower)
     vocab = DecisionVocabulary(cfg)
     run = Path(args.out).parent
     run.mkdir(parents=True, exist_ok=True)
     data = {}
     for split in ("train", "val"):
-        states = load_states(args.states, split)
+        states: list[State] = []
+        for root in args.states:
+            states += load_states(root, split)
         if not states:
-            raise SystemExit(f"no states under {Path(args.states) / split}")
-        data[split] = (states, *_scored(engine, vocab, states, run / f"outcomes-{split}.pt", args.workers))
-    states, R, _, H = data["train"]
+            raise SystemExit(f"no states under {', '.join(str(Path(r) / split) for r in args.states)}")
+        R, R_old = _scored(engine, vocab, states, run / f"outcomes-{split}.pt", args.workers)
+        t0 = time.perf_counter()
+        feats = contexts(engine, states) if args.tower else hidden_states(engine, states)
+        print(f"{split}: {len(states)} states encoded in {time.perf_counter() - t0:.0f} s", flush=True)
+        data[split] = (states, R, R_old, feats)
+    states, R, _, feats = data["train"]
     keep = informative(R)
     print(f"train: {int(keep.sum())} of {len(R)} states carry a preference")
     head = engine.model.decision_head.weight
-    basis = decision_basis(cfg.n_lateral, cfg.n_longitudinal, args.basis) if args.basis else None
-    w = fit_head(H[keep], targets(vocab, states, R)[keep], head, args.tau, args.steps, args.lr, basis)
-    w = w.to(head.dtype).float()  # as the checkpoint will hold it
-    report = {"tau": args.tau, "steps": args.steps, "lr": args.lr, "basis": args.basis, "paths": args.paths}
+    report = {"tau": args.tau, "steps": args.steps, "lr": args.lr, "paths": args.paths}
     report["tie_break_per_m"] = TIE_BREAK_PER_M
-    for split, (states, R, R_old, H) in data.items():
+    if args.tower:
+        inp, start = TowerInput(engine), initial_tower(engine)
+        initial = {split: tower_states(inp, start, kv) @ head.float().T for split, (_, _, _, kv) in data.items()}
+        _, Rv, _, kv_val = data["val"]
+        train = (feats, targets(vocab, states, R), np.flatnonzero(keep))
+        val = (kv_val, Rv, np.flatnonzero(informative(Rv)))
+        tower, w, report["tower"] = fit_tower(engine, train, val, agreement, args.tau, args.steps, args.lr, args.batch)
+        tower = tower.to(head.dtype).float()  # as the checkpoint will hold it
+        w = w.to(head.dtype).float()
+        logits = {split: tower_states(inp, tower, kv) @ w.T for split, (_, _, _, kv) in data.items()}
+    else:
+        basis = decision_basis(cfg.n_lateral, cfg.n_longitudinal, args.basis) if args.basis else None
+        w = fit_head(feats[keep], targets(vocab, states, R)[keep], head, args.tau, args.steps, args.lr, basis)
+        w = w.to(head.dtype).float()  # as the checkpoint will hold it
+        report["basis"] = args.basis
+        logits = {split: H @ w.T for split, (_, _, _, H) in data.items()}
+        initial = {split: H @ head.float().T for split, (_, _, _, H) in data.items()}
+    for split, (states, R, R_old, _) in data.items():
         k = informative(R)
         report[split] = {
             "states": len(states),
             "informative": int(k.sum()),
-            "agreement": agreement(H[k] @ w.T, R[k]),
+            "agreement": agreement(logits[split][k], R[k]),
             "mean_speed_change_mps2": float(
-                vocab.longitudinal_accels[(H @ w.T).argmax(-1).numpy() % cfg.n_longitudinal].mean()
+                vocab.longitudinal_accels[logits[split].argmax(-1).numpy() % cfg.n_longitudinal].mean()
             ),
-            "initial_agreement_own_paths": agreement(H[k] @ head.float().T, R_old[k]),
-            "initial_agreement": agreement(H[k] @ head.float().T, R[k]),
+            "initial_agreement_own_paths": agreement(initial[split][k], R_old[k]),
+            "initial_agreement": agreement(initial[split][k], R[k]),
         }
         print(split, report[split], flush=True)
+    model = engine.model
     with torch.no_grad():
-        engine.model.decision_head.weight.copy_(w.to(head.dtype))
-    engine.model.cfg = cfg
+        model.decision_head.weight.copy_(w.to(head.dtype))
+    if args.tower:
+        model.decision_tower = tower.to(device=head.device, dtype=head.dtype)
+    model.cfg = cfg
     card = {**engine.card, "decision_head": report}
-    save_checkpoint(engine.model, args.out, dtype=torch.bfloat16, card=card)
+    save_checkpoint(model, args.out, dtype=torch.bfloat16, card=card)
     (run / "outcomes.json").write_text(json.dumps(report, indent=1))
     print(f"wrote {args.out}")
 
@@ -304,15 +329,20 @@ def main(argv: list[str] | None = None) -> None:
     st.add_argument("--seconds", type=float, default=20.0)
     st.add_argument("--beta", type=float, default=0.5, help="share of the replans where the oracle's pick is followed")
     st.add_argument("--paths", default="arcs-8m", choices=sorted(PATH_SETS), help="the oracle's path set")
+    st.add_argument(
+        "--threads", type=int, default=max(1, os.cpu_count() or 1), help="torch threads (1 each for parallel runs)"
+    )
     ft = sub.add_parser("fit", help="fit the decision head to every decision's outcome")
     ft.add_argument("--init", required=True)
-    ft.add_argument("--states", default="data/outcomes")
+    ft.add_argument("--states", nargs="+", default=["data/outcomes"], help="roots of recorded states")
     ft.add_argument("--paths", default="arcs-8m", choices=sorted(PATH_SETS))
     ft.add_argument("--tube", type=float, default=0.3, help="the decision tube, m/s^2 (ModelConfig.decision_tube_mps2)")
     ft.add_argument("--tau", type=float, default=0.05, help="the soft targets' temperature")
     ft.add_argument("--steps", type=int, default=200)
     ft.add_argument("--lr", type=float, default=3e-3)
     ft.add_argument("--basis", type=int, default=10, help="basis centres per axis (decision_basis); 0: free")
+    ft.add_argument("--tower", action="store_true", help="fit a decision tower with the head (training.decision_tower)")
+    ft.add_argument("--batch", type=int, default=128, help="states per step of the tower's fit")
     ft.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="processes that score")
     ft.add_argument("--out", required=True)
     args = ap.parse_args(argv)

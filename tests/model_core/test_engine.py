@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -311,8 +313,6 @@ def test_a_decision_tube_keeps_the_plan_on_its_decision(test_cfg):
     """With ``decision_tube_mps2`` every token and the decoded accelerations of a plan lie within
     the tube around its decision's own controls (clipped to the grid), for a forced decision and
     the argmax alike: a forced braking decision brakes; the answer is batch-invariant."""
-    import dataclasses
-
     cfg = dataclasses.replace(test_cfg, decision_tube_mps2=0.3)
     eng = WorldActionModel(build_model(cfg, seed=1))
     scene = make_scene(cfg, 3, speed=12.0)
@@ -330,3 +330,36 @@ def test_a_decision_tube_keeps_the_plan_on_its_decision(test_cfg):
     assert all(
         np.array_equal(a.action_tokens, b.action_tokens) for a, b in zip(alone.samples, results[2].samples, strict=True)
     )
+
+
+def test_a_decision_tower_reads_the_context_and_leaves_the_actions_alone(test_cfg):
+    """A decision tower copied from the backbone gives the backbone's own decision
+    probabilities and plans, cached or not; once its weights differ, the decision probabilities
+    change while a forced decision's action tokens stay the backbone's (its cache is unchanged),
+    and the answers stay batch-invariant."""
+    base = build_model(test_cfg, seed=1)
+    cfg = dataclasses.replace(test_cfg, decision_tower=True)
+    model = build_model(cfg, seed=1)
+    model.load_state_dict({**model.state_dict(), **base.state_dict()})
+    model.decision_tower.from_backbone(model.backbone)
+    eng, ref = WorldActionModel(model), WorldActionModel(base)
+    scenes = [make_scene(cfg, k, speed=8.0 + k) for k in range(3)]
+    opts = PlanOptions(rounds=2, decision="sample", top_d=8, n_samples=2, seed=4)
+    for use_cache in (True, False):
+        a, b = eng.plan(scenes, opts, use_cache=use_cache), ref.plan(scenes, opts, use_cache=use_cache)
+        for x, y in zip(a, b, strict=True):
+            assert [k for k, _ in x.decision_topk] == [k for k, _ in y.decision_topk]
+            assert np.allclose([p for _, p in x.decision_topk], [p for _, p in y.decision_topk], rtol=1e-4)
+            assert np.allclose(x.samples[0].poses, y.samples[0].poses, atol=1e-4)
+    with torch.no_grad():
+        for p in model.decision_tower.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    forced = PlanOptions(rounds=2, decision=123, seed=5)
+    a, b = eng.plan(scenes, forced), ref.plan(scenes, forced)
+    assert not np.allclose([p for _, p in a[0].decision_topk], [p for _, p in b[0].decision_topk], rtol=1e-2)
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x.samples[0].action_tokens, y.samples[0].action_tokens)
+    (alone,) = eng.plan(scenes[1:2], forced)
+    assert [k for k, _ in alone.decision_topk] == [k for k, _ in a[1].decision_topk]
+    assert np.allclose([p for _, p in alone.decision_topk], [p for _, p in a[1].decision_topk], rtol=1e-5)
+    assert np.array_equal(alone.samples[0].action_tokens, a[1].samples[0].action_tokens)
