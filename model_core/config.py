@@ -23,10 +23,10 @@ CONFIG_VERSION = 3
 PATH_SETS: dict[str, float] = {"arcs-15m": 1.0 / 15.0, "arcs-8m": 1.0 / 8.0}
 # the fields each format version added, with the value that reads an older checkpoint as it was
 # served: version 2 added the decision vocabulary's path set and the actions' tube around it,
-# version 3 the decision tower
+# version 3 the decision tower and the decision head's path term
 ADDED_FIELDS: dict[int, dict[str, Any]] = {
     2: {"decision_paths": "arcs-15m", "decision_tube_mps2": None},
-    3: {"decision_tower": False},
+    3: {"decision_tower": False, "decision_path_head": False},
 }
 
 
@@ -78,6 +78,9 @@ class ModelConfig:
     # the decision query's own copy of every block (``transformer.DecisionTower``), reading the
     # context's keys and values that the backbone computed; False: the backbone's own state
     decision_tower: bool = False
+    # the decision head's path term (``path_head.PathHead``): each decision scored by what lies on
+    # its own path in the current frame, added to the head's logit
+    decision_path_head: bool = False
     # factorised position heads (ego frame, metres)
     pos_x_range: tuple[float, float] = (-2.0, 65.0)
     pos_y_range: tuple[float, float] = (-25.0, 25.0)

@@ -15,6 +15,7 @@ from torch import Tensor, nn
 
 from .config import ModelConfig
 from .layouts import N_SPECIAL, Kind
+from .path_head import PathHead
 from .transformer import ContextKV, DecisionTower, KVCache, Transformer
 from .vision import VQVAE
 
@@ -34,6 +35,7 @@ class DiscreteWAM(nn.Module):
         self.ego_mlp = nn.Sequential(nn.Linear(cfg.ego_state_dim, d), nn.SiLU(), nn.Linear(d, d))
         self.backbone = Transformer(cfg)
         self.decision_tower = DecisionTower(cfg) if cfg.decision_tower else None
+        self.path_head = PathHead(cfg) if cfg.decision_path_head else None
         self.vision_head = nn.Linear(d, cfg.codebook_size, bias=False)
         self.action_head = nn.Linear(d, cfg.action_vocab, bias=False)
         self.decision_head = nn.Linear(d, cfg.n_decisions, bias=False)

@@ -17,6 +17,7 @@ from .calls import Cancelled, PlanOptions, PlanResult, PlanSample, Scene, per_re
 from .editing import edit, edit_groups
 from .inputs import Context
 from .layouts import Kind, Layout, Special
+from .path_head import current_frame, path_points
 from .runtime import generator
 from .transformer import ContextKV, KVCache
 
@@ -25,14 +26,21 @@ TOPK_DECISIONS = 5  # the most probable decisions every answer reports
 
 def decision_prefix(eng, L: Layout, ctx: Context, use_cache: bool = True) -> tuple[Tensor, KVCache | None, Tensor]:
     """The policy prefix [task, frames, ego, nav, decision query] of layout ``L`` and the decision
-    head on it: (prefix embeddings, its KV cache or None, p(D | C) (B, n_decisions) fp32)."""
-    x_ctx, cache, h = decision_hidden(eng, L, ctx, use_cache)
-    return x_ctx, cache, eng.probs(eng.model.decision_head, h)
+    head on it (with its path term where the model has one, ``path_head``): (prefix embeddings,
+    its KV cache or None, p(D | C) (B, n_decisions) fp32)."""
+    x_ctx, cache, h, frame = decision_hidden(eng, L, ctx, use_cache)
+    logits = eng.model.logits(eng.model.decision_head, h)
+    if eng.model.path_head is not None:
+        points = path_points(eng.decisions, ctx.velocity.double().norm(dim=-1).tolist()).to(eng.device)
+        logits = logits + eng.model.path_head(frame, points)
+    return x_ctx, cache, torch.softmax(logits, dim=-1)
 
 
-def decision_hidden(eng, L: Layout, ctx: Context, use_cache: bool = True) -> tuple[Tensor, KVCache | None, Tensor]:
+def decision_hidden(
+    eng, L: Layout, ctx: Context, use_cache: bool = True
+) -> tuple[Tensor, KVCache | None, Tensor, Tensor]:
     """``decision_prefix`` before the head: (prefix embeddings, KV cache or None, the decision
-    query's hidden state (B, d))."""
+    query's hidden state (B, d), the current frame's token states (B, gh, gw, d))."""
     B = ctx.nav.shape[0]
     x_ctx = torch.cat([eng.segment_embeds(L, ctx), eng.special(B, Special.DECISION_QUERY)], dim=1)
     tower = eng.model.decision_tower is not None
@@ -41,11 +49,13 @@ def decision_hidden(eng, L: Layout, ctx: Context, use_cache: bool = True) -> tup
         cache, h = eng.prefill(L, x_ctx, "decision_query")
     else:
         h = eng.run(L, x_ctx, "task", "decision_query", None)
+    frame = current_frame(eng.cfg, h, L.starts["frames"])
+    query = h[:, -1]
     if tower:
         q = L.starts["decision_query"]
         pos = L.positions()[:, q : x_ctx.shape[1]].to(eng.device)
-        h = eng.model.tower_hidden(x_ctx[:, q:], pos, ContextKV(cache, q))
-    return x_ctx, cache if use_cache else None, h[:, -1]
+        query = eng.model.tower_hidden(x_ctx[:, q:], pos, ContextKV(cache, q))[:, -1]
+    return x_ctx, cache if use_cache else None, query, frame
 
 
 def plan(

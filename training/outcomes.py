@@ -35,6 +35,7 @@ the decision tube the plans are served with (``ModelConfig.decision_paths``, ``d
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import multiprocessing as mp
@@ -53,7 +54,16 @@ from model_core.decisions import DecisionVocabulary
 from model_core.inputs import context
 from model_core.policy import decision_hidden
 
-from .decision_tower import TowerInput, contexts, fit_tower, initial_tower, tower_states
+from .decision_heads import (
+    all_logits,
+    contexts,
+    fit_early_stopped,
+    initial_path_head,
+    initial_tower,
+    path_features,
+    path_logits,
+    tower_logits,
+)
 from .grpo_states import State
 from .logs import SPLITS, split_seeds
 from .scoring import label_decision, rank, reference_distance
@@ -242,7 +252,9 @@ def _scored(engine, vocab: DecisionVocabulary, states: list[State], cache: Path,
     if cache.exists() and (kept := torch.load(cache, weights_only=False))["key"] == key:
         return kept["R"], kept["R_old"]
     t0 = time.perf_counter()
-    R, R_old = outcomes(vocab, states, workers), outcomes(engine.decisions, states, workers)
+    R = outcomes(vocab, states, workers)
+    same = np.array_equal(engine.decisions.profiles, vocab.profiles)
+    R_old = R if same else outcomes(engine.decisions, states, workers)
     print(f"{len(states)} states scored in {time.perf_counter() - t0:.0f} s", flush=True)
     torch.save({"key": key, "R": R, "R_old": R_old}, cache)
     return R, R_old
@@ -252,7 +264,10 @@ def fit(args) -> None:
     torch.manual_seed(0)
     engine = load_checkpoint(args.init)
     cfg = dataclasses.replace(engine.cfg, decision_paths=args.paths, decision_tube_mps2=args.tube)
+    if args.tower and args.path_head:
+        raise SystemExit("fit a tower or a path term, not both at once")
     cfg = dataclasses.replace(cfg, decision_tower=cfg.decision_tower or args.tower)
+    cfg = dataclasses.replace(cfg, decision_path_head=cfg.decision_path_head or args.path_head)
     vocab = DecisionVocabulary(cfg)
     run = Path(args.out).parent
     run.mkdir(parents=True, exist_ok=True)
@@ -265,7 +280,12 @@ def fit(args) -> None:
             raise SystemExit(f"no states under {', '.join(str(Path(r) / split) for r in args.states)}")
         R, R_old = _scored(engine, vocab, states, run / f"outcomes-{split}.pt", args.workers)
         t0 = time.perf_counter()
-        feats = contexts(engine, states) if args.tower else hidden_states(engine, states)
+        if args.tower:
+            feats = tower_logits(engine, contexts(engine, states))
+        elif args.path_head:
+            feats = path_logits(path_features(engine, vocab, states))
+        else:
+            feats = hidden_states(engine, states)
         print(f"{split}: {len(states)} states encoded in {time.perf_counter() - t0:.0f} s", flush=True)
         data[split] = (states, R, R_old, feats)
     states, R, _, feats = data["train"]
@@ -274,16 +294,20 @@ def fit(args) -> None:
     head = engine.model.decision_head.weight
     report = {"tau": args.tau, "steps": args.steps, "lr": args.lr, "paths": args.paths}
     report["tie_break_per_m"] = TIE_BREAK_PER_M
-    if args.tower:
-        inp, start = TowerInput(engine), initial_tower(engine)
-        initial = {split: tower_states(inp, start, kv) @ head.float().T for split, (_, _, _, kv) in data.items()}
-        _, Rv, _, kv_val = data["val"]
+    if args.tower or args.path_head:
+        torch.manual_seed(0)
+        start = initial_tower(engine) if args.tower else initial_path_head(engine)
+        every = {split: np.arange(len(d[1])) for split, d in data.items()}
+        initial = {split: all_logits(start, head.float(), d[3], every[split]) for split, d in data.items()}
+        _, Rv, _, val_logits = data["val"]
         train = (feats, targets(vocab, states, R), np.flatnonzero(keep))
-        val = (kv_val, Rv, np.flatnonzero(informative(Rv)))
-        tower, w, report["tower"] = fit_tower(engine, train, val, agreement, args.tau, args.steps, args.lr, args.batch)
-        tower = tower.to(head.dtype).float()  # as the checkpoint will hold it
+        val = (val_logits, Rv, np.flatnonzero(informative(Rv)))
+        module, w, report["fitted"] = fit_early_stopped(
+            engine, copy.deepcopy(start), train, val, agreement, args.tau, args.steps, args.lr, args.batch
+        )
+        module = module.to(head.dtype).float()  # as the checkpoint will hold it
         w = w.to(head.dtype).float()
-        logits = {split: tower_states(inp, tower, kv) @ w.T for split, (_, _, _, kv) in data.items()}
+        logits = {split: all_logits(module, w, d[3], every[split]) for split, d in data.items()}
     else:
         basis = decision_basis(cfg.n_lateral, cfg.n_longitudinal, args.basis) if args.basis else None
         w = fit_head(feats[keep], targets(vocab, states, R)[keep], head, args.tau, args.steps, args.lr, basis)
@@ -308,7 +332,9 @@ def fit(args) -> None:
     with torch.no_grad():
         model.decision_head.weight.copy_(w.to(head.dtype))
     if args.tower:
-        model.decision_tower = tower.to(device=head.device, dtype=head.dtype)
+        model.decision_tower = module.to(device=head.device, dtype=head.dtype)
+    elif args.path_head:
+        model.path_head = module.to(device=head.device, dtype=head.dtype)
     model.cfg = cfg
     card = {**engine.card, "decision_head": report}
     save_checkpoint(model, args.out, dtype=torch.bfloat16, card=card)
@@ -342,7 +368,8 @@ def main(argv: list[str] | None = None) -> None:
     ft.add_argument("--lr", type=float, default=3e-3)
     ft.add_argument("--basis", type=int, default=10, help="basis centres per axis (decision_basis); 0: free")
     ft.add_argument("--tower", action="store_true", help="fit a decision tower with the head (training.decision_tower)")
-    ft.add_argument("--batch", type=int, default=128, help="states per step of the tower's fit")
+    ft.add_argument("--path-head", action="store_true", help="fit the head's path term (model_core.path_head)")
+    ft.add_argument("--batch", type=int, default=128, help="states per step of a tower's or path term's fit")
     ft.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="processes that score")
     ft.add_argument("--out", required=True)
     args = ap.parse_args(argv)

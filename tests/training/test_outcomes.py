@@ -81,9 +81,10 @@ def test_every_replan_keeps_its_scene_and_the_privileged_future(recorded, engine
     assert H.shape == (4, engine.cfg.d_model) and H.dtype == torch.float32
 
 
-@pytest.mark.parametrize("tower", [False, True])
-def test_fit_writes_a_checkpoint_with_the_head_the_paths_and_the_tube(recorded, engine, tmp_path, tower):
-    """``fit``: the initial weights with the fitted head (and with ``--tower`` a decision tower);
+@pytest.mark.parametrize("extra", ["", "--tower", "--path-head"])
+def test_fit_writes_a_checkpoint_with_the_head_the_paths_and_the_tube(recorded, engine, tmp_path, extra):
+    """``fit``: the initial weights with the fitted head (with ``--tower`` a decision tower, with
+    ``--path-head`` the head's path term);
     its config serves the path set and the tube; the report gives the agreement before and after
     on both splits. The backbone and the action head are kept."""
     states, outcome = recorded
@@ -95,10 +96,11 @@ def test_fit_writes_a_checkpoint_with_the_head_the_paths_and_the_tube(recorded, 
     out = tmp_path / "run" / "checkpoint"
     outcomes.main(
         ["fit", "--init", str(tmp_path / "init"), "--states", str(tmp_path / "states"), "--steps", "50",
-         "--lr", "0.01", "--tube", "0.5", "--out", str(out)] + (["--tower", "--batch", "4"] if tower else [])
+         "--lr", "0.01", "--tube", "0.5", "--out", str(out)] + ([extra, "--batch", "4"] if extra else [])
     )  # fmt: skip
     fitted = load_checkpoint(out)
-    want = dataclasses.replace(engine.cfg, decision_paths="arcs-8m", decision_tube_mps2=0.5, decision_tower=tower)
+    want = dataclasses.replace(engine.cfg, decision_paths="arcs-8m", decision_tube_mps2=0.5)
+    want = dataclasses.replace(want, decision_tower=extra == "--tower", decision_path_head=extra == "--path-head")
     assert fitted.cfg == want
     assert not torch.equal(fitted.model.decision_head.weight, engine.model.decision_head.weight)
     for name in ("action_head.weight", "backbone.layers.0.attn.wqkv.weight"):  # kept, stored in bf16
@@ -107,7 +109,10 @@ def test_fit_writes_a_checkpoint_with_the_head_the_paths_and_the_tube(recorded, 
     report = fitted.card["decision_head"]
     assert report["train"]["states"] == 4 and 0 <= report["val"]["agreement"] <= 1
     assert report["train"]["agreement"] >= report["train"]["initial_agreement"]
-    if tower:
+    if extra:
+        assert report["fitted"]["history"][0][0] == 0 and len(report["fitted"]["history"]) == 2
+    if extra == "--tower":
         copied = fitted.model.decision_tower.layers[0].attn.wqkv.weight
         assert not torch.equal(copied, fitted.model.backbone.layers[0].attn.wqkv.weight)
-        assert report["tower"]["history"][0][0] == 0 and len(report["tower"]["history"]) == 2
+    if extra == "--path-head":
+        assert fitted.model.path_head.mlp[-1].weight.abs().sum() > 0  # no longer at zero

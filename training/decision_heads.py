@@ -1,0 +1,173 @@
+"""Decision heads fitted to every decision's outcome beyond the linear head (``outcomes fit``):
+a decision tower (``--tower``) or the head's path term (``--path-head``).
+
+The head alone on the backbone's frozen decision-query state does not generalise: it fits the
+training states (0.87) and agrees with the oracle on 0.65 of the validation states, with twice
+the states as well (``docs/experiments.md``).
+- The tower (``model_core.transformer.DecisionTower``) gives the decision query its own copy of
+  every block, reading the context's keys and values as the backbone computes them (computed
+  once per state, ``contexts``); a step runs one token through it per state.
+- The path term (``model_core.path_head.PathHead``) reads the current frame's token states at the
+  points of each decision's own path (computed once per state, ``path_features``).
+The backbone, its action tokens and the world model stay as they are. Both start where the
+initial model is (the tower as the backbone's copy, the path term at zero) and are fitted with
+the head's rows by Adam in batches of states; the validation states' agreement chooses the step
+(``fit_early_stopped``).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from model_core import WorldActionModel
+from model_core.decisions import DecisionVocabulary
+from model_core.inputs import context
+from model_core.layouts import Special
+from model_core.path_head import PathHead, path_points
+from model_core.policy import decision_hidden
+from model_core.transformer import ContextKV, DecisionTower, KVCache
+
+from .grpo_states import State
+from .train import soft_ce
+
+# a batch's logits from (the module being fitted, the head's rows, the rows of the states)
+Logits = Callable[[nn.Module, Tensor, np.ndarray], Tensor]
+
+
+def fit_early_stopped(
+    engine: WorldActionModel,
+    module: nn.Module,
+    train: tuple[Logits, np.ndarray, np.ndarray],
+    val: tuple[Logits, np.ndarray, np.ndarray],
+    agreement: Callable[[Tensor, np.ndarray], float],
+    tau: float,
+    steps: int,
+    lr: float,
+    batch: int = 128,
+    eval_every: int = 50,
+    seed: int = 0,
+    log=print,
+) -> tuple[nn.Module, Tensor, dict]:
+    """``module`` and the head's rows (decisions, d, from the engine's head) fitted to
+    softmax(targets / tau) of the training rows (``train`` = (their logits, the targets of every
+    state, the rows to fit)) by Adam on the cross-entropy, ``batch`` states a step; every
+    ``eval_every`` steps the agreement of the validation rows (``val`` = (their logits, the
+    outcomes R of every state, the rows to judge)) is measured, and the best step's module and
+    head are returned with the history."""
+    logits, targets, rows = train
+    target = torch.softmax(torch.from_numpy(targets[rows] / tau), -1).float()
+    head = engine.model.decision_head.weight.detach().float().cpu().clone().requires_grad_(True)
+    opt = torch.optim.Adam([*module.parameters(), head], lr=lr)
+    g = torch.Generator().manual_seed(seed)
+
+    def val_agreement() -> float:
+        return agreement(all_logits(module, head.detach(), val[0], val[2]), val[1][val[2]])
+
+    best = (val_agreement(), 0, copy.deepcopy(module.state_dict()), head.detach().clone())
+    history = [(0, None, best[0])]
+    log(f"step 0: validation agreement {best[0]:.3f}")
+    for step in range(1, steps + 1):
+        j = torch.randint(0, len(rows), (batch,), generator=g).numpy()
+        loss = soft_ce(logits(module, head, rows[j]), target[j])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % eval_every == 0 or step == steps:
+            a = val_agreement()
+            history.append((step, loss.item(), a))
+            log(f"step {step}: cross-entropy {loss.item():.4f}, validation agreement {a:.3f}")
+            if a > best[0]:
+                best = (a, step, copy.deepcopy(module.state_dict()), head.detach().clone())
+    module.load_state_dict(best[2])
+    return module.eval(), best[3], {"best_step": best[1], "history": history}
+
+
+# ----------------------------------------------------------------------------- the tower
+def contexts(engine: WorldActionModel, states: list[State], batch: int = 32) -> Tensor:
+    """Every state's context keys and values before the decision query, as the backbone computes
+    them: (states, layers, 2 (k, v), kv heads, positions, head_dim), bf16 (the tower's input)."""
+    L, cfg = engine.policy_layout, engine.cfg
+    q = L.starts["decision_query"]
+    out = torch.empty((len(states), cfg.n_layers, 2, cfg.n_kv_heads, q, cfg.head_dim), dtype=torch.bfloat16)
+    with torch.inference_mode():
+        for k in range(0, len(states), batch):
+            ctx = context(engine, [s.scene for s in states[k : k + batch]])
+            cache = decision_hidden(engine, L, ctx, use_cache=True)[1]
+            for i in range(cfg.n_layers):
+                out[k : k + batch, i, 0] = cache.k[i][:, :, :q].cpu()
+                out[k : k + batch, i, 1] = cache.v[i][:, :, :q].cpu()
+    return out
+
+
+class TowerInput:
+    """What the tower sees of a batch of states: the decision query's embedding, its rotary
+    tables and the states' context keys and values (``contexts``)."""
+
+    def __init__(self, engine: WorldActionModel) -> None:
+        L = engine.policy_layout
+        self.q = L.starts["decision_query"]
+        with torch.no_grad():
+            self.x = engine.special(1, Special.DECISION_QUERY).float().cpu()
+            pos = L.positions()[:, self.q : self.q + 1]
+            self.cos, self.sin = engine.model.backbone.rotary(pos.to(engine.device), torch.float32)
+            self.cos, self.sin = self.cos.cpu(), self.sin.cpu()
+
+    def hidden(self, tower: DecisionTower, kv: Tensor) -> Tensor:
+        """The tower's state at the decision query for contexts ``kv`` (B, layers, 2, ...): (B, d)."""
+        kv = kv.float()
+        cache = KVCache([kv[:, i, 0] for i in range(kv.shape[1])], [kv[:, i, 1] for i in range(kv.shape[1])], self.q)
+        x = self.x.expand(kv.shape[0], 1, -1)
+        return tower(x, self.cos, self.sin, ContextKV(cache, self.q))[:, -1]
+
+
+def initial_tower(engine: WorldActionModel) -> DecisionTower:
+    """The tower a fit starts from, fp32 on the CPU: the model's own, or the backbone's copy."""
+    start = engine.model.decision_tower or DecisionTower(engine.cfg).from_backbone(engine.model.backbone)
+    return copy.deepcopy(start).float().cpu()
+
+
+def tower_logits(engine: WorldActionModel, kv: Tensor) -> Logits:
+    """The decisions' logits of the states ``rows`` of the contexts ``kv`` (``contexts``)."""
+    inp = TowerInput(engine)
+    return lambda tower, head, rows: inp.hidden(tower, kv[rows]) @ head.T
+
+
+# ----------------------------------------------------------------------------- the path term
+def path_features(
+    engine: WorldActionModel, vocab: DecisionVocabulary, states: list[State], batch: int = 32
+) -> tuple[Tensor, Tensor, Tensor]:
+    """(the decision query's states (N, d), the current frames' token states (N, gh, gw, d), every
+    decision's path points under ``vocab`` (N, decisions, P, 2)), fp32."""
+    H, frames = [], []
+    with torch.inference_mode():
+        for k in range(0, len(states), batch):
+            ctx = context(engine, [s.scene for s in states[k : k + batch]])
+            _, _, h, frame = decision_hidden(engine, engine.policy_layout, ctx, use_cache=False)
+            H.append(h.float().cpu())
+            frames.append(frame.float().cpu())
+    speeds = [float(np.hypot(*s.scene.velocity)) for s in states]
+    return torch.cat(H), torch.cat(frames), path_points(vocab, speeds)
+
+
+def initial_path_head(engine: WorldActionModel) -> PathHead:
+    """The path term a fit starts from, fp32 on the CPU: the model's own, or one at zero."""
+    if engine.model.path_head is not None:
+        return copy.deepcopy(engine.model.path_head).float().cpu()
+    return PathHead(engine.cfg).reset_output()
+
+
+def path_logits(features: tuple[Tensor, Tensor, Tensor]) -> Logits:
+    """The decisions' logits of the states ``rows`` of ``path_features``."""
+    H, frames, points = features
+    return lambda term, head, rows: H[rows] @ head.T + term(frames[rows], points[rows])
+
+
+def all_logits(module: nn.Module, head: Tensor, logits: Logits, rows: np.ndarray) -> Tensor:
+    """The logits (rows, decisions) of the states ``rows`` under ``module`` and ``head``, in batches."""
+    with torch.no_grad():
+        return torch.cat([logits(module, head, r) for r in np.array_split(rows, max(1, len(rows) // 256))])
