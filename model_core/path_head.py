@@ -5,11 +5,13 @@ A decision's outcome is a matter of geometry: whether its path runs into a car o
 in the next 4 s. An oracle that knows only the cars' current positions and velocities and the
 road, and scores every decision with the project's scorer, agrees with the privileged oracle on
 0.96 of the validation states (``docs/experiments.md``); a linear head on the decision query's
-state agrees on 0.65 whatever the data. This head puts the geometry in: the backbone's states of
-the current frame's visual tokens (a bird's-eye grid in metres around the ego) are read at the
-points each decision's path reaches every 0.5 s (bilinear, ``F.grid_sample``), each point with
-the embedding of its time (and of being out of sight); a small MLP scores each point and their
-sum is added to the decision head's logit. What it learns is local (a car here at 2 s, the
+state agrees on 0.65 whatever the data. This head puts the geometry in: the embeddings of the
+context frames' visual tokens (a bird's-eye grid in metres around the ego; the three frames of a
+cell side by side, so that motion shows) are read at the points each decision's path reaches
+every 0.5 s (bilinear, ``F.grid_sample``), each point with the embedding of its time (and of
+being out of sight); a small MLP scores each point and their sum is added to the decision head's
+logit. The token embeddings, not the backbone's last states: at the context's positions those
+are trained by nothing (only the keys and values before them are read). What it learns is local (a car here at 2 s, the
 road's edge there) and shared by every decision and every place, so it learns from few episodes.
 The last layer starts at zero: an added head serves the decisions of the model it was added to.
 """
@@ -31,7 +33,7 @@ class PathHead(nn.Module):
     def __init__(self, cfg: ModelConfig, width: int = PATH_HEAD_WIDTH) -> None:
         super().__init__()
         self.cfg = cfg
-        self.proj = nn.Linear(cfg.d_model, width)
+        self.proj = nn.Linear(cfg.n_context_frames * cfg.d_model, width)
         self.time = nn.Parameter(torch.zeros(len(PATH_POINT_STEPS), width))
         self.unseen = nn.Parameter(torch.zeros(width))  # a point outside the frame
         self.mlp = nn.Sequential(nn.Linear(width, width), nn.SiLU(), nn.Linear(width, 1))
@@ -52,7 +54,7 @@ class PathHead(nn.Module):
         return torch.stack([2 * col / cfg.image_width - 1, 2 * row / cfg.image_height - 1], -1)
 
     def forward(self, frame: Tensor, points: Tensor) -> Tensor:
-        """frame: (B, gh, gw, d) the current frame's token states; points: (B, N, P, 2) each
+        """frame: (B, gh, gw, F * d) the context frames' tokens (``frame_grid``); points: (B, N, P, 2) each
         decision's path at ``PATH_POINT_STEPS``: (B, N) the term added to the decisions' logits."""
         f = self.proj(frame.to(self.proj.weight.dtype)).permute(0, 3, 1, 2)  # (B, width, gh, gw)
         g = self.grid(points.to(f.dtype))
@@ -71,9 +73,11 @@ def path_points(decisions, speeds: list[float]) -> Tensor:
     )
 
 
-def current_frame(cfg: ModelConfig, h: Tensor, start: int) -> Tensor:
-    """The current (last context) frame's token states (B, gh, gw, d) of hidden states ``h`` whose
-    frames segment starts at ``start``."""
+def frame_grid(cfg: ModelConfig, x: Tensor, start: int) -> Tensor:
+    """The context frames' token embeddings on their grid, the frames of a cell side by side
+    (oldest first): (B, gh, gw, n_context_frames * d), of embeddings ``x`` whose frames segment
+    starts at ``start``."""
     gh, gw = cfg.grid_hw
-    first = start + (cfg.n_context_frames - 1) * cfg.tokens_per_frame
-    return h[:, first : first + cfg.tokens_per_frame].reshape(h.shape[0], gh, gw, h.shape[-1])
+    F_, n = cfg.n_context_frames, cfg.tokens_per_frame
+    grid = x[:, start : start + F_ * n].reshape(x.shape[0], F_, gh, gw, x.shape[-1])
+    return grid.permute(0, 2, 3, 1, 4).reshape(x.shape[0], gh, gw, F_ * x.shape[-1])

@@ -17,7 +17,7 @@ from .calls import Cancelled, PlanOptions, PlanResult, PlanSample, Scene, per_re
 from .editing import edit, edit_groups
 from .inputs import Context
 from .layouts import Kind, Layout, Special
-from .path_head import current_frame, path_points
+from .path_head import frame_grid, path_points
 from .runtime import generator
 from .transformer import ContextKV, KVCache
 
@@ -40,7 +40,7 @@ def decision_hidden(
     eng, L: Layout, ctx: Context, use_cache: bool = True
 ) -> tuple[Tensor, KVCache | None, Tensor, Tensor]:
     """``decision_prefix`` before the head: (prefix embeddings, KV cache or None, the decision
-    query's hidden state (B, d), the current frame's token states (B, gh, gw, d))."""
+    query's hidden state (B, d), the context frames' token embeddings on their grid (``frame_grid``))."""
     B = ctx.nav.shape[0]
     x_ctx = torch.cat([eng.segment_embeds(L, ctx), eng.special(B, Special.DECISION_QUERY)], dim=1)
     tower = eng.model.decision_tower is not None
@@ -49,7 +49,7 @@ def decision_hidden(
         cache, h = eng.prefill(L, x_ctx, "decision_query")
     else:
         h = eng.run(L, x_ctx, "task", "decision_query", None)
-    frame = current_frame(eng.cfg, h, L.starts["frames"])
+    frame = frame_grid(eng.cfg, x_ctx, L.starts["frames"])
     query = h[:, -1]
     if tower:
         q = L.starts["decision_query"]

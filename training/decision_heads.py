@@ -141,15 +141,16 @@ def tower_logits(engine: WorldActionModel, kv: Tensor) -> Logits:
 def path_features(
     engine: WorldActionModel, vocab: DecisionVocabulary, states: list[State], batch: int = 32
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """(the decision query's states (N, d), the current frames' token states (N, gh, gw, d), every
-    decision's path points under ``vocab`` (N, decisions, P, 2)), fp32."""
+    """(the decision query's states (N, d), the context frames' token embeddings on their grid
+    (N, gh, gw, F * d, ``path_head.frame_grid``), bf16, every decision's path points under
+    ``vocab`` (N, decisions, P, 2)), fp32 but where said."""
     H, frames = [], []
     with torch.inference_mode():
         for k in range(0, len(states), batch):
             ctx = context(engine, [s.scene for s in states[k : k + batch]])
             _, _, h, frame = decision_hidden(engine, engine.policy_layout, ctx, use_cache=False)
             H.append(h.float().cpu())
-            frames.append(frame.float().cpu())
+            frames.append(frame.to(torch.bfloat16).cpu())
     speeds = [float(np.hypot(*s.scene.velocity)) for s in states]
     return torch.cat(H), torch.cat(frames), path_points(vocab, speeds)
 

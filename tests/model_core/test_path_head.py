@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from model_core import PlanOptions, WorldActionModel, build_model
-from model_core.path_head import PATH_POINT_STEPS, PathHead, current_frame, path_points
+from model_core.path_head import PATH_POINT_STEPS, PathHead, frame_grid, path_points
 from tests.conftest import make_scene
 
 
@@ -24,7 +24,7 @@ def test_the_term_reads_the_frame_where_the_path_goes(test_cfg):
     r, c = gh - 1, gw - 1  # a cell away from the ego's: its centre in metres
     cx = ((c + 0.5) * cfg.patch_size - col) / cfg.camera_px_per_m
     cy = (row - (r + 0.5) * cfg.patch_size) / cfg.camera_px_per_m
-    frame = torch.zeros(1, gh, gw, cfg.d_model)
+    frame = torch.zeros(1, gh, gw, cfg.n_context_frames * cfg.d_model)
     frame[0, r, c] = 1.0
     with torch.no_grad():
         head.proj.weight.zero_()
@@ -77,17 +77,18 @@ def test_a_model_with_a_term_at_zero_serves_the_same_decisions(test_cfg):
     assert np.allclose([p for _, p in alone.decision_topk], [p for _, p in a[2].decision_topk], rtol=1e-5)
 
 
-def test_path_points_and_the_current_frame(test_cfg, engine):
-    """Every decision's path at each row's speed, at 0.5 s steps; the current frame is the last
-    context frame's tokens on their grid."""
+def test_path_points_and_the_frame_grid(test_cfg, engine):
+    """Every decision's path at each row's speed, at 0.5 s steps; the frame grid holds each
+    cell's token embeddings of the context frames side by side, oldest first."""
     pts = path_points(engine.decisions, [0.0, 10.0])
     assert pts.shape == (2, test_cfg.n_decisions, len(PATH_POINT_STEPS), 2)
     for k, v in enumerate([0.0, 10.0]):
         want = engine.decisions.trajectories(v)[:, [int(round(t / test_cfg.action_dt)) - 1 for t in (0.5, 4.0)], :2]
         assert np.allclose(pts[k][:, [0, -1]].numpy(), want, atol=1e-5)
     gh, gw = test_cfg.grid_hw
-    h = torch.arange(100 + test_cfg.n_context_frames * test_cfg.tokens_per_frame, dtype=torch.float)[None, :, None]
-    f = current_frame(test_cfg, h, 100)
-    assert f.shape == (1, gh, gw, 1)
-    assert f[0, 0, 0, 0] == 100 + (test_cfg.n_context_frames - 1) * test_cfg.tokens_per_frame
-    assert f[0, 0, 1, 0] == f[0, 0, 0, 0] + 1 and f[0, 1, 0, 0] == f[0, 0, 0, 0] + gw
+    F, n = test_cfg.n_context_frames, test_cfg.tokens_per_frame
+    x = torch.arange(100 + F * n, dtype=torch.float)[None, :, None].expand(1, -1, 2)  # d = 2: a position's index twice
+    g = frame_grid(test_cfg, x, 100)
+    assert g.shape == (1, gh, gw, F * 2)
+    assert g[0, 0, 0].tolist() == [100, 100, 100 + n, 100 + n, 100 + 2 * n, 100 + 2 * n]
+    assert g[0, 0, 1, 0] == 101 and g[0, 1, 0, 0] == 100 + gw
