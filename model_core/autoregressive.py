@@ -1,5 +1,6 @@
 """The paper's autoregressive latency baseline: the same model decoding its 40 action tokens one
-at a time under a causal action mask, with or without a KV cache."""
+at a time under a causal action mask, with or without a KV cache; with a decision tube
+(``ModelConfig.decision_tube_mps2``) each token stays within it, as in ``policy.plan``."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from . import inputs
 from .calls import Scene
 from .engine import WorldActionModel
 from .layouts import Kind
-from .policy import decision_prefix
+from .policy import decision_prefix, decision_tube
 
 
 def plan_autoregressive(engine: WorldActionModel, scenes: list[Scene], use_cache: bool = True) -> list[np.ndarray]:
@@ -26,30 +27,38 @@ def plan_autoregressive(engine: WorldActionModel, scenes: list[Scene], use_cache
         dec = dprobs.argmax(-1)
         x_dec = engine.model.embed(Kind.DECISION, dec[:, None])
         a0 = L.starts["actions"]
+        outside = None  # (B, 40, V) -inf outside each row's tube
+        if engine.cfg.decision_tube_mps2 is not None:
+            lo, hi = decision_tube(engine, ctx.velocity, dec.tolist())
+            allowed = engine.tokenizer.tube_mask(lo, hi).to(engine.device)
+            outside = torch.zeros(allowed.shape, device=engine.device).masked_fill_(allowed == 0, float("-inf"))
+
+        def in_tube(logits, t: int):
+            return logits if outside is None else logits + outside[:, t]
 
         class Cached:
             def first_logits(self):
                 hd = engine.run(L, x_dec, "decision", "decision", cache)
-                return engine.model.logits(engine.model.action_head, hd[:, -1])
+                return in_tube(engine.model.logits(engine.model.action_head, hd[:, -1]), 0)
 
             def next_logits(self, toks):
                 t = toks.shape[1] - 1
                 x = engine.model.embed(Kind.ACTION, toks[:, -1:])
                 pos = L.positions()[:, a0 + t : a0 + t + 1].to(engine.device)
                 hd = engine.model.hidden(x, pos, None, cache, a0 + t)
-                return engine.model.logits(engine.model.action_head, hd[:, -1])
+                return in_tube(engine.model.logits(engine.model.action_head, hd[:, -1]), t + 1)
 
         class Uncached:
             def first_logits(self):
                 hd = engine.run(L, torch.cat([x_ctx, x_dec], 1), "task", "decision", None)
-                return engine.model.logits(engine.model.action_head, hd[:, -1])
+                return in_tube(engine.model.logits(engine.model.action_head, hd[:, -1]), 0)
 
             def next_logits(self, toks):
                 x = torch.cat([x_ctx, x_dec, engine.model.embed(Kind.ACTION, toks)], 1)
                 end = a0 + toks.shape[1]
                 mask = L.mask()[:end, :end].to(engine.device)
                 hd = engine.model.hidden(x, L.positions()[:, :end].to(engine.device), mask)
-                return engine.model.logits(engine.model.action_head, hd[:, -1])
+                return in_tube(engine.model.logits(engine.model.action_head, hd[:, -1]), toks.shape[1])
 
         tokens, probs = decode_autoregressive(Cached() if use_cache else Uncached(), engine.cfg.n_action_tokens)
         acc = engine.tokenizer.expectation(probs.cpu())

@@ -363,3 +363,21 @@ def test_a_decision_tower_reads_the_context_and_leaves_the_actions_alone(test_cf
     assert [k for k, _ in alone.decision_topk] == [k for k, _ in a[1].decision_topk]
     assert np.allclose([p for _, p in alone.decision_topk], [p for _, p in a[1].decision_topk], rtol=1e-5)
     assert np.array_equal(alone.samples[0].action_tokens, a[1].samples[0].action_tokens)
+
+
+def test_the_autoregressive_baseline_keeps_to_the_decision_tube(test_cfg):
+    """``plan_autoregressive`` under a tube of 0 m/s^2 (the nearest prototype of each step's
+    control): its plan is its argmax decision's own controls integrated, within the grid's
+    rounding, cached or not."""
+    cfg = dataclasses.replace(test_cfg, decision_tube_mps2=0.0)
+    eng = WorldActionModel(build_model(cfg, seed=1))
+    scenes = [make_scene(cfg, k, speed=9.0 + k) for k in range(2)]
+    tok = eng.tokenizer
+    for use_cache in (True, False):
+        poses = plan_autoregressive(eng, scenes, use_cache=use_cache)
+        for scene, p, r in zip(scenes, poses, eng.plan(scenes), strict=True):
+            d, v = r.decision_topk[0][0], float(scene.velocity[0])
+            controls = torch.from_numpy(eng.decisions.accelerations(v)[d]).clamp(-tok.accel_max, tok.accel_max)
+            want = tok.integrate(controls[None].double(), torch.tensor([[v, 0.0]], dtype=torch.float64))[0]
+            rounding = 0.5 * (tok.step / 2) * cfg.horizon_s**2  # half a grid step of acceleration, 4 s long
+            assert np.abs(p[-1, :2] - want[-1, :2].numpy()).max() < rounding + 0.05
