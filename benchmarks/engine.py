@@ -129,22 +129,29 @@ def bench_preset(name: str, dtype: torch.dtype, repeats: int, batches=(1, 8, 32)
     return out
 
 
-def bench_tube(dtype: torch.dtype, repeats: int, tube: float = 0.3) -> dict:
-    """A 3-round plan at batch 1 and 8 with and without a decision tube (``decision_tube_mps2``),
-    the same weights, timed in turn (ABAB...) so that drift falls on both."""
+def bench_decision_heads(dtype: torch.dtype, repeats: int, tube: float = 0.3) -> dict:
+    """A 3-round plan at batch 1 and 8: the paper's (no tube), with a decision tube
+    (``decision_tube_mps2``), and with the tube and the decision head's path term
+    (``decision_path_head``), the same weights otherwise, timed in turn (ABC ABC ...) so that
+    drift falls on all."""
     cfg = ModelConfig.from_name("tiny")
-    free = WorldActionModel(build_model(cfg, dtype=dtype))
-    held = WorldActionModel(build_model(dataclasses.replace(cfg, decision_tube_mps2=tube), dtype=dtype))
+    variants = {
+        "no_tube_ms": cfg,
+        "tube_ms": dataclasses.replace(cfg, decision_tube_mps2=tube),
+        "tube_path_ms": dataclasses.replace(cfg, decision_tube_mps2=tube, decision_path_head=True),
+    }
+    engines = {k: WorldActionModel(build_model(c, dtype=dtype)) for k, c in variants.items()}
     opt = PlanOptions(rounds=3, scheduler="full_replace")
     out: dict = {"tube_mps2": tube}
     for b in (1, 8):
         batch = scenes(cfg, b, seed=b)
-        times: dict[str, list[float]] = {"no_tube_ms": [], "tube_ms": []}
+        times: dict[str, list[float]] = {k: [] for k in engines}
         for _ in range(repeats):
-            for key, eng in (("no_tube_ms", free), ("tube_ms", held)):
+            for key, eng in engines.items():
                 times[key].append(1e3 * median_time(lambda e=eng, bb=batch: e.plan(bb, opt), 1))
         row = {k: float(np.median(v)) for k, v in times.items()}
-        out[b] = {**row, "ratio": row["tube_ms"] / row["no_tube_ms"]}
+        base = row["no_tube_ms"]
+        out[b] = {**row, "ratio": row["tube_ms"] / base, "path_ratio": row["tube_path_ms"] / base}
     return out
 
 
@@ -278,12 +285,17 @@ def main() -> None:
     )
     tiny = bench_preset("tiny", dtype, args.repeats)
     result["tiny"] = tiny
-    result["tiny_decision_tube"] = tube = bench_tube(dtype, args.repeats)
+    result["tiny_decision_heads"] = heads = bench_decision_heads(dtype, args.repeats)
     print_table(
-        f"tiny: 3-round plan with the decision tube ({tube['tube_mps2']} m/s^2) and without, ms",
-        ["batch", "no tube", "tube", "ratio"],
-        [[b, f"{tube[b]['no_tube_ms']:.1f}", f"{tube[b]['tube_ms']:.1f}", f"{tube[b]['ratio']:.2f}"] for b in (1, 8)],
-    )
+        f"tiny: 3-round plan without and with the decision tube ({heads['tube_mps2']} m/s^2), and with the tube"
+        " and the head's path term, ms",
+        ["batch", "no tube", "tube", "tube + path term", "ratios"],
+        [
+            [b, *(f"{heads[b][k]:.1f}" for k in ("no_tube_ms", "tube_ms", "tube_path_ms")),
+             f"{heads[b]['ratio']:.2f}, {heads[b]['path_ratio']:.2f}"]
+            for b in (1, 8)
+        ],
+    )  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         result["tiny"]["memory"] = bench_memory("tiny", Path(tmp), plan=True)
         if args.paper:

@@ -4,6 +4,8 @@
     python -m training.outcomes states --checkpoint checkpoints/default --out data/outcomes --split train --episodes 10
     python -m training.outcomes fit --init checkpoints/default --states data/outcomes --paths arcs-8m \\
         --tube 0.3 --out runs/outcomes/checkpoint
+    python -m training.outcomes fit --init runs/outcomes/checkpoint --states data/outcomes data/outcomes2 \\
+        --path-head --lr 1e-3 --steps 1200 --out runs/path/checkpoint
 
 States (``states``): a model drives episodes of a split (``sim.driver.drive``); at every replan
 the scene it is asked (frame tokens, ego motion, command) is kept with the scorer's view of the
@@ -26,8 +28,11 @@ The backbone is kept: the decision query's hidden state (``policy.decision_hidde
 once per state and only the head (d x decisions) is fitted, in seconds, from the initial model's
 own head; by default on a smooth basis over the decision grid (``decision_basis``: neighbouring
 decisions have neighbouring outcomes), which generalises to the validation states better than
-400 free rows (``docs/experiments.md``). Agreement (``agreement``): the share of states whose
-argmax decision scores within ``AGREEMENT_TOL`` of the best; reported on the validation split's states before and after.
+400 free rows (``docs/experiments.md``). With ``--path-head`` the head's path term
+(``model_core.path_head``: each decision scored by what lies on its own path in the frames) is
+fitted with it, with ``--tower`` a decision tower (``training.decision_heads``). Agreement
+(``agreement``): the share of states whose argmax decision scores within ``AGREEMENT_TOL`` of the
+best; reported on the validation split's states before and after.
 The checkpoint: the initial weights with the fitted head, its config naming the path set and
 the decision tube the plans are served with (``ModelConfig.decision_paths``, ``decision_tube_mps2``).
 """
