@@ -2,6 +2,7 @@
 bodies, with the answers and pictures of the committed default to compare against.
 
     python -m training.examples --logs data/logs --checkpoint checkpoints/default --out examples
+    python -m training.examples --answers-only   # a new default's answers to the same bodies
 
 Per example, from one test episode of its scenario: ``plan.json`` (the scene: its three camera
 frames as PNG, its ego motion and command), ``imagine.json`` (the scene and the log's own next
@@ -28,6 +29,7 @@ from service.images import encode_png
 from .logs import Episode, SceneRecord, episodes, scene_at
 from .sim.driver import resized
 
+ROUTES = ("plan", "imagine", "surprise")
 LATERAL_OFFSETS = [-4.0, -2.0, 2.0, 4.0]  # m: a lane (4 m in highway-env) and half of one each way
 
 
@@ -88,9 +90,21 @@ def requests(ep: Episode, rec: SceneRecord, cfg) -> dict[str, dict]:
 
 def write_example(engine, out: Path, ep: Episode, rec: SceneRecord, what: str) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    cfg = engine.describe()["config"]
     for route, raw in requests(ep, rec, engine.cfg).items():
         (out / f"{route}.json").write_text(json.dumps(raw))
+    write_answers(engine, out)
+    for k, f in enumerate(resized(ep.frames[rec.future_frames], engine.cfg)):
+        t = (k + 1) * engine.cfg.future_frame_interval_s
+        Image.fromarray(f).save(out / f"future-{t:g}s.png")
+    (out / "source.json").write_text(
+        json.dumps({"episode": rec.episode, "frame": rec.frame, "step": rec.step, "shows": what}, indent=1)
+    )
+
+
+def write_answers(engine, out: Path) -> None:
+    """An example's answers and pictures from its request bodies (``<route>.json``)."""
+    cfg = engine.describe()["config"]
+    for route in ROUTES:
         _, body = oneshot.read_body(str(out / f"{route}.json"), route)
         answer = oneshot.local_answer(engine, route, body)
         pic = oneshot.picture(route, answer, body, cfg, engine)
@@ -100,12 +114,6 @@ def write_example(engine, out: Path, ep: Episode, rec: SceneRecord, what: str) -
         else:
             pic.save(out / f"{route}.png")
         (out / f"{route}.answer.json").write_text(json.dumps(answer, indent=1))
-    for k, f in enumerate(resized(ep.frames[rec.future_frames], engine.cfg)):
-        t = (k + 1) * engine.cfg.future_frame_interval_s
-        Image.fromarray(f).save(out / f"future-{t:g}s.png")
-    (out / "source.json").write_text(
-        json.dumps({"episode": rec.episode, "frame": rec.frame, "step": rec.step, "shows": what}, indent=1)
-    )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -113,8 +121,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--logs", default="data/logs", help="log root whose test split to take the scenes from")
     ap.add_argument("--checkpoint", default="checkpoints/default")
     ap.add_argument("--out", default="examples")
+    ap.add_argument(
+        "--answers-only", action="store_true", help="the answers again from the examples' own bodies (no logs read)"
+    )
     args = ap.parse_args(argv)
     engine = load_checkpoint(args.checkpoint, dtype="fp32")
+    if args.answers_only:
+        for name in EXAMPLES:
+            write_answers(engine, Path(args.out) / name)
+            print(f"{name}: answered again")
+        return
     paths = episodes(args.logs, "test")
     for name, (scenario, what, key) in EXAMPLES.items():
         ep = Episode.load(next(p for p in paths if p.stem.startswith(scenario + "-")))
