@@ -17,6 +17,7 @@ import numpy as np
 from model_core.checkpoint import copy_with_card, read_config
 
 from . import recipe
+from .card_markdown import markdown
 from .train import export
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,6 +49,45 @@ def post_trained_card(run: Path, base: Path, commands: list[str]) -> dict:
         "name": own.get("name", base_card.get("name")),
         "post_training": {**own["post_training"], "init": str(base)},  # the same model, where it now lies
         "evaluation": card_evaluation(json.loads((run / "eval" / "report.json").read_text())),
+        "commands": [*base_card.get("commands", []), *commands],
+    }
+
+
+# the evaluation's sections that describe the policy's plans (a new decision head changes them);
+# the world model's (imagined frames, surprise) depend on the backbone alone
+POLICY_SECTIONS = ("open_loop", "schedulers", "lane_response", "braking", "curve_speed", "decisions")
+
+
+def decision_head_card(run: Path, base: Path, commands: list[str], oracle: list[Path]) -> dict:
+    """The card of ``run``'s checkpoint, its initial model ``base`` with a decision head fitted to
+    every decision's outcome (``training.outcomes fit``): the base's card (data, training, post-
+    training, commands first), the fit's report, the closed loop of ``run/eval-test`` beside the
+    base's other policies on the same episodes, the model's validation closed loop
+    (``run/eval-val``) beside the oracle's reports (``training.oracle``). The base's figures of
+    the policy's plans, which the new head changes, are left out; the world model's stay (its
+    weights are the base's)."""
+    base_card = read_config(base)[1]["card"]
+    own = read_config(run / "checkpoint")[1]["card"]
+    test = card_evaluation(json.loads((run / "eval-test" / "report.json").read_text()))["closed_loop"]["model"]
+    val = card_evaluation(json.loads((run / "eval-val" / "report.json").read_text()))["closed_loop"]["model"]
+    closed = dict(base_card["evaluation"]["closed_loop"])
+    if closed["model"]["seeds"] != test["seeds"]:
+        raise SystemExit(f"{run / 'eval-test'}: not the base card's closed-loop seeds {closed['model']['seeds']}")
+    evaluation = {k: v for k, v in base_card["evaluation"].items() if k not in POLICY_SECTIONS}
+    evaluation["closed_loop"] = {**closed, "model": test}
+    beside = {"model": val}
+    for path in oracle:
+        r = json.loads(path.read_text())
+        if r["seeds"] != val["seeds"]:
+            raise SystemExit(f"{path}: not the validation closed loop's seeds {val['seeds']}")
+        beside[f"oracle, {r['vocabulary']}"] = r["oracle"]
+        beside.setdefault("expert", r.get("expert"))
+    return {
+        **base_card,
+        "name": own.get("name", base_card.get("name")),
+        "decision_head": {**own["decision_head"], "init": str(base)},
+        "evaluation": evaluation,
+        "validation_closed_loop": {k: v for k, v in beside.items() if v},
         "commands": [*base_card.get("commands", []), *commands],
     }
 
@@ -155,201 +195,6 @@ def build_card(run: Path, logs: list[Path], commands: list[str]) -> dict:
     }
 
 
-INTENDED_USE = [
-    "Planning, imagining and counterfactual scoring in highway-env scenes like its training logs (the six "
-    "scenarios below, the bird's-eye camera of the README's input contract), through the service or the engine.",
-    "A working default for developing and load-testing the serving stack, and a baseline for research on "
-    "world-action models, post-training and schedulers.",
-]
-OUT_OF_SCOPE = [
-    "Any real vehicle, and any use where a plan's safety matters: it collides and leaves the road in "
-    "highway-env's closed loop far more often than the expert that made its logs (below).",
-    "Real camera images, other renderers or other camera geometries: it has only seen highway-env's render.",
-    "Traffic and roads unlike the logs': intersections, pedestrians, reversing, speeds above about 30 m/s.",
-]
-
-
-def _pct(x: float) -> str:
-    return f"{100 * x:.0f}%"
-
-
-def _bullets(text: str) -> list[str]:
-    """``describe_logs``' one sentence, split into bullets at its semicolons outside parentheses."""
-    parts, depth, start = [], 0, 0
-    for i, ch in enumerate(text):
-        depth += {"(": 1, ")": -1}.get(ch, 0)
-        if ch == ";" and depth == 0:
-            parts.append(text[start:i])
-            start = i + 1
-    return [f"- {p.strip()}" for p in [*parts, text[start:]]]
-
-
-def markdown(card: dict, config: dict | None = None, n_parameters: int | None = None) -> str:
-    """The model card in the usual form: details, intended and out-of-scope use, training data,
-    evaluation (rounded), limitations, how to load and reproduce; the exact commands last."""
-    ev = card.get("evaluation") or {}
-    lines = [f"# {card['name']}", ""]
-    lines += [
-        "Discrete-WAM, a discrete vision-action world-policy model for driving, trained on highway-env logs: "
-        "one decoder that plans (a decision token, then 40 action tokens edited in parallel), imagines future "
-        "camera frames for given actions, and scores how surprising counterfactual actions are.",
-        "",
-        "## Model details",
-        "",
-    ]
-    if config:
-        m = config
-        lines += [
-            f"- Decoder: Qwen3-style, {m['n_layers']} layers, width {m['d_model']}, {m['n_heads']} heads "
-            f"({m['n_kv_heads']} KV), interleaved MRoPE"
-            + (f"; {n_parameters / 1e6:.1f} M parameters with the VQ-VAE" if n_parameters else "")
-            + ".",
-            f"- Vision: a VQ-VAE, {m['codebook_size']} codes, {m['image_height'] // m['patch_size']}x"
-            f"{m['image_width'] // m['patch_size']} tokens per {m['image_width']}x{m['image_height']} frame; "
-            f"{m['n_context_frames']} context frames {m['context_frame_interval_s']:g} s apart; "
-            f"{m['n_future_frames']} imagined frames {m['future_frame_interval_s']:g} s apart.",
-            f"- Actions: {m['n_action_tokens']} tokens at {1 / m['action_dt']:g} Hz, each one of a "
-            f"{m['action_grid']}x{m['action_grid']} grid of accelerations within +-{m['accel_max']:g} m/s^2; "
-            f"decisions: {m['n_lateral']} lateral paths x {m['n_longitudinal']} speed profiles.",
-        ]
-    lines += [
-        "- Weights: bf16 safetensors, memory-mapped at load, the LoRA adapter of the last stage merged at load.",
-        "- Training: "
-        + ", ".join(f"{k} {v} steps" for k, v in card.get("training_steps", {}).items())
-        + f" ({sum(card.get('training_seconds', {}).values()) / 60:.0f} min on 2 CPU cores).",
-    ]
-    if card.get("post_training"):
-        pt = card["post_training"]
-        lines.append(
-            f"- Post-training: {pt['method'].upper()} (the paper's section 3.2), {pt['steps']} steps of "
-            f"{pt['states_per_step']} states x {pt['group']} plans from {pt['init']}."
-        )
-    lines += ["", "## Intended use", ""] + [f"- {x}" for x in INTENDED_USE]
-    lines += ["", "## Out of scope", ""] + [f"- {x}" for x in OUT_OF_SCOPE]
-    lines += ["", "## Training data", ""] + _bullets(card["data"])
-    lines += ["", "## Evaluation", ""]
-    if ev.get("open_loop"):
-        lines += [
-            f"Open loop on the test split ({ev.get('scenes', '?')} scenes; L2 in metres at 1-4 s, PDMS a "
-            "NAVSIM-style score against the logged future):",
-            "",
-            "| plans | L2 1 s | L2 2 s | L2 3 s | L2 4 s | PDMS |",
-            "|---|---|---|---|---|---|",
-        ]
-        for name, label in (("model", "model"), ("log", "the log itself"), ("constant_velocity", "constant velocity")):
-            r = ev["open_loop"][name]
-            lines.append(
-                f"| {label} | {r['l2_1s']:.2f} | {r['l2_2s']:.2f} | {r['l2_3s']:.2f} | {r['l2_4s']:.2f} | "
-                f"{r['pdms']:.3f} |"
-            )
-        if ev["open_loop"].get("by_scenario"):
-            lines += ["", "| scenario | scenes | PDMS model | log | constant velocity |", "|---|---|---|---|---|"]
-            for sc, r in ev["open_loop"]["by_scenario"].items():
-                lines.append(
-                    f"| {sc} | {r['scenes']} | {r['model_pdms']:.2f} | {r['log_pdms']:.2f} | "
-                    f"{r['constant_velocity_pdms']:.2f} |"
-                )
-    if ev.get("schedulers"):
-        lines += ["", "Schedulers (test scenes, mean L2 over 1-4 s):", ""]
-        lines += ["| scheduler | rounds | mean L2 m | PDMS |", "|---|---|---|---|"]
-        lines += [
-            f"| {r['scheduler']} | {r['rounds']} | {r['mean_l2']:.2f} | {r['pdms']:.3f} |" for r in ev["schedulers"]
-        ]
-    if ev.get("closed_loop"):
-        cl = ev["closed_loop"]
-        n = next(iter(cl.values()))["episodes"]
-        lines += [
-            "",
-            f"Closed loop ({n} episodes of 20 s on the test seeds; the policy replans every 0.5 s and the "
-            "project's controller follows each plan; off-road: off every lane):",
-            "",
-            "| policy | collisions | off-road | either | mean speed m/s |",
-            "|---|---|---|---|---|",
-        ]
-        for k, r in cl.items():
-            either = _pct(r["failure_rate"]) if "failure_rate" in r else "-"
-            lines.append(
-                f"| {k.replace('_', ' ')} | {_pct(r['collision_rate'])} | {_pct(r['offroad_rate'])} | {either} | "
-                f"{r['mean_speed']:.1f} |"
-            )
-        by = {k: r["by_scenario"] for k, r in cl.items() if "by_scenario" in r}
-        if by:
-            policies = list(by)
-            lines += [
-                "",
-                "By scenario, collisions / off-road:",
-                "",
-                "| scenario | " + " | ".join(k.replace("_", " ") for k in policies) + " |",
-                "|---|" + "---|" * len(policies),
-            ]
-            for sc in by[policies[0]]:
-                cells = [f"{_pct(by[k][sc]['collision_rate'])} / {_pct(by[k][sc]['offroad_rate'])}" for k in policies]
-                lines.append(f"| {sc} | " + " | ".join(cells) + " |")
-    probes = []
-    if w := ev.get("world_model"):
-        probes.append(
-            f"| imagined frames ({w['scenes']} scenes) | token accuracy {_pct(w['token_accuracy'])}, "
-            f"PSNR {w['psnr_db']:.1f} dB |"
-        )
-    if su := ev.get("surprise"):
-        probes.append(
-            f"| surprise against PDMS over lateral sweeps | Spearman {su['spearman_per_scene_mean']:.2f} "
-            f"per scene, {su['spearman_pooled']:.2f} pooled |"
-        )
-    if la := ev.get("lane_response"):
-        probes.append(
-            f"| lane response (plans from off-centre states) | slope {la['slope_y2']:.2f} "
-            "(1: back to the lane as the expert) |"
-        )
-    if br := ev.get("braking"):
-        probes.append(
-            f"| braking (scenes whose log brakes) | plans {br['model_accel']:.2f} m/s^2 where the log "
-            f"brakes {br['log_accel']:.2f} (slope {br['slope']:.2f}) |"
-        )
-    if cs := ev.get("curve_speed"):
-        probes.append(
-            f"| curve speed (ego speed at {_pct(cs['slower'])} in curves) | curvature ratio "
-            f"{cs['ratio']:.2f} (1: same path; {cs['ratio_same_sideways_acceleration']:.2f}: same sideways "
-            "acceleration) |"
-        )
-    if de := ev.get("decisions"):
-        probes.append(
-            f"| decision following ({de['scenes']} scenes x top-{de['top_d']} decisions forced, at 4 s) | plans "
-            f"spread {de['plan_spread_4s_m']:.1f} m where the decisions ask {de['reachable_spread_4s_m']:.1f} m "
-            f"within the grid (coarse {de['coarse_spread_4s_m']:.1f} m); following error "
-            f"{de['following_error_4s_m']:.1f} m; plan to its decision's coarse end point "
-            f"{de['to_own_coarse_4s_m']:.1f} m, to the argmax plan {de['to_argmax_plan_4s_m']:.1f} m; the argmax "
-            f"path braking {abs(de['braking_decision_accel']):.0f} m/s^2: plans {de['braking_plan_accel']:.2f} m/s^2 "
-            f"(served {de['served_plan_accel']:.2f}), {_pct(de['braking_plans_share'])} braking |"
-        )
-    if probes:
-        lines += ["", "World model, surprise and response probes:", "", "| probe | result |", "|---|---|", *probes]
-    if card.get("limitations"):
-        lines += ["", "## Limitations and failure modes", ""] + [f"- {x}" for x in card["limitations"]]
-    lines += [
-        "",
-        "## How to load",
-        "",
-        "    from model_core import PlanOptions, Scene, load_checkpoint",
-        '    engine = load_checkpoint("checkpoints/default")  # verifies every file\'s hash; bf16 on AMX CPUs',
-        "    plan = engine.plan([Scene(velocity=(12.0, 0.0), frame_tokens=tokens)], PlanOptions(rounds=3))[0]",
-        "",
-        "or serve it: `make serve` (the README's first command), `dwam serve --checkpoint DIR`.",
-        "",
-        "## Reproduce",
-        "",
-        "`make data train evaluate` runs the recipe from nothing on 2 CPU cores (about 3.5 h); the variants tried "
-        "and their figures are in `docs/experiments.md`. The commands this checkpoint was made with, as run:",
-        "",
-        "<details><summary>commands</summary>",
-        "",
-        *[f"    {c}" for c in card["commands"]],
-        "",
-        "</details>",
-    ]
-    return "\n".join(lines) + "\n"
-
-
 def render(checkpoint: Path, closed_loop: Path | None, limitations: Path | None) -> str:
     """The Markdown card of a saved checkpoint, from its config.json's card; ``closed_loop``: an
     evaluation report whose closed loop (more seeds) replaces the card's; ``limitations``: a JSON
@@ -383,12 +228,28 @@ def main(argv=None) -> None:
     ap.add_argument("--closed-loop", default=None, help="with --render: a report whose closed loop to show")
     ap.add_argument("--post-trained", default=None, help="a post-training run: its checkpoint and eval/report.json")
     ap.add_argument("--base", default=None, help="with --post-trained: its initial checkpoint, whose card it extends")
+    ap.add_argument(
+        "--decision-head", default=None, help="a decision-head run (outcomes fit): checkpoint, eval-val, eval-test"
+    )
+    ap.add_argument("--oracle", nargs="*", default=[], help="with --decision-head: training.oracle reports (val)")
     args = ap.parse_args(argv)
     if args.render:
         ck = Path(args.render)
         opt = lambda x: Path(x) if x else None  # noqa: E731
         (ck / "MODEL_CARD.md").write_text(render(ck, opt(args.closed_loop), opt(args.limitations)))
         print(f"wrote {ck / 'MODEL_CARD.md'}")
+        return
+    if args.decision_head:
+        if not args.base:
+            raise SystemExit("--decision-head needs --base (the initial checkpoint)")
+        run, out = Path(args.decision_head), Path(args.out)
+        commands = json.loads(Path(args.commands).read_text()) if args.commands else []
+        card = decision_head_card(run, Path(args.base), commands, [Path(p) for p in args.oracle])
+        if args.limitations:
+            card["limitations"] = json.loads(Path(args.limitations).read_text())
+        copy_with_card(run / "checkpoint", out, card)
+        (out / "MODEL_CARD.md").write_text(render(out, None, None))
+        print(f"wrote {out} and {out / 'MODEL_CARD.md'}")
         return
     if args.post_trained:
         if not args.base:

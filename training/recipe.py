@@ -5,7 +5,7 @@ the same file, so a variant is a file of its own, not a copy of a shell script.
 
     python -m training.recipe recipes/default.toml data train evaluate [--run runs/default]
     python -m training.recipe recipes/default.toml all --print      # the commands, not run
-    python -m training.recipe recipes/grpo.toml all   # the default: GRPO, its evaluation, its card
+    python -m training.recipe recipes/grpo.toml all   # GRPO (the previous default), its evaluation, its card
 
 Parts: ``data`` (``[[data]]``: a ``training.<module>`` command each), ``train`` (``[train]``: VQ-VAE,
 dataset over ``[train.sources]``, ``[[train.stages]]``), ``evaluate``, ``card``, ``grpo`` (``[grpo]``:

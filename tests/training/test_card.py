@@ -1,6 +1,6 @@
 """The model card's Markdown: every table the evaluation report holds."""
 
-from training.card import markdown
+from training.card_markdown import markdown
 
 
 def test_the_card_has_the_model_card_sections_and_rounded_tables():
