@@ -239,24 +239,17 @@ def main(argv=None) -> None:
         (ck / "MODEL_CARD.md").write_text(render(ck, opt(args.closed_loop), opt(args.limitations)))
         print(f"wrote {ck / 'MODEL_CARD.md'}")
         return
-    if args.decision_head:
+    if args.decision_head or args.post_trained:  # a card on top of its initial model's
         if not args.base:
-            raise SystemExit("--decision-head needs --base (the initial checkpoint)")
-        run, out = Path(args.decision_head), Path(args.out)
+            raise SystemExit(f"--{'decision-head' if args.decision_head else 'post-trained'} needs --base")
+        out, base = Path(args.out), Path(args.base)
         commands = json.loads(Path(args.commands).read_text()) if args.commands else []
-        card = decision_head_card(run, Path(args.base), commands, [Path(p) for p in args.oracle])
-        if args.limitations:
-            card["limitations"] = json.loads(Path(args.limitations).read_text())
-        copy_with_card(run / "checkpoint", out, card)
-        (out / "MODEL_CARD.md").write_text(render(out, None, None))
-        print(f"wrote {out} and {out / 'MODEL_CARD.md'}")
-        return
-    if args.post_trained:
-        if not args.base:
-            raise SystemExit("--post-trained needs --base (the initial checkpoint)")
-        run, out = Path(args.post_trained), Path(args.out)
-        commands = json.loads(Path(args.commands).read_text()) if args.commands else []
-        card = post_trained_card(run, Path(args.base), commands or recipe_commands(Path(args.recipe)))
+        if args.decision_head:
+            run = Path(args.decision_head)
+            card = decision_head_card(run, base, commands, [Path(p) for p in args.oracle])
+        else:
+            run = Path(args.post_trained)
+            card = post_trained_card(run, base, commands or recipe_commands(Path(args.recipe)))
         if args.limitations:
             card["limitations"] = json.loads(Path(args.limitations).read_text())
         copy_with_card(run / "checkpoint", out, card)
