@@ -82,11 +82,15 @@ def test_the_readmes_commands_run_against_a_server(default_server, user_dir):
         assert "model discrete-wam-tiny" in r.stdout or " seed 0: " in r.stdout, r.stdout
 
 
-def test_the_readmes_python_snippet(default_server, user_dir, monkeypatch):
+def test_the_readmes_python_snippet(default_server, user_dir, monkeypatch, capsys):
+    """The README's Python snippet runs against a real server and prints what it says: the plan's
+    pose at 4 s, (x, y, heading), ahead of the car."""
     block = README.split("From Python:")[1].split("## ")[0]
     code = "\n".join(line[4:] for line in block.splitlines() if line.startswith("    "))
     monkeypatch.chdir(user_dir)
-    exec(code.replace("http://127.0.0.1:8000", default_server.url), {})  # prints the last pose
+    exec(code.replace("http://127.0.0.1:8000", default_server.url), {})
+    pose = json.loads(capsys.readouterr().out.strip())
+    assert len(pose) == 3 and all(np.isfinite(pose)) and pose[0] > 10  # the merge scene drives at 20 m/s
 
 
 @pytest.mark.parametrize("name", EXAMPLES)

@@ -217,9 +217,9 @@ def test_trickled_body_gets_408(tight):
 def test_oversized_headers_get_431(tight):
     """Headers over max_header_bytes are refused with 431, even when they arrive in one piece."""
     r = httpx.get(tight.url + "/healthz", headers={"X-Padding": "a" * 8000})
-    assert r.status_code in (400, 431), r.status_code
+    assert r.status_code == 431, r.status_code
     r = httpx.get(tight.url + "/healthz", headers={"X-Padding": "a" * 3000, "X-More": "b" * 3000})
-    assert r.status_code in (400, 431) and r.status_code != 200
+    assert r.status_code == 431, r.status_code
     # a header block that has not ended by the limit: refused (JSON 431) without waiting for its end
     s = _connect(tight)
     s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Padding: " + b"a" * 3000)
