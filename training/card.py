@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model_core.checkpoint import copy_with_card, read_config
+from model_core.checkpoint import ADAPTER_WEIGHTS, copy_with_card, read_config
 
 from . import recipe
 from .card_markdown import markdown
@@ -212,7 +212,7 @@ def render(checkpoint: Path, closed_loop: Path | None, limitations: Path | None)
     with safe_open(checkpoint / "model.safetensors", "np") as f:
         for k in f.keys():
             n += int(np.prod(f.get_slice(k).get_shape()))
-    return markdown(card, raw["model"], n)
+    return markdown(card, raw["model"], n, adapter=(checkpoint / ADAPTER_WEIGHTS).is_file())
 
 
 def main(argv=None) -> None:

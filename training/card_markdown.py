@@ -32,7 +32,7 @@ def _bullets(text: str) -> list[str]:
     return [f"- {p.strip()}" for p in [*parts, text[start:]]]
 
 
-def markdown(card: dict, config: dict | None = None, n_parameters: int | None = None) -> str:
+def markdown(card: dict, config: dict | None = None, n_parameters: int | None = None, adapter: bool = True) -> str:
     """The model card in the usual form: details, intended and out-of-scope use, training data,
     evaluation (rounded), limitations, how to load and reproduce; the exact commands last."""
     ev = card.get("evaluation") or {}
@@ -61,7 +61,8 @@ def markdown(card: dict, config: dict | None = None, n_parameters: int | None = 
             f"decisions: {m['n_lateral']} lateral paths x {m['n_longitudinal']} speed profiles.",
         ]
     lines += [
-        "- Weights: bf16 safetensors, memory-mapped at load, the LoRA adapter of the last stage merged at load.",
+        "- Weights: bf16 safetensors, memory-mapped at load"
+        + (", the LoRA adapter of the last stage merged at load." if adapter else ", every stage's adapter merged in."),
         "- Training: "
         + ", ".join(f"{k} {v} steps" for k, v in card.get("training_steps", {}).items())
         + f" ({sum(card.get('training_seconds', {}).values()) / 60:.0f} min on 2 CPU cores).",
