@@ -79,7 +79,7 @@ class ModelConfig:
     # context's keys and values that the backbone computed; False: the backbone's own state
     decision_tower: bool = False
     # the decision head's path term (``path_head.PathHead``): each decision scored by what lies on
-    # its own path in the current frame, added to the head's logit
+    # its own path in the context frames, added to the head's logit
     decision_path_head: bool = False
     # factorised position heads (ego frame, metres)
     pos_x_range: tuple[float, float] = (-2.0, 65.0)

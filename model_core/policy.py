@@ -28,19 +28,17 @@ def decision_prefix(eng, L: Layout, ctx: Context, use_cache: bool = True) -> tup
     """The policy prefix [task, frames, ego, nav, decision query] of layout ``L`` and the decision
     head on it (with its path term where the model has one, ``path_head``): (prefix embeddings,
     its KV cache or None, p(D | C) (B, n_decisions) fp32)."""
-    x_ctx, cache, h, frame = decision_hidden(eng, L, ctx, use_cache)
+    x_ctx, cache, h = decision_hidden(eng, L, ctx, use_cache)
     logits = eng.model.logits(eng.model.decision_head, h)
     if eng.model.path_head is not None:
         points = path_points(eng.decisions, ctx.velocity.double().norm(dim=-1).tolist()).to(eng.device)
-        logits = logits + eng.model.path_head(frame, points)
+        logits = logits + eng.model.path_head(frame_grid(eng.cfg, x_ctx, L.starts["frames"]), points)
     return x_ctx, cache, torch.softmax(logits, dim=-1)
 
 
-def decision_hidden(
-    eng, L: Layout, ctx: Context, use_cache: bool = True
-) -> tuple[Tensor, KVCache | None, Tensor, Tensor]:
+def decision_hidden(eng, L: Layout, ctx: Context, use_cache: bool = True) -> tuple[Tensor, KVCache | None, Tensor]:
     """``decision_prefix`` before the head: (prefix embeddings, KV cache or None, the decision
-    query's hidden state (B, d), the context frames' token embeddings on their grid (``frame_grid``))."""
+    query's hidden state (B, d): the tower's where the model has one)."""
     B = ctx.nav.shape[0]
     x_ctx = torch.cat([eng.segment_embeds(L, ctx), eng.special(B, Special.DECISION_QUERY)], dim=1)
     tower = eng.model.decision_tower is not None
@@ -49,13 +47,12 @@ def decision_hidden(
         cache, h = eng.prefill(L, x_ctx, "decision_query")
     else:
         h = eng.run(L, x_ctx, "task", "decision_query", None)
-    frame = frame_grid(eng.cfg, x_ctx, L.starts["frames"])
     query = h[:, -1]
     if tower:
         q = L.starts["decision_query"]
         pos = L.positions()[:, q : x_ctx.shape[1]].to(eng.device)
         query = eng.model.tower_hidden(x_ctx[:, q:], pos, ContextKV(cache, q))[:, -1]
-    return x_ctx, cache if use_cache else None, query, frame
+    return x_ctx, cache if use_cache else None, query
 
 
 def plan(

@@ -7,8 +7,8 @@ the states as well (``docs/experiments.md``).
 - The tower (``model_core.transformer.DecisionTower``) gives the decision query its own copy of
   every block, reading the context's keys and values as the backbone computes them (computed
   once per state, ``contexts``); a step runs one token through it per state.
-- The path term (``model_core.path_head.PathHead``) reads the current frame's token states at the
-  points of each decision's own path (computed once per state, ``path_features``).
+- The path term (``model_core.path_head.PathHead``) reads the context frames' token embeddings at
+  the points of each decision's own path (computed once per state, ``path_features``).
 The backbone, its action tokens and the world model stay as they are. Both start where the
 initial model is (the tower as the backbone's copy, the path term at zero) and are fitted with
 the head's rows by Adam in batches of states; the validation states' agreement chooses the step
@@ -28,7 +28,7 @@ from model_core import WorldActionModel
 from model_core.decisions import DecisionVocabulary
 from model_core.inputs import context
 from model_core.layouts import Special
-from model_core.path_head import PathHead, path_points
+from model_core.path_head import PathHead, frame_grid, path_points
 from model_core.policy import decision_hidden
 from model_core.transformer import ContextKV, DecisionTower, KVCache
 
@@ -148,9 +148,9 @@ def path_features(
     with torch.inference_mode():
         for k in range(0, len(states), batch):
             ctx = context(engine, [s.scene for s in states[k : k + batch]])
-            _, _, h, frame = decision_hidden(engine, engine.policy_layout, ctx, use_cache=False)
+            x_ctx, _, h = decision_hidden(engine, engine.policy_layout, ctx, use_cache=False)
             H.append(h.float().cpu())
-            frames.append(frame.to(torch.bfloat16).cpu())
+            frames.append(frame_grid(engine.cfg, x_ctx, engine.policy_layout.starts["frames"]).to(torch.bfloat16).cpu())
     speeds = [float(np.hypot(*s.scene.velocity)) for s in states]
     return torch.cat(H), torch.cat(frames), path_points(vocab, speeds)
 
