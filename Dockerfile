@@ -6,7 +6,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
 RUN apt-get update && apt-get install -y --no-install-recommends make curl && rm -rf /var/lib/apt/lists/* \
     && useradd --create-home --uid 10001 dwam && install -d -o dwam -g dwam /app
 WORKDIR /app
-# .dockerignore keeps tests, training, experiments, benchmarks, docs and local runs out
+# .dockerignore keeps tests, training, benchmarks, docs and local runs out
 COPY --chown=dwam:dwam . /app
 USER dwam
 # --build-arg EXTRAS=ray: the image for Ray Serve and KubeRay (deploy/ray/rayservice.yaml)

@@ -11,7 +11,7 @@ TORCH_FLAGS ?= --extra-index-url $(TORCH_INDEX)
 SETUP_EXTRAS ?= [dev]
 CHECKPOINT ?= checkpoints/default
 
-.PHONY: setup setup-train test serve checkpoint bench bench-paper bench-service data train dagger grpo evaluate lint clean
+.PHONY: setup setup-train test serve checkpoint bench bench-paper bench-service data train dagger grpo default evaluate lint clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -68,11 +68,16 @@ dagger: setup-train
 	$(PY) -m training.train --run $(DRUN) --stage 3 --steps 300 3000 1500 --mix 0.4 0.2 0.1 0.1 0.2 --full-noise 0.5 --out $(DRUN)/checkpoint
 # post-training (paper 3.2): the stage-3 model (checkpoints/stage3) drives 10 training seeds per
 # scenario, forked every second (the GRPO states), then GRPO from it, the test split's evaluation
-# and the card into runs/grpo/card (recipes/grpo.toml; training/grpo.py): the previous default; the
-# default is that model with a decision head fitted by training.outcomes (its card's commands)
+# and the card into runs/grpo/card (recipes/grpo.toml; training/grpo.py)
 GRPO_RECIPE ?= recipes/grpo.toml
 grpo: setup-train
 	$(PY) -m training.recipe $(GRPO_RECIPE) all
+# the default checkpoint: that model's decision head fitted to every decision's outcome over three
+# rounds of driving, the validation oracle, both closed loops and the card into checkpoints/default
+# (recipes/decision-head.toml; training/outcomes.py)
+DEFAULT_RECIPE ?= recipes/decision-head.toml
+default: setup-train
+	$(PY) -m training.recipe $(DEFAULT_RECIPE) all
 evaluate: setup-train
 	$(PY) -m training.recipe $(RECIPE) evaluate --run $(RUN)
 

@@ -24,10 +24,22 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_RECIPE = ROOT / "recipes" / "default.toml"
 
 
+def _relative(path: Path) -> str:
+    return str(path.relative_to(ROOT) if path.is_absolute() else path)
+
+
 def recipe_commands(path: Path = DEFAULT_RECIPE) -> list[str]:
     """A recipe's commands, as ``make`` runs the whole of it (``recipe.whole``)."""
     r = recipe.load(path)
-    return recipe.commands(r, recipe.whole(r), path=str(path.relative_to(ROOT) if path.is_absolute() else path))
+    return recipe.commands(r, recipe.whole(r), path=_relative(path))
+
+
+def recipe_entry(path: Path) -> dict:
+    """What the card says of a recipe the checkpoint was made by: its file, its ``make`` target,
+    its description and where its card goes."""
+    r, name = recipe.load(path), _relative(path)
+    entry = {"recipe": name, "description": r.get("description", ""), "out": r.get("card", {}).get("out")}
+    return {**entry, "make": recipe.MAKE_TARGETS.get(name, f"python -m training.recipe {name} all")}
 
 
 def card_evaluation(report: dict | None) -> dict | None:
@@ -39,9 +51,10 @@ def card_evaluation(report: dict | None) -> dict | None:
     return {**report, "closed_loop": closed}
 
 
-def post_trained_card(run: Path, base: Path, commands: list[str]) -> dict:
+def post_trained_card(run: Path, base: Path, commands: list[str], made_by: dict) -> dict:
     """The card of ``run``'s post-trained checkpoint: its initial model's card (data, its training,
-    its commands first), the post-training's settings, and the evaluation of ``run/eval``."""
+    its commands and recipes first), the post-training's settings, and the evaluation of ``run/eval``;
+    ``made_by``: its recipe (``recipe_entry``)."""
     base_card = read_config(base)[1]["card"]
     own = read_config(run / "checkpoint")[1]["card"]
     return {
@@ -50,6 +63,7 @@ def post_trained_card(run: Path, base: Path, commands: list[str]) -> dict:
         "post_training": {**own["post_training"], "init": str(base)},  # the same model, where it now lies
         "evaluation": card_evaluation(json.loads((run / "eval" / "report.json").read_text())),
         "commands": [*base_card.get("commands", []), *commands],
+        "recipes": [*base_card.get("recipes", []), made_by],
     }
 
 
@@ -58,7 +72,7 @@ def post_trained_card(run: Path, base: Path, commands: list[str]) -> dict:
 POLICY_SECTIONS = ("open_loop", "schedulers", "lane_response", "braking", "curve_speed", "decisions")
 
 
-def decision_head_card(run: Path, base: Path, commands: list[str], oracle: list[Path]) -> dict:
+def decision_head_card(run: Path, base: Path, commands: list[str], made_by: dict, oracle: list[Path]) -> dict:
     """The card of ``run``'s checkpoint, its initial model ``base`` with a decision head fitted to
     every decision's outcome (``training.outcomes fit``): the base's card (data, training, post-
     training, commands first), the fit's report, the closed loop of ``run/eval-test`` beside the
@@ -89,6 +103,7 @@ def decision_head_card(run: Path, base: Path, commands: list[str], oracle: list[
         "evaluation": evaluation,
         "validation_closed_loop": {k: v for k, v in beside.items() if v},
         "commands": [*base_card.get("commands", []), *commands],
+        "recipes": [*base_card.get("recipes", []), made_by],
     }
 
 
@@ -177,7 +192,7 @@ def _seeds_and_scenarios(metas: list[dict]) -> str:
     return f"seeds {seeds[0]}-{seeds[-1]}, {', '.join(sorted({m['scenario'] for m in metas}))}"
 
 
-def build_card(run: Path, logs: list[Path], commands: list[str]) -> dict:
+def build_card(run: Path, logs: list[Path], commands: list[str], made_by: dict) -> dict:
     read = lambda name: json.loads((run / name).read_text()) if (run / name).exists() else None  # noqa: E731
     train = read("train_report.json") or {}
     return {
@@ -185,6 +200,7 @@ def build_card(run: Path, logs: list[Path], commands: list[str]) -> dict:
         "trained": True,
         "data": describe_logs(*logs),
         "commands": commands,
+        "recipes": [made_by],
         "seeds": {"collection": "episode seed", "training": 0},
         "training_seconds": {
             k: round(v["seconds"]) for k, v in train.items() if isinstance(v, dict) and "seconds" in v
@@ -221,7 +237,7 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="checkpoints/stage3")
     ap.add_argument("--logs", nargs="+", default=["data/logs"], help="the log roots the model was trained on")
     ap.add_argument("--preset", default="tiny")
-    ap.add_argument("--commands", default=None, help="JSON list of the commands as run (default: the recipe's)")
+    ap.add_argument("--commands", default=None, help="JSON list of the commands (default: the recipe's)")
     ap.add_argument("--recipe", default=str(DEFAULT_RECIPE), help="the recipe the model was made by")
     ap.add_argument("--limitations", default=None, help="JSON list of sentences: the card's limitations")
     ap.add_argument("--render", default=None, help="only write MODEL_CARD.md beside this saved checkpoint")
@@ -243,13 +259,14 @@ def main(argv=None) -> None:
         if not args.base:
             raise SystemExit(f"--{'decision-head' if args.decision_head else 'post-trained'} needs --base")
         out, base = Path(args.out), Path(args.base)
-        commands = json.loads(Path(args.commands).read_text()) if args.commands else []
+        commands = json.loads(Path(args.commands).read_text()) if args.commands else recipe_commands(Path(args.recipe))
+        made_by = recipe_entry(Path(args.recipe))
         if args.decision_head:
             run = Path(args.decision_head)
-            card = decision_head_card(run, base, commands, [Path(p) for p in args.oracle])
+            card = decision_head_card(run, base, commands, made_by, [Path(p) for p in args.oracle])
         else:
             run = Path(args.post_trained)
-            card = post_trained_card(run, base, commands or recipe_commands(Path(args.recipe)))
+            card = post_trained_card(run, base, commands, made_by)
         if args.limitations:
             card["limitations"] = json.loads(Path(args.limitations).read_text())
         copy_with_card(run / "checkpoint", out, card)
@@ -260,7 +277,7 @@ def main(argv=None) -> None:
 
     run = Path(args.run)
     commands = json.loads(Path(args.commands).read_text()) if args.commands else recipe_commands(Path(args.recipe))
-    card = build_card(run, [Path(x) for x in args.logs], commands)
+    card = build_card(run, [Path(x) for x in args.logs], commands, recipe_entry(Path(args.recipe)))
     if args.limitations:
         card["limitations"] = json.loads(Path(args.limitations).read_text())
     export(ModelConfig.from_name(args.preset), run, Path(args.out), card)

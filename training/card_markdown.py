@@ -34,7 +34,7 @@ def _bullets(text: str) -> list[str]:
 
 def markdown(card: dict, config: dict | None = None, n_parameters: int | None = None, adapter: bool = True) -> str:
     """The model card in the usual form: details, intended and out-of-scope use, training data,
-    evaluation (rounded), limitations, how to load and reproduce; the exact commands last."""
+    evaluation (rounded), limitations, how to load, and how to reproduce it (its recipes, in order)."""
     ev = card.get("evaluation") or {}
     lines = [f"# {card['name']}", ""]
     lines += [
@@ -215,13 +215,20 @@ def markdown(card: dict, config: dict | None = None, n_parameters: int | None = 
         "",
         "## Reproduce",
         "",
-        "`make data train evaluate` runs the recipe from nothing on 2 CPU cores (about 3.5 h); the variants tried "
-        "and their figures are in `docs/experiments.md`. The commands this checkpoint was made with, as run:",
+        "From nothing, on 2 CPU cores, in this order; each target runs its recipe "
+        "(`python -m training.recipe RECIPE all`, with `--print` its commands, which the card's `commands` "
+        "lists as well):",
         "",
-        "<details><summary>commands</summary>",
+        "| make | recipe | what it makes |",
+        "|---|---|---|",
+        *[
+            f"| `{r['make']}` | `{r['recipe']}` | {r['description']}"
+            + (f" (`{r['out']}`)" if r.get("out") else "")
+            + " |"
+            for r in card.get("recipes", [])
+        ],
         "",
-        *[f"    {c}" for c in card["commands"]],
-        "",
-        "</details>",
+        "The runs behind them, the variants tried and not adopted, and the commands as first run: "
+        "`docs/experiments.md`.",
     ]
     return "\n".join(lines) + "\n"

@@ -9,14 +9,13 @@ scorer's view of its next 4 s and the expert's path there; logged scenes (``--lo
 in. With ``--refresh-every`` the current policy drives new training seeds every so often and its
 forks replace the oldest states (on-policy; kept in the run directory for a resumed run).
 
-Sampling. Per state a group of G plans from the engine's own token-edit planner, candidates drawn
-at ``--temperature``, in both of the paper's ways (a share ``--argmax-share`` of the states each
-step): G plans under the most probable decision, or G plans whose decisions are drawn from the
-top-D (decision-level groups). The plan scored is the one its final action tokens integrate to.
-With ``--expert`` the expert's plan (its path as action tokens) takes the last place of each
-group: an off-policy candidate, scored and weighted like the others, so that a group in a curve
-holds a plan that follows it even where the policy samples none (its ratio is taken against the
-sampling policy's probability of those tokens, as for the others).
+Sampling. Per state a group of G plans from the engine's own token-edit planner, under the most
+probable decision, decoded as served (``--temperature`` 0: the plans differ by their initial
+noise). With ``--expert`` the expert's plan (its path as action tokens) takes the last place of
+each group: an off-policy candidate, scored and weighted like the others, so that a group in a
+curve holds a plan that follows it even where the policy samples none (its ratio is taken against
+the sampling policy's probability of those tokens, as for the others). The decision level is
+``training.outcomes``: every decision's outcome, exact, with no sampled group.
 
 Estimator. The action tokens' log-probabilities come from one forward pass over a corrupted
 input (``grpo_objective.estimator_inputs``): a causal suffix of uniform length replaced by noise,
@@ -24,35 +23,22 @@ and for a share ``--estimator-full`` of the rows every token, as d1 masks the wh
 as the planner's first round starts (a clean prefix teaches continuations the planner rarely asks).
 
 Reward. PDMS of each plan against its state's future (``scoring.score``: NC, DAC, TTC, EP,
-comfort), minus ``--penalty`` for each of a collision and leaving the drivable area. With
-``--simulate`` NC and DAC are the closed loop's own judges: the plan driven in a copy of the
-simulator at its state by the closed loop's controller, the other cars reacting, and the expert
-``--sim-after`` seconds on from where it ends (``sim.rollout``; the forks keep the snapshot). With
-``--sim-policy`` the plan's first ``--sim-follow`` seconds, then the policy itself driving on as in
-the closed loop (its own frames, a plan every 0.5 s): a plan judged by what the policy makes of it.
+comfort), minus ``--penalty`` for each of a collision and leaving the drivable area.
 
 Objective (the paper's equation; ``grpo_objective``): group-relative advantages; for actions and
 decision the clipped surrogate with rho = pi_theta / pi_old against the policy that sampled the
 group (the paper's equation writes pi_ref in the ratio; we clip against the sampling policy, as GRPO
 does, and keep the reference in the KL term), minus beta KL to the frozen initial (stage-3) model.
 
-Decisions chosen by what they lead to (``--decide``): each state planned under each of its top-D
-decisions as served (``grpo_sampling.decision_groups``), p(D | C) moved by the group-relative
-advantages over that enumerated group, with the KL to the reference.
-
-Candidates chosen by driving (``--screen-every``, ``grpo_screen``): the weights that failed least
-in closed loop on training seeds of their own, screened along the run, are exported.
-
-LoRA (rank 16; the heads and the decision embedding in full at ``--heads-lr`` times the rate),
+LoRA (rank 16; the heads and the decision embedding in full),
 bf16 autocast, AdamW, seeded, resumable (``<run>/grpo_state.pt``). Curves in ``<run>/grpo.jsonl``
-(reward, KL, clip fraction, held-out reward, screenings), plotted to ``<run>/grpo.png``.
+(reward, KL, clip fraction, held-out reward), plotted to ``<run>/grpo.png``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict
@@ -65,21 +51,19 @@ from torch import Tensor
 
 from model_core import PlanOptions, WorldActionModel, save_checkpoint
 from model_core.checkpoint import load_model
-from model_core.layouts import Special, policy_layout
+from model_core.layouts import policy_layout
 
 from .common import RunLog, cosine_lr, load_state, plot_curves, save_state, seed_everything
-from .grpo_config import GRPOConfig, config_arguments, config_of
+from .configs import GRPOConfig, add_flags, from_flags
 from .grpo_objective import (
     Batch,
-    decision_level_loss,
     estimator_inputs,
     group_advantages,
     grpo_loss,
     policy_logprobs,
     scene_tensors,
 )
-from .grpo_sampling import decision_groups, judged, plan_groups, rewards
-from .grpo_screen import Screen
+from .grpo_sampling import plan_groups, rewards
 from .grpo_states import Refreshes, State, fork_states, log_states, refresh_states
 from .train import (
     LORA_ALPHA,
@@ -87,7 +71,6 @@ from .train import (
     LORA_TARGETS,
     add_lora,
     add_lora_back,
-    context_payloads,
     policy_heads,
     remove_lora,
 )
@@ -98,7 +81,7 @@ class PostTrainer:
     """Holds the policy (LoRA on the initial weights), the frozen reference and the optimiser."""
 
     def __init__(self, init: str | Path, c: GRPOConfig, reward: Callable | None = None) -> None:
-        """``reward(states, poses (S, G, 40, 3)) -> (S, G)``; default: the run's judges (``judged``)."""
+        """``reward(states, poses (S, G, 40, 3)) -> (S, G)``; default: PDMS less the penalty (``rewards``)."""
         self.c = c
         seed_everything(c.seed)
         self.model, self.raw = load_model(init, dtype=torch.float32)
@@ -106,25 +89,13 @@ class PostTrainer:
         self.ref.requires_grad_(False)
         self.cfg = self.model.cfg
         self.wrapped = add_lora(self.model, c.seed)
-        heads = [m.weight for m in (self.model.decision_embed, *policy_heads(self.model))]
-        for p in heads:
-            p.requires_grad_(c.heads_lr > 0)
-        groups = [{"params": heads, "scale": c.heads_lr}] if c.heads_lr not in (0, 1) else []  # 1: in the adapters'
+        for m in (self.model.decision_embed, *policy_heads(self.model)):
+            m.weight.requires_grad_(True)
         self.params = [p for p in self.model.parameters() if p.requires_grad]
-        rest = [p for p in self.params if not any(p is f for g in groups for f in g["params"])]
-        groups = [{"params": rest, "scale": 1.0}, *groups]
-        self.opt = torch.optim.AdamW(groups, lr=c.lr, betas=(0.9, 0.95), weight_decay=0.0)
+        self.opt = torch.optim.AdamW(self.params, lr=c.lr, betas=(0.9, 0.95), weight_decay=0.0)
         self.layout = policy_layout(self.cfg)
         self.engine = WorldActionModel(self.model)  # samples with the current weights
-        # the reward's judges and the held-out failure's: the scorer, or the simulator after each plan
-        self.judge = partial(
-            judged,
-            penalty=c.penalty,
-            simulate=c.sim_after if c.simulate else None,
-            policy=self.engine if c.sim_policy else None,
-            follow_s=c.sim_follow,
-        )
-        self.reward = reward or (lambda states, poses: self.judge(states, poses)[0])
+        self.reward = reward or partial(rewards, penalty=c.penalty)
         self.gen = torch.Generator().manual_seed(c.seed)
         self.step = 0
         self.last_rewards: Tensor | None = None  # (S, G) of the last step's groups
@@ -156,14 +127,10 @@ class PostTrainer:
         c, n = self.c, len(states)
         lr = cosine_lr(self.step, c.steps, c.lr, c.warmup)
         for g in self.opt.param_groups:
-            g["lr"] = lr * g["scale"]
+            g["lr"] = lr
         frames, ego, nav = scene_tensors([s.scene for s in states], self.cfg)
         log: dict[str, float] = {"lr": lr}
-        if c.decide > 0:  # p(D | C) before this step's updates
-            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-                dprobs = self._decision_probs(frames, ego, nav)
-        decision_level = [bool(x >= c.argmax_share) for x in torch.rand(n, generator=self.gen)]
-        decisions, tokens, poses = plan_groups(self.engine, states, decision_level, c, self.step + c.seed * 7919)
+        decisions, tokens, poses = plan_groups(self.engine, states, c, self.step + c.seed * 7919)
         R = self.reward(states, poses)  # (S, G)
         self.last_rewards = R
         rows = torch.arange(n).repeat_interleave(tokens.shape[1])  # a group per state
@@ -174,23 +141,15 @@ class PostTrainer:
             old = policy_logprobs(self.model, self.layout, b, inputs)
             ref = policy_logprobs(self.ref, self.layout, b, inputs)
         old, ref = tuple(x.clone() for x in old), tuple(x.clone() for x in ref)  # out of inference mode
-        if c.decide > 0:
-            decide = self._decide(states, frames, ego, nav, dprobs)
         for _ in range(c.inner):
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 cur = policy_logprobs(self.model, self.layout, b, inputs)
                 loss, parts = grpo_loss(cur, old, ref, mask, adv, c.clip, c.kl)
-                if c.decide > 0:
-                    dl, dlog = decide()
-                    loss = loss + c.decide * dl
-                    parts.update(dlog, decide=dl.item())
             self._update(loss)
-        argmax_groups = R[[not d for d in decision_level]]
         log.update(
             parts,
             reward=float(R.mean()),
             reward_best=float(R.max(1).values.mean()),
-            reward_argmax_groups=float(argmax_groups.mean()) if len(argmax_groups) else math.nan,
             adv_abs=float(adv.abs().mean()),
             live=float((adv.abs() > 0).float().mean()),  # groups whose rewards all agree teach only the KL
         )
@@ -203,47 +162,14 @@ class PostTrainer:
         torch.nn.utils.clip_grad_norm_(self.params, 1.0)
         self.opt.step()
 
-    def _decide(self, states: list[State], frames: Tensor, ego: Tensor, nav: Tensor, cur: Tensor) -> Callable:
-        """The decision-level term's loss over this step's states (``decision_groups`` under the
-        top-D of ``cur``, the current policy's p(D | C), rewarded like the plans), as a function of
-        the current weights."""
-        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-            ref = self._decision_probs(frames, ego, nav, self.ref)
-        tops, R = decision_groups(self.engine, states, cur, self.c.top_d, self.c.rounds, self.reward)
-        served = (tops == cur.argmax(-1, keepdim=True)).float()  # the argmax is among the top-D
-        best = R.max(1).values
-        log = {"decide_reward_served": float((R * served).sum(1).mean()), "decide_reward_best": float(best.mean())}
-        ref = ref.clone()  # out of inference mode
-
-        def loss() -> tuple[Tensor, dict]:
-            probs = self._decision_probs(frames, ego, nav)
-            return decision_level_loss(probs, ref, tops, R, self.c.kl, self.c.normalise), log
-
-        return loss
-
-    def _decision_probs(self, frames: Tensor, ego: Tensor, nav: Tensor, model=None) -> Tensor:
-        """p(D | C) (S, n_decisions) of the current policy (or of ``model``)."""
-        L, m = self.layout, model or self.model
-        p = context_payloads("policy", frames, ego, nav)
-        p["decision_query"] = torch.full((len(frames), 1), int(Special.DECISION_QUERY))
-        x = m.embed_segments(L, p, "task", "decision_query")
-        end = L.end_of("decision_query")
-        h = m.hidden(x, L.positions()[:, :end], L.mask()[:end, :end])
-        return torch.softmax(m.logits(m.decision_head, h[:, -1]), -1).float()
-
     # -- evaluation and export
     def held_out(self, states: list[State]) -> dict[str, float]:
         """The argmax plans (temperature 0), decoded as served, on these states: their mean PDMS
-        (``held_out_reward``) and, where the reward simulates, the run's reward and the share of
-        them that collide or leave the road in the simulator (``held_out_failure``)."""
+        (``held_out_reward``)."""
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
             results = self.engine.plan([s.scene for s in states], PlanOptions(rounds=self.c.rounds))
         poses = np.stack([r.samples[0].poses for r in results])[:, None]
-        out = {"held_out_reward": float(rewards(states, poses).mean())}
-        if self.c.simulate:  # each plan driven once for both figures
-            R, failed = self.judge(states, poses)
-            out.update(held_out_failure=float(failed.mean()), held_out_run_reward=float(R.mean()))
-        return out
+        return {"held_out_reward": float(rewards(states, poses).mean())}
 
     def export(self, out: Path, card: dict) -> Path:
         """The post-trained checkpoint: the initial weights and the LoRA adapter (merged at load), bf16."""
@@ -262,22 +188,23 @@ class PostTrainer:
 
 
 PLOT = [  # the curves of ``<run>/grpo.png``, a panel per tuple
-    ("reward", "reward_best", "held_out_reward", "held_out_run_reward", "decide_reward_served", "decide_reward_best"),
+    ("reward", "reward_best", "held_out_reward"),
     ("kl_actions", "kl_decision"),
-    ("decide", "held_out_failure", "screen_failure"),
     ("clip_frac",),
 ]
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    config_arguments(ap)
+    ap.add_argument("--init", default="checkpoints/stage3", help="the stage-3 checkpoint: start and reference")
+    ap.add_argument("--states", nargs="*", default=[], help="fork-log directories (dagger's --out)")
+    add_flags(ap, GRPOConfig)
     ap.add_argument("--logs", default=None, help="also logged scenes of this log directory's training split")
     ap.add_argument("--run", default="runs/grpo")
     ap.add_argument("--out", default=None, help="write the post-trained checkpoint here")
     ap.add_argument("--held-out", type=float, default=0.05, help="share of the states held out for the reward curve")
     args = ap.parse_args(argv)
-    c = config_of(args)
+    c = from_flags(GRPOConfig, args)
     run = Path(args.run)
     run.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(max(1, torch.get_num_threads()))
@@ -297,7 +224,6 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{len(pool)} training states, {len(held)} held out")
     state_path = run / "grpo_state.pt"
     st = load_state(state_path)
-    screen = Screen(run, c.screen_seeds, (st or {}).get("screen")) if c.screen_every else None
     if st is not None:
         trainer.load(st)
         print(f"resuming at step {trainer.step}")
@@ -310,11 +236,8 @@ def main(argv: list[str] | None = None) -> None:
         "post_training": {**asdict(c), "init": args.init, "states": args.states, "method": "grpo"},
     }
 
-    def screened() -> dict[str, float]:
-        return screen(trainer.step, trainer.trainable_state(), partial(trainer.export, card=card))
-
     if trainer.step == 0:
-        log.write(0, **trainer.held_out(held), **(screened() if screen else {}))
+        log.write(0, **trainer.held_out(held))
     refreshes = Refreshes(run, st is not None, c.refresh_every)
     pool = refreshes.replay(pool, trainer.step)
     while trainer.step < c.steps:
@@ -325,16 +248,12 @@ def main(argv: list[str] | None = None) -> None:
         t = time.time()
         values = trainer.train_step([pool[i] for i in pick])
         values["step_s"] = time.time() - t
-        screening = screen is not None and trainer.step % c.screen_every == 0
-        if trainer.step % c.eval_every == 0 or trainer.step == c.steps or screening:
-            values.update(trainer.held_out(held), **(screened() if screening else {}))
-            trainer.save(state_path, {"screen": screen.best if screen else None})
+        if trainer.step % c.eval_every == 0 or trainer.step == c.steps:
+            values.update(trainer.held_out(held))
+            trainer.save(state_path, {})
         log.write(trainer.step, **values)
     plot_curves(run, "grpo", PLOT)
     if args.out:
-        if screen is not None and screen.best is not None:  # the weights that drove best
-            trainer.model.load_state_dict(screen.best["weights"], strict=False)
-            card["post_training"]["screened"] = {k: v for k, v in screen.best.items() if k != "weights"}
         trainer.export(Path(args.out), card)
         print(f"wrote {args.out}")
 

@@ -131,24 +131,3 @@ def grpo_loss(
         "clip_frac": float(torch.cat([clipped_a, clipped_d]).float().mean()),
     }
     return -objective.mean(), parts
-
-
-def decision_level_loss(
-    probs: Tensor, ref_probs: Tensor, decisions: Tensor, rewards: Tensor, kl: float, normalise: bool = True
-) -> Tensor:
-    """The decision-level update over an enumerated group: each state's decisions (S, D), all
-    planned and rewarded (S, D), push log p(d | C) renormalised over the group by the
-    group-relative advantage; plus ``kl`` KL(reference || policy) over the whole vocabulary.
-    ``probs``, ``ref_probs``: p(D | C) (S, n_decisions)."""
-    S, D = decisions.shape
-    adv = group_advantages(rewards.flatten(), torch.arange(S).repeat_interleave(D), normalise).view(S, D)
-    logp = probs.clamp_min(1e-30).log()
-    group = logp.gather(-1, decisions)
-    group = group - torch.logsumexp(group, -1, keepdim=True)
-    return -(adv * group).mean() + kl * decision_kl(ref_probs, logp)
-
-
-def decision_kl(ref_probs: Tensor, logp: Tensor) -> Tensor:
-    """KL(reference || policy) of the decision, the mean over rows: ``ref_probs`` the reference's
-    p(D | C), ``logp`` the policy's log p(D | C), both (R, n_decisions)."""
-    return (ref_probs * (ref_probs.clamp_min(1e-30).log() - logp)).sum(-1).mean()

@@ -1,11 +1,14 @@
 """The decision head learns every decision's outcome: the paper's decision-level GRPO (section 3.2,
 "group sampling specific for each decision token") with the whole vocabulary as the group, exact.
 
-    python -m training.outcomes states --checkpoint checkpoints/default --out data/outcomes --split train --episodes 10
-    python -m training.outcomes fit --init checkpoints/default --states data/outcomes --paths arcs-8m \\
-        --tube 0.3 --out runs/outcomes/checkpoint
-    python -m training.outcomes fit --init runs/outcomes/checkpoint --states data/outcomes data/outcomes2 \\
-        --path-head --lr 1e-3 --steps 1200 --out runs/path/checkpoint
+    python -m training.outcomes states --checkpoint runs/grpo/checkpoint --out data/outcomes --episodes 10
+    python -m training.outcomes fit --init runs/grpo/checkpoint --states data/outcomes --no-path-head \\
+        --steps 200 --lr 3e-3 --out runs/decision-head/basis/checkpoint
+    python -m training.outcomes fit --init runs/decision-head/basis/checkpoint --states data/outcomes \\
+        data/outcomes2 --out runs/decision-head/checkpoint
+
+The settings and their defaults (the default checkpoint's): ``configs.StatesConfig``,
+``configs.FitConfig``; the rounds that made the default: ``recipes/decision-head.toml``.
 
 States (``states``): a model drives episodes of a split (``sim.driver.drive``); at every replan
 the scene it is asked (frame tokens, ego motion, command) is kept with the scorer's view of the
@@ -30,7 +33,7 @@ own head; by default on a smooth basis over the decision grid (``decision_basis`
 decisions have neighbouring outcomes), which generalises to the validation states better than
 400 free rows (``docs/experiments.md``). With ``--path-head`` the head's path term
 (``model_core.path_head``: each decision scored by what lies on its own path in the frames) is
-fitted with it, with ``--tower`` a decision tower (``training.decision_heads``). Agreement
+fitted with it (the default), with ``--tower --no-path-head`` a decision tower (``training.decision_heads``). Agreement
 (``agreement``): the share of states whose argmax decision scores within ``AGREEMENT_TOL`` of the
 best; reported on the validation split's states before and after.
 The checkpoint: the initial weights with the fitted head, its config naming the path set and
@@ -59,6 +62,7 @@ from model_core.decisions import DecisionVocabulary
 from model_core.inputs import context
 from model_core.policy import decision_hidden
 
+from .configs import FitConfig, StatesConfig, add_flags, from_flags
 from .decision_heads import (
     all_logits,
     contexts,
@@ -133,13 +137,13 @@ def load_states(root: str | Path, split: str) -> list[State]:
     return out
 
 
-def record(args) -> None:
-    torch.set_num_threads(args.threads)
+def record(args: StatesConfig) -> None:
+    torch.set_num_threads(args.threads or max(1, os.cpu_count() or 1))
     engine = load_checkpoint(args.checkpoint)
     root = Path(args.out) / args.split
     root.mkdir(parents=True, exist_ok=True)
     for seed in split_seeds(args.split, args.episodes, args.first_seed):
-        for sc in args.scenarios:
+        for sc in args.scenarios or sorted(SCENARIOS):
             path = root / f"{sc}-{seed:05d}.pkl"
             if path.exists():
                 continue
@@ -265,7 +269,7 @@ def _scored(engine, vocab: DecisionVocabulary, states: list[State], cache: Path,
     return R, R_old
 
 
-def fit(args) -> None:
+def fit(args: FitConfig) -> None:
     torch.manual_seed(0)
     engine = load_checkpoint(args.init)
     cfg = dataclasses.replace(engine.cfg, decision_paths=args.paths, decision_tube_mps2=args.tube)
@@ -283,7 +287,7 @@ def fit(args) -> None:
             states += load_states(root, split)
         if not states:
             raise SystemExit(f"no states under {', '.join(str(Path(r) / split) for r in args.states)}")
-        R, R_old = _scored(engine, vocab, states, run / f"outcomes-{split}.pt", args.workers)
+        R, R_old = _scored(engine, vocab, states, run / f"outcomes-{split}.pt", args.workers or os.cpu_count() or 1)
         t0 = time.perf_counter()
         if args.tower:
             feats = tower_logits(engine, contexts(engine, states))
@@ -350,35 +354,15 @@ def fit(args) -> None:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
-    st = sub.add_parser("states", help="drive episodes and keep every replan's state")
-    st.add_argument("--checkpoint", required=True, help="the model that drives")
-    st.add_argument("--out", default="data/outcomes")
-    st.add_argument("--split", default="train", choices=SPLITS)
-    st.add_argument("--episodes", type=int, default=10, help="seeds of the split per scenario")
-    st.add_argument("--first-seed", type=int, default=0)
-    st.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
-    st.add_argument("--seconds", type=float, default=20.0)
-    st.add_argument("--beta", type=float, default=0.5, help="share of the replans where the oracle's pick is followed")
-    st.add_argument("--paths", default="arcs-8m", choices=sorted(PATH_SETS), help="the oracle's path set")
-    st.add_argument(
-        "--threads", type=int, default=max(1, os.cpu_count() or 1), help="torch threads (1 each for parallel runs)"
-    )
-    ft = sub.add_parser("fit", help="fit the decision head to every decision's outcome")
-    ft.add_argument("--init", required=True)
-    ft.add_argument("--states", nargs="+", default=["data/outcomes"], help="roots of recorded states")
-    ft.add_argument("--paths", default="arcs-8m", choices=sorted(PATH_SETS))
-    ft.add_argument("--tube", type=float, default=0.3, help="the decision tube, m/s^2 (ModelConfig.decision_tube_mps2)")
-    ft.add_argument("--tau", type=float, default=0.05, help="the soft targets' temperature")
-    ft.add_argument("--steps", type=int, default=200)
-    ft.add_argument("--lr", type=float, default=3e-3)
-    ft.add_argument("--basis", type=int, default=10, help="basis centres per axis (decision_basis); 0: free")
-    ft.add_argument("--tower", action="store_true", help="fit a decision tower with the head (training.decision_tower)")
-    ft.add_argument("--path-head", action="store_true", help="fit the head's path term (model_core.path_head)")
-    ft.add_argument("--batch", type=int, default=128, help="states per step of a tower's or path term's fit")
-    ft.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="processes that score")
-    ft.add_argument("--out", required=True)
+    st = sub.add_parser("states", help="drive episodes and keep every replan's state (configs.StatesConfig)")
+    add_flags(st, StatesConfig, {"split": list(SPLITS), "paths": sorted(PATH_SETS), "scenarios": sorted(SCENARIOS)})
+    ft = sub.add_parser("fit", help="fit the decision head to every decision's outcome (configs.FitConfig)")
+    add_flags(ft, FitConfig, {"paths": sorted(PATH_SETS)})
     args = ap.parse_args(argv)
-    record(args) if args.command == "states" else fit(args)
+    if args.command == "states":
+        record(from_flags(StatesConfig, args))
+    else:
+        fit(from_flags(FitConfig, args))
 
 
 if __name__ == "__main__":

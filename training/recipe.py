@@ -1,15 +1,21 @@
 """Recipes: a model's whole making as one named TOML file under ``recipes/`` -- the data commands,
 the VQ-VAE, the scenes, each training stage with its mix shares named by source, the evaluation,
-the card; or a post-training run (``[grpo]``). The Makefile, the model card and any experiment read
-the same file, so a variant is a file of its own, not a copy of a shell script.
+the card; or a post-training run (``[grpo]``, ``[outcomes]``). The Makefile, the model card and any
+experiment read the same file, so a variant is a file of its own, not a copy of a shell script.
 
     python -m training.recipe recipes/default.toml data train evaluate [--run runs/default]
     python -m training.recipe recipes/default.toml all --print      # the commands, not run
-    python -m training.recipe recipes/grpo.toml all   # GRPO (the previous default), its evaluation, its card
+    python -m training.recipe recipes/grpo.toml all            # GRPO, its evaluation, its card
+    python -m training.recipe recipes/decision-head.toml all   # the default checkpoint
 
 Parts: ``data`` (``[[data]]``: a ``training.<module>`` command each), ``train`` (``[train]``: VQ-VAE,
-dataset over ``[train.sources]``, ``[[train.stages]]``), ``evaluate``, ``card``, ``grpo`` (``[grpo]``:
-the states a model drives into, then ``training.grpo`` with its options).
+dataset over ``[train.sources]``, ``[[train.stages]]``), ``grpo`` (``[grpo]``: the states a model
+drives into, then ``training.grpo`` with ``[grpo.config]``, ``configs.GRPOConfig``'s fields),
+``outcomes`` (``[outcomes]``: ``[[outcomes.steps]]`` in order, each a ``states`` table
+(``configs.StatesConfig``) or a ``fit`` table (``configs.FitConfig``)), ``oracle`` (its validation
+report, beside the model in the card), ``evaluate`` (one table, or several each with its ``out``),
+``card``. In the typed tables ``{run}`` and ``{init}`` stand for the run directory and the
+post-training's initial checkpoint; a key that is not a field of its dataclass is an error.
 """
 
 from __future__ import annotations
@@ -21,7 +27,15 @@ import sys
 import tomllib
 from pathlib import Path
 
-PARTS = ("data", "train", "evaluate", "card", "grpo")
+from .configs import FitConfig, GRPOConfig, StatesConfig, recipe_flags
+
+PARTS = ("data", "train", "grpo", "outcomes", "oracle", "evaluate", "card")
+# the Makefile's target for each recipe the default checkpoint is made by, in the order they run
+MAKE_TARGETS = {
+    "recipes/default.toml": "make data train evaluate",
+    "recipes/grpo.toml": "make grpo",
+    "recipes/decision-head.toml": "make default",
+}
 
 
 def load(path: str | Path) -> dict:
@@ -78,10 +92,39 @@ def train_commands(t: dict, run: str) -> list[str]:
     return out
 
 
+def init_of(recipe: dict) -> str | None:
+    """The post-training's initial checkpoint (``[grpo]`` or ``[outcomes]``'s ``init``)."""
+    for part in ("grpo", "outcomes"):
+        if part in recipe:
+            return recipe[part]["init"]
+    return None
+
+
+def _typed(cls, table: dict, where: str, run: str, init: str | None) -> list[str]:
+    fill = lambda v: v.format(run=run, init=init) if isinstance(v, str) else v  # noqa: E731
+    filled = {k: [fill(x) for x in v] if isinstance(v, list) else fill(v) for k, v in table.items()}
+    return recipe_flags(cls, filled, where)
+
+
+def outcomes_commands(o: dict, run: str) -> list[str]:
+    unknown = set(o) - {"init", "steps"}
+    if unknown:
+        raise ValueError(f"[outcomes]: unknown keys {sorted(unknown)}")
+    out = []
+    for i, step in enumerate(o["steps"]):
+        if len(step) != 1 or next(iter(step)) not in ("states", "fit"):
+            raise ValueError(f"[[outcomes.steps]] {i + 1}: one table, states or fit, not {sorted(step)}")
+        kind, table = next(iter(step.items()))
+        cls = StatesConfig if kind == "states" else FitConfig
+        out.append(_module("outcomes", [kind, *_typed(cls, table, f"outcomes step {i + 1}", run, o["init"])]))
+    return out
+
+
 def commands(recipe: dict, parts: list[str], run: str | None = None, path: str | None = None) -> list[str]:
     """The shell command lines of these parts of the recipe, in order (``python`` for the interpreter);
     ``path``, the recipe's file, for a post-trained card to list the recipe's own commands."""
     run = run or recipe.get("run", "runs/default")
+    init = init_of(recipe)
     out: list[str] = []
     for part in parts:
         if part not in recipe and part != "card":
@@ -90,19 +133,23 @@ def commands(recipe: dict, parts: list[str], run: str | None = None, path: str |
             out += [_module(d["module"], d["args"]) for d in recipe["data"]]
         elif part == "train":
             out += train_commands(recipe["train"], run)
+        elif part == "outcomes":
+            out += outcomes_commands(recipe["outcomes"], run)
+        elif part == "oracle":
+            out.append(_module("oracle", [*recipe["oracle"]["args"], "--out", f"{run}/oracle.json"]))
         elif part == "evaluate":
-            ev = recipe["evaluate"]
-            out.append(
-                _module(
-                    "evaluate",
-                    ["--checkpoint", f"{run}/checkpoint", *ev["args"], "--run", run, "--out", f"{run}/eval"],
-                )
-            )
+            evs = recipe["evaluate"]
+            for ev in evs if isinstance(evs, list) else [evs]:
+                own = ["--run", run] if "train" in recipe else []  # the run's scenes and curves
+                dest = f"{run}/{ev.get('out', 'eval')}"
+                out.append(_module("evaluate", ["--checkpoint", f"{run}/checkpoint", *ev["args"], *own, "--out", dest]))
         elif part == "card":
             card = recipe.get("card", {})
             dest = card.get("out", "checkpoints/default")
-            if "grpo" in recipe:  # the post-trained checkpoint, with its initial model's card and its own figures
-                args = ["--post-trained", run, "--base", recipe["grpo"]["init"], "--out", dest]
+            if init is not None:  # the post-trained checkpoint, with its initial model's card and its own figures
+                flag = "--post-trained" if "grpo" in recipe else "--decision-head"
+                args = [flag, run, "--base", init, "--out", dest]
+                args += ["--oracle", f"{run}/oracle.json"] if "oracle" in recipe else []
                 args += ["--recipe", path] if path else []
             else:
                 args = ["--run", run, "--logs", *card.get("logs", list(recipe["train"]["sources"].values()))]
@@ -112,21 +159,15 @@ def commands(recipe: dict, parts: list[str], run: str | None = None, path: str |
             out.append(_module("card", args))
         else:  # grpo
             g = recipe["grpo"]
+            unknown = set(g) - {"init", "states", "states_args", "config"}
+            if unknown:
+                raise ValueError(f"[grpo]: unknown keys {sorted(unknown)}")
             out.append(_module("dagger", ["--checkpoint", g["init"], "--out", g["states"], *g["states_args"]]))
+            config = _typed(GRPOConfig, g.get("config", {}), "[grpo.config]", run, init)
             out.append(
                 _module(
                     "grpo",
-                    [
-                        "--init",
-                        g["init"],
-                        "--states",
-                        g["states"],
-                        "--run",
-                        run,
-                        "--out",
-                        f"{run}/checkpoint",
-                        *g["args"],
-                    ],
+                    ["--init", g["init"], "--states", g["states"], "--run", run, "--out", f"{run}/checkpoint", *config],
                 )
             )
     return out
@@ -137,7 +178,7 @@ def whole(recipe: dict) -> list[str]:
     evaluation and card where the recipe has them)."""
     if "train" in recipe:
         return ["data", "train", "evaluate", "card"]
-    return ["grpo", *[p for p in ("evaluate", "card") if p in recipe]]
+    return [p for p in PARTS if p in recipe]
 
 
 def main(argv: list[str] | None = None) -> None:

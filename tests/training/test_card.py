@@ -5,7 +5,8 @@ from training.card_markdown import markdown
 
 def test_the_card_has_the_model_card_sections_and_rounded_tables():
     """Model details, intended and out-of-scope use, data, evaluation (closed loop in whole
-    percent, by policy and scenario), limitations, how to load, and the commands last."""
+    percent, by policy and scenario), limitations, how to load, and how to reproduce it: its
+    recipes in order, each with its make target."""
     from model_core import ModelConfig
 
     row = {"episodes": 2, "collision_rate": 0.5, "offroad_rate": 0.0, "failure_rate": 0.5, "progress_m": 100.0}
@@ -15,6 +16,10 @@ def test_the_card_has_the_model_card_sections_and_rounded_tables():
         "name": "m",
         "data": "logs (seeds 1-2; two kinds); split by seed",
         "commands": ["python -m training.collect"],
+        "recipes": [
+            {"recipe": "recipes/a.toml", "make": "make a", "description": "the start", "out": "checkpoints/a"},
+            {"recipe": "recipes/b.toml", "make": "make b", "description": "on top", "out": None},
+        ],
         "training_steps": {"stage1": 3},
         "training_seconds": {"stage1": 120},
         "evaluation": {
@@ -58,8 +63,13 @@ def test_the_card_has_the_model_card_sections_and_rounded_tables():
         "plans spread 9.0 m where the decisions ask 10.1 m within the grid (coarse 20.0 m); following error 2.3 m"
         in text
     )
-    assert "- it collides" in text and text.rstrip().endswith("</details>")
-    assert text.index("    python -m training.collect") > text.index("## Reproduce")
+    assert "- it collides" in text
+    reproduce = text[text.index("## Reproduce") :]
+    assert (
+        "| `make a` | `recipes/a.toml` | the start (`checkpoints/a`) |\n| `make b` | `recipes/b.toml` | on top |"
+        in (reproduce)
+    )
+    assert len(reproduce.splitlines()) <= 40 and "python -m training.collect" not in text
 
 
 def test_describe_logs_tells_the_drawn_logs_from_the_clean_ones(tmp_path):
@@ -118,12 +128,13 @@ def test_a_post_trained_checkpoint_gets_its_initial_models_card_and_its_own_figu
     out = tmp_path / "default"
     card_module.main(
         ["--post-trained", str(run), "--base", str(tmp_path / "base"), "--out", str(out)]
-        + ["--commands", str(tmp_path / "commands.json")]
+        + ["--commands", str(tmp_path / "commands.json"), "--recipe", str(card_module.ROOT / "recipes" / "grpo.toml")]
     )
     card = load_checkpoint(out).card
     assert card["name"] == "post" and card["data"] == base_card["data"] and card["post_training"] == post  # init: base
     # every figure, not the episode by episode outcomes
     assert card["evaluation"] == {"split": "test", "scenes": 7, "closed_loop": {"model": row}}
     assert card["commands"] == ["python -m a", "python -m training.grpo"]
+    assert card["recipes"][-1]["recipe"] == "recipes/grpo.toml" and card["recipes"][-1]["make"] == "make grpo"
     text = (out / "MODEL_CARD.md").read_text()
-    assert "Post-training: GRPO" in text and "    python -m training.grpo" in text
+    assert "Post-training: GRPO" in text and "| `make grpo` | `recipes/grpo.toml` |" in text

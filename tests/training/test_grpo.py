@@ -102,14 +102,14 @@ def test_estimator_corrupts_a_causal_suffix():
 
 def _final_lateral(trainer, states, seed=0):
     """The sampled plans' mean lateral position at 4 s (m, left positive)."""
-    _, _, poses = grpo_sampling.plan_groups(trainer.engine, states, [False] * len(states), trainer.c, seed)
+    _, _, poses = grpo_sampling.plan_groups(trainer.engine, states, trainer.c, seed)
     return float(poses[:, :, -1, 1].mean())
 
 
 def test_a_toy_reward_moves_the_sampled_plans(checkpoint):
     """reward = -(lateral position at 4 s): a few GRPO steps move the sampled plans to the right."""
     cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(steps=30, rounds=1, lr=1e-2, warmup=1, normalise=True, kl=0.0)
+    c = grpo.GRPOConfig(steps=30, rounds=1, lr=1e-2, warmup=1, kl=0.0, temperature=1.0, expert=False)
     trainer = grpo.PostTrainer(checkpoint, c, reward=lambda s, p: -torch.tensor(p[:, :, -1, 1]).float())
     states = toy_states(cfg)
     before = np.mean([_final_lateral(trainer, states, k) for k in range(3)])
@@ -140,23 +140,6 @@ def test_resuming_continues_the_same_run(checkpoint, tmp_path):
     assert resumed.step == a.step == 4
     for k, v in a.trainable_state().items():
         assert torch.allclose(v, resumed.trainable_state()[k], atol=1e-6), k
-
-
-def test_frozen_heads_leave_the_heads_and_decision_embedding_as_they_were(checkpoint):
-    """``heads_lr=0``: the adapters alone learn; the output heads and the decision embedding keep
-    the initial weights through the updates, and only the adapters are the run's trainable state."""
-    cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(steps=2, group=4, rounds=1, states_per_step=2, heads_lr=0.0)
-    trainer = grpo.PostTrainer(checkpoint, c, lambda s, p: -torch.tensor(np.abs(p[:, :, -1, 1])).float())
-    heads = {k: v.detach().clone() for k, v in trainer.model.named_parameters() if "lora" not in k}
-    adapters = trainer.trainable_state()
-    for _ in range(2):
-        trainer.train_step(toy_states(cfg, 2))
-    assert adapters and all("lora" in k for k in adapters)
-    assert any(not torch.equal(v, adapters[k]) for k, v in trainer.trainable_state().items())
-    for k, v in trainer.model.named_parameters():
-        if "lora" not in k:
-            assert torch.equal(v, heads[k]), k
 
 
 def test_a_resumed_run_rebuilds_its_refreshed_pool_without_driving_again(tmp_path):
@@ -213,84 +196,12 @@ def test_the_expert_takes_the_last_place_of_each_group(checkpoint):
     """With ``expert``, each group's last plan is the state's expert tokens (under the group's
     decision), the others the policy's samples; its poses integrate those tokens."""
     cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(group=4, rounds=1, expert=True)
+    c = grpo.GRPOConfig(group=4, rounds=1, expert=True, temperature=1.0)
     trainer = grpo.PostTrainer(checkpoint, c)
     states = toy_states(cfg, 2)
-    decisions, tokens, poses = grpo_sampling.plan_groups(trainer.engine, states, [False, False], c, 0)
+    decisions, tokens, poses = grpo_sampling.plan_groups(trainer.engine, states, c, 0)
     for i, s in enumerate(states):
         assert tokens[i, -1].tolist() == s.expert.tolist() and tokens[i, :-1].tolist() != [s.expert.tolist()] * 3
         assert len(set(decisions[i].tolist())) == 1
     hold = np.asarray(poses[:, -1, :, :2])
     assert np.abs(hold[:, :, 1]).max() < 0.05 and np.allclose(hold[:, -1, 0], [8.0 * 4, 9.0 * 4], atol=0.1)
-
-
-def test_the_decision_level_loss_moves_probability_to_the_better_decisions():
-    """Over an enumerated group of three decisions rewarded 1, 0, 0: one gradient step raises the
-    first's probability and lowers the others'; the KL term is zero at the reference."""
-    logits = torch.zeros(1, 6, requires_grad=True)
-    probs = torch.softmax(logits, -1)
-    ref = probs.detach().clone()
-    group, R = torch.tensor([[2, 4, 5]]), torch.tensor([[1.0, 0.0, 0.0]])
-    loss = objective.decision_level_loss(probs, ref, group, R, kl=0.5)
-    assert abs(loss.item()) < 1e-6  # advantages sum to 0 over equal probabilities; KL 0 at the reference
-    loss.backward()
-    after = torch.softmax(logits.detach() - logits.grad, -1)[0]
-    assert after[2] > 1 / 6 and after[4] < 1 / 6 and after[5] < 1 / 6, after
-    assert abs(float(after[0] - after[1])) < 1e-6  # outside the group: only the KL, equal for both
-
-
-def test_the_decision_level_term_plans_every_top_d_decision(checkpoint):
-    """With ``decide``, a step plans each state under each of its top-D decisions, rewards the
-    plans, and logs the term with the served decision's reward and the best one's."""
-    cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(group=2, rounds=1, top_d=4, inner=1, decide=1.0, kl=0.1)
-    trainer = grpo.PostTrainer(checkpoint, c, reward=lambda s, p: -torch.tensor(np.abs(p[:, :, -1, 1])).float())
-    states = toy_states(cfg, 2)
-    with torch.inference_mode():
-        frames, ego, nav = objective.scene_tensors([s.scene for s in states], cfg)
-        probs = trainer._decision_probs(frames, ego, nav)
-    tops, R = grpo_sampling.decision_groups(trainer.engine, states, probs, 4, 1, trainer.reward)
-    assert tops.shape == R.shape == (2, 4) and (tops[:, 0] == probs.argmax(-1)).all()
-    log = trainer.train_step(states)
-    assert math.isfinite(log["decide"]) and log["decide_reward_best"] >= log["decide_reward_served"]
-
-
-def test_screening_keeps_the_weights_that_drove_best(checkpoint, tmp_path):
-    """Four screenings with scripted closed-loop figures: the second fails least (the third ties it
-    but drives slower), so its weights are kept, through a save and a load; each screening drives
-    the policy as exported (a loadable checkpoint holding the weights of that moment), and the
-    export's directory is removed after it."""
-    cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(steps=4, group=4, rounds=1, states_per_step=2, lr=1e-2)
-    states = toy_states(cfg, 2)
-    trainer = grpo.PostTrainer(checkpoint, c, lambda s, p: -torch.tensor(np.abs(p[:, :, -1, 1])).float())
-    figures = iter([(0.5, 10.0), (0.3, 12.0), (0.3, 11.0), (0.6, 20.0)])
-    driven = []
-
-    def judge(path, per_scenario):
-        model, _ = load_model(path, dtype=torch.float32)
-        driven.append(model.action_head.weight.detach().clone())
-        failure, speed = next(figures)
-        by = {"highway": {"failure_rate": failure}, "merge": {"failure_rate": 0.0}}
-        return {
-            "failure_rate": failure,
-            "collision_rate": failure,
-            "offroad_rate": 0.0,
-            "mean_speed": speed,
-            "by_scenario": by,
-        }
-
-    screen = grpo.Screen(tmp_path / "run", 2, judge=judge)
-    kept = []
-    for _ in range(4):
-        trainer.train_step(states)
-        kept.append(trainer.trainable_state())
-        out = screen(trainer.step, kept[-1], partial(trainer.export, card={"name": "t"}))
-        assert not (tmp_path / "run" / "screen").exists()
-    assert out["screen_best_step"] == 2 and screen.best["failure"] == 0.3 and screen.best["speed"] == 12.0
-    assert out["screen_failure_highway"] == 0.6 and out["screen_failure_merge"] == 0.0
-    assert not torch.equal(driven[0], driven[1])  # the weights moved between screenings
-    trainer.save(tmp_path / "state.pt", {"screen": screen.best})
-    again = grpo.Screen(tmp_path / "run", 2, load_state(tmp_path / "state.pt")["screen"], judge)
-    for k, v in kept[1].items():
-        assert torch.equal(again.best["weights"][k], v), k

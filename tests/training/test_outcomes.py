@@ -81,10 +81,10 @@ def test_every_replan_keeps_its_scene_and_the_privileged_future(recorded, engine
     assert H.shape == (4, engine.cfg.d_model) and H.dtype == torch.float32
 
 
-@pytest.mark.parametrize("extra", ["", "--tower", "--path-head"])
+@pytest.mark.parametrize("extra", ["--no-path-head", "--tower", "--path-head"])
 def test_fit_writes_a_checkpoint_with_the_head_the_paths_and_the_tube(recorded, engine, tmp_path, extra):
     """``fit``: the initial weights with the fitted head (with ``--tower`` a decision tower, with
-    ``--path-head`` the head's path term);
+    ``--path-head``, the default, the head's path term);
     its config serves the path set and the tube; the report gives the agreement before and after
     on both splits. The backbone and the action head are kept."""
     states, outcome = recorded
@@ -96,7 +96,8 @@ def test_fit_writes_a_checkpoint_with_the_head_the_paths_and_the_tube(recorded, 
     out = tmp_path / "run" / "checkpoint"
     outcomes.main(
         ["fit", "--init", str(tmp_path / "init"), "--states", str(tmp_path / "states"), "--steps", "50",
-         "--lr", "0.01", "--tube", "0.5", "--out", str(out)] + ([extra, "--batch", "4"] if extra else [])
+         "--lr", "0.01", "--tube", "0.5", "--out", str(out), "--batch", "4"]
+        + ([extra] if extra != "--tower" else ["--tower", "--no-path-head"])
     )  # fmt: skip
     fitted = load_checkpoint(out)
     want = dataclasses.replace(engine.cfg, decision_paths="arcs-8m", decision_tube_mps2=0.5)
@@ -109,7 +110,7 @@ def test_fit_writes_a_checkpoint_with_the_head_the_paths_and_the_tube(recorded, 
     report = fitted.card["decision_head"]
     assert report["train"]["states"] == 4 and 0 <= report["val"]["agreement"] <= 1
     assert report["train"]["agreement"] >= report["train"]["initial_agreement"]
-    if extra:
+    if extra != "--no-path-head":
         assert report["fitted"]["history"][0][0] == 0 and len(report["fitted"]["history"]) == 2
     if extra == "--tower":
         copied = fitted.model.decision_tower.layers[0].attn.wqkv.weight

@@ -5,8 +5,8 @@
 - ``expert``: the IDM + MOBIL expert at the ego's wheel, pushes, the route, the expert's future;
 - ``driver``: the closed loop (``drive``), its plan-following controller and policies;
 - ``forks``: forks of the simulator (``ForkRecorder``, ``offset_log``);
-- ``rollout``: a plan driven from a snapshot of the simulator, then the expert (``drive_plan``) or the
-  policy itself (``drive_on``) on from it (GRPO's ``--simulate``, ``--sim-policy``).
+- ``rollout``: a plan driven from a snapshot of the simulator, then the expert (``drive_plan``): what the
+  closed loop makes of a candidate.
 
 The data commands (``collect``, ``dagger``, ``offsets``), the evaluation and post-training
 (``grpo``) are thin modules over these.

@@ -9,11 +9,6 @@ other cars' IDM and MOBIL reacting to the ego), then lets the expert drive ``aft
 (keeping its lane): collision and off-road as the closed loop counts them (``crashed``,
 ``env.on_road``), over the whole rollout.
 
-``drive_on`` asks what the policy itself makes of where a plan leads: each plan followed for its
-first ``follow_s`` from its snapshot, then the model at the wheel as in the closed loop (a camera
-frame every 0.5 s tokenised as it comes, a new plan every 0.5 s) for ``policy_s`` more, every
-rollout's plans made in one batch at each replan; collision and off-road over the whole rollout.
-
 Snapshots (``snapshot``): the unwrapped simulator (highway-env copies everything but the viewer)
 with the route and the expert's target speed, pickled; ``ForkRecorder`` keeps one per fork.
 They are this project's own data: never load one from elsewhere (``pickle``).
@@ -26,9 +21,9 @@ import pickle
 
 import numpy as np
 
-from ..logs import DT, FRAME_EVERY
-from .driver import ModelDriver, PlanFollower
-from .env import ego_frame_image, no_rewards, on_road
+from ..logs import DT
+from .driver import PlanFollower
+from .env import no_rewards, on_road
 from .expert import install_expert, lean_step, near_cars_only, route_ahead
 
 
@@ -84,67 +79,3 @@ def drive_plan(snap: bytes, poses: np.ndarray, after_s: float = 2.0) -> dict:
     finally:
         u.close()
     return {"collision": crashed, "offroad": offroad, "progress_m": progress}
-
-
-class _Continued(ModelDriver):
-    """At the wheel of one of ``drive_on``'s rollouts: the candidate plan first, then the plans
-    ``drive_on`` makes for every rollout at once (``next``); the context frames start as the
-    state's, whose last is the snapshot's moment."""
-
-    def __init__(self, engine, route: list, poses: np.ndarray, frame_tokens: np.ndarray) -> None:
-        super().__init__(engine, route)
-        self.frames.extend(np.asarray(frame_tokens))
-        self.next = np.asarray(poses, dtype=np.float64)
-
-    def plan(self, road, vehicle) -> np.ndarray:
-        return self.next
-
-
-def drive_on(
-    engine,
-    snaps: list[bytes],
-    poses: list[np.ndarray],
-    frame_tokens: list[np.ndarray],
-    follow_s: float,
-    policy_s: float,
-) -> list[dict]:
-    """Each plan ``poses[i]`` (40, 2+, the ego frame of snapshot ``snaps[i]``'s car) followed for
-    ``follow_s`` from its snapshot, then ``engine``'s own plans every 0.5 s for ``policy_s`` more,
-    from the camera frames of the rollout (the context before the snapshot: the state's
-    ``frame_tokens[i]``, (n_context_frames, tokens)); the plans of all live rollouts are made in
-    one ``engine.plan`` batch (``ModelDriver``'s options), under the caller's dtype context.
-    Returns per rollout {"collision", "offroad", "progress_m"} (the distance driven)."""
-    every = FRAME_EVERY
-    follow, total = round(follow_s / DT), round((follow_s + policy_s) / DT)
-    if follow % every or total % every:
-        raise ValueError(f"follow_s and policy_s must be multiples of {every * DT:g} s")
-    runs = []
-    for snap, p, ft in zip(snaps, poses, frame_tokens, strict=True):
-        u, route, _ = _load(snap)
-        driver = _Continued(engine, route, p, ft)
-        runs.append({"u": u, "driver": driver, "collision": False, "offroad": False, "progress_m": 0.0})
-    try:
-        for k in range(total):
-            live = [r for r in runs if not (r["collision"] or r["offroad"])]
-            if not live:
-                break
-            for r in live:
-                car = r["u"].vehicle
-                frame = ego_frame_image(r["u"].render(), car.heading) if k and k % every == 0 else None
-                r["driver"].observe(car, frame)
-            replan = k >= follow and (k - follow) % every == 0
-            if replan:
-                scenes = [r["driver"].scene(r["u"].road, r["u"].vehicle) for r in live]
-                for r, result in zip(live, engine.plan(scenes, live[0]["driver"].options), strict=True):
-                    r["driver"].next = result.samples[0].poses
-            for r in live:
-                u = r["u"]
-                lean_step(u, r["driver"].act(u.road, u.vehicle, k, replan=k == 0 or replan))
-                car = u.vehicle
-                r["progress_m"] += car.speed * DT
-                r["collision"] |= bool(car.crashed)
-                r["offroad"] |= not on_road(u.road, car.position)
-    finally:
-        for r in runs:
-            r["u"].close()
-    return [{k: r[k] for k in ("collision", "offroad", "progress_m")} for r in runs]
