@@ -14,6 +14,7 @@ from .config import PRESETS, ModelConfig
 from .decisions import DecisionVocabulary
 from .engine import WorldActionModel, load_checkpoint
 from .model import DiscreteWAM, build_model, count_parameters
+from .spec import ModelSpec, load_spec
 from .vision import VQVAE
 
 __all__ = [
@@ -26,6 +27,7 @@ __all__ = [
     "InputError",
     "LateralShift",
     "ModelConfig",
+    "ModelSpec",
     "PRESETS",
     "PlanOptions",
     "Scene",
@@ -34,5 +36,6 @@ __all__ = [
     "build_model",
     "count_parameters",
     "load_checkpoint",
+    "load_spec",
     "save_checkpoint",
 ]

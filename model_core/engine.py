@@ -12,10 +12,12 @@ Seeds. Every random draw (initial noise of an edited block, decision sampling, t
 at a temperature) comes from a ``torch.Generator`` seeded by hashing the request's seed with the
 draw's purpose and sample index, so an answer never depends on the other requests in its batch.
 
-The engine is a facade over modules with one job each: ``inputs`` checks a call's scenes and
-actions once and tokenises them; ``policy`` plans (decision, action editing, decoding); ``world``
-imagines and scores surprise; ``editing`` is the round loop both share; ``autoregressive`` is the
-paper's latency baseline. The engine keeps the model, the layouts and the runs against the cache.
+The engine is a facade over modules with one job each: ``spec`` is the model's description
+without its weights (config, tokenizers, the input checks; the engine is a spec with its model);
+``inputs`` checks a call's scenes and actions once and tokenises them; ``policy`` plans (decision,
+action editing, decoding); ``world`` imagines and scores surprise; ``editing`` is the round loop
+both share; ``autoregressive`` is the paper's latency baseline. The engine keeps the model, the
+layouts and the runs against the cache.
 
 Units and frames: ego frame at the current time, x forward, y left; metres, seconds, radians,
 m/s and m/s^2.
@@ -29,8 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import inputs, policy, world
-from .action_tokens import ActionTokenizer
+from . import policy, world
 from .calls import (
     Actions,
     Cancelled,
@@ -40,22 +41,18 @@ from .calls import (
     PlanResult,
     Scene,
     SurpriseResult,
-    check_edit,
-    check_plan_options,
-    pair,
 )
-from .checkpoint import checkpoint_hash, load_model
-from .config import CONFIG_VERSION, ModelConfig
-from .decisions import DecisionVocabulary
+from .checkpoint import load_model
 from .inputs import Context
 from .layouts import TASK_TOKEN, Kind, Layout, policy_layout, world_layout
 from .model import DiscreteWAM
 from .runtime import resolve_dtype, tune_allocator
+from .spec import ModelSpec, spec_fields
 from .transformer import KVCache
 
 
 # ---------------------------------------------------------------------- the engine
-class WorldActionModel:
+class WorldActionModel(ModelSpec):
     def __init__(
         self,
         model: DiscreteWAM,
@@ -65,11 +62,8 @@ class WorldActionModel:
         card: dict | None = None,
     ) -> None:
         tune_allocator()
+        super().__init__(model.cfg, name=name, checkpoint_id=checkpoint_id, card=card)
         self.model = model.eval()
-        self.cfg: ModelConfig = model.cfg
-        self.name, self.checkpoint_id, self.card = name, checkpoint_id, card or {}
-        self.tokenizer = ActionTokenizer(self.cfg)
-        self.decisions = DecisionVocabulary(self.cfg)
         self.policy_layout = policy_layout(self.cfg)
         self.policy_ar_layout = policy_layout(self.cfg, causal_actions=True)
         self.world_layout = world_layout(self.cfg)
@@ -83,24 +77,11 @@ class WorldActionModel:
     def dtype(self) -> torch.dtype:
         return self.model.action_head.weight.dtype
 
-    # ------------------------------------------------------------------ validation
-    def check_scene(self, scene: Scene, where: str = "scene") -> None:
-        """Validate one scene without running the model; raises InputError naming the field
-        (``scene.frames``, ``scene.velocity`` ...)."""
-        inputs.scene_tokens(self, where, scene)
-        inputs.scene_state(where, scene)
+    @property
+    def weights_bytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in self.model.state_dict().values())
 
-    def check_actions(self, actions: Actions, scene: Scene, where: str = "actions") -> None:
-        """Validate an action sequence for a scene; raises InputError naming the field."""
-        inputs.action_tokens(
-            self, where, actions, torch.tensor(pair(scene.velocity, "scene.velocity"), dtype=torch.float64)
-        )
-
-    def check_plan_options(self, o: PlanOptions, where: str = "options") -> None:
-        """Validate planning options for this model; raises InputError naming the field."""
-        check_edit(where, o.scheduler, o.scheduler_params, o.rounds)
-        check_plan_options(where, o, self.cfg)
-
+    # ------------------------------------------------------------------ the tokenizer
     def encode_prepared(self, x: Tensor) -> Tensor:
         """VQ ids of prepared frames (B, 3, H, W), one frame per pass, so that a frame's tokens
         never depend on the frames it is batched with: in bf16 the convolution kernels give a
@@ -213,17 +194,6 @@ class WorldActionModel:
             [[Actions(accelerations=np.full((cfg.n_action_tokens, 2), 0.5))]],
         )
 
-    def describe(self) -> dict:
-        return {
-            "name": self.name,
-            "checkpoint": self.checkpoint_id,
-            "device": str(self.device),
-            "dtype": str(self.dtype).replace("torch.", ""),
-            "config": self.cfg.to_dict(),
-            "config_version": CONFIG_VERSION,
-            "card": self.card,
-        }
-
 
 # ---------------------------------------------------------------------- helpers
 def load_checkpoint(
@@ -233,5 +203,4 @@ def load_checkpoint(
     dev = torch.device(device)
     dt = resolve_dtype(dtype, dev)
     model, raw = load_model(path, device=dev, dtype=dt)
-    name = raw.get("card", {}).get("name") or raw.get("preset") or "discrete-wam"
-    return WorldActionModel(model, name=name, checkpoint_id=checkpoint_hash(path), card=raw.get("card", {}))
+    return WorldActionModel(model, **spec_fields(path, raw))

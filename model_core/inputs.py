@@ -2,7 +2,8 @@
 ego state, navigation token, velocity), action sequences into soft action tokens. Every check
 raises ``InputError`` naming the field (``scenes[1].frames``, ``actions[0].trajectory`` ...); what
 comes out of here the engine trusts. Functions of the engine (``eng``: a ``WorldActionModel``, not
-imported here so that the engine can import this module): its config, tokenizers and device."""
+imported here so that the engine can import this module): its config, tokenizers and device; the
+checks (``scene_tokens``, ``scene_state``, ``action_tokens``) need only a ``spec.ModelSpec``."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from torch import Tensor
 
 from .calls import Actions, InputError, Scene, finite, pair
 from .layouts import nav_token
+from .vision import check_image_size
 
 
 @dataclass
@@ -61,7 +63,7 @@ def scene_tokens(eng, where: str, s: Scene) -> tuple[Tensor | None, Tensor | Non
     if fr.dtype != torch.uint8:
         raise InputError(f"{where}.frames", "must be uint8 RGB")
     try:
-        eng.model.vq.check_size(*fr.shape[1:3])
+        check_image_size(cfg, *fr.shape[1:3])
     except ValueError as e:
         raise InputError(f"{where}.frames", str(e)) from None
     return None, fr

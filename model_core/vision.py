@@ -23,6 +23,18 @@ from .config import ModelConfig
 ASPECT_TOLERANCE = 0.01
 
 
+def check_image_size(cfg: ModelConfig, h: int, w: int) -> None:
+    """Raises ValueError unless an h x w image is the model's size or has its aspect ratio.
+    No tensor work: request checks run off the model thread, and torch's parallel kernels on
+    a second thread slow the model thread's (two OpenMP teams on the same cores)."""
+    H, W = cfg.image_height, cfg.image_width
+    if (h, w) != (H, W) and abs((w / h) / (W / H) - 1.0) > ASPECT_TOLERANCE:
+        raise ValueError(
+            f"image is {w}x{h} (aspect {w / h:.3f}); the model takes {W}x{H} (aspect {W / H:.3f}) "
+            "or the same aspect ratio"
+        )
+
+
 def _norm(ch: int) -> nn.GroupNorm:
     groups = next(g for g in (32, 16, 8, 4, 2, 1) if ch % g == 0)
     return nn.GroupNorm(groups, ch, eps=1e-6)
@@ -124,22 +136,11 @@ class VQVAE(nn.Module):
             raise ValueError(f"images must be uint8 of shape (B, H, W, 3), got {tuple(images.shape)} {images.dtype}")
         H, W = self.cfg.image_height, self.cfg.image_width
         h, w = images.shape[1:3]
-        self.check_size(h, w)
+        check_image_size(self.cfg, h, w)
         x = images.permute(0, 3, 1, 2).float() / 127.5 - 1.0
         if (h, w) != (H, W):
             x = F.interpolate(x, size=(H, W), mode="bilinear", antialias=True, align_corners=False)
         return x
-
-    def check_size(self, h: int, w: int) -> None:
-        """Raises ValueError unless an h x w image is the model's size or has its aspect ratio.
-        No tensor work: request checks run off the model thread, and torch's parallel kernels on
-        a second thread slow the model thread's (two OpenMP teams on the same cores)."""
-        H, W = self.cfg.image_height, self.cfg.image_width
-        if (h, w) != (H, W) and abs((w / h) / (W / H) - 1.0) > ASPECT_TOLERANCE:
-            raise ValueError(
-                f"image is {w}x{h} (aspect {w / h:.3f}); the model takes {W}x{H} (aspect {W / H:.3f}) "
-                "or the same aspect ratio"
-            )
 
     @torch.no_grad()
     def encode(self, images: Tensor) -> Tensor:

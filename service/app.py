@@ -103,11 +103,12 @@ async def _load(state: ServiceState) -> None:
     assert state.batcher is not None
     try:
         await asyncio.wrap_future(state.batcher.load(state.settings.warmup))
-        engine = state.engine
-        d = engine.describe()
+        spec = state.spec
+        d = spec.describe()
         state.metrics.model_info.info({k: str(d[k]) for k in ("name", "checkpoint", "device", "dtype")})
+        state.metrics.weights_bytes.set(spec.weights_bytes)
         state.ready = True
-        log.info("ready: %s on %s (%s)", engine.name, engine.device, engine.dtype)
+        log.info("ready: %s on %s (%s)", spec.name, spec.device, spec.dtype)
     except Exception as e:  # noqa: BLE001 - reported by /readyz, logged here
         state.load_error = f"{type(e).__name__}: {e}"
         log.exception("loading the model failed")

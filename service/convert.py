@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from model_core import Actions, EditOptions, InputError, LateralShift, PlanOptions, Scene, WorldActionModel
+from model_core import Actions, EditOptions, InputError, LateralShift, ModelSpec, PlanOptions, Scene
 from model_core.calls import PlanResult
 
 from .images import ImageError, decode_image, encode_png
@@ -32,7 +32,7 @@ def rebase(err: InputError, engine_prefix: str, field: str) -> FieldError:
     return FieldError(name, err.message)
 
 
-def to_scene(s: SceneIn, field: str, engine: WorldActionModel, max_pixels: int) -> Scene:
+def to_scene(s: SceneIn, field: str, engine: ModelSpec, max_pixels: int) -> Scene:
     """Decode and check a scene (pixels through the image checks, shapes and ranges through the
     engine's own checks) so that errors name the request's field before anything is queued."""
     frames = None
@@ -68,7 +68,7 @@ def _token_array(rows: list[list[int]], field: str) -> np.ndarray:
     return np.asarray(rows, dtype=np.int64)
 
 
-def checked_actions(a: ActionsIn | None, field: str, engine: WorldActionModel, scene: Scene) -> Actions | None:
+def checked_actions(a: ActionsIn | None, field: str, engine: ModelSpec, scene: Scene) -> Actions | None:
     """``to_actions`` plus the engine's checks, errors naming the request's field."""
     actions = to_actions(a)
     if actions is not None:
@@ -94,7 +94,7 @@ def _rect(rows: list[list[float]]) -> np.ndarray:
     return np.asarray([r[:width] for r in rows], dtype=np.float64).reshape(len(rows), width)
 
 
-def checked_plan_options(o: PlanOptionsIn, include: PlanInclude, field: str, engine: WorldActionModel) -> PlanOptions:
+def checked_plan_options(o: PlanOptionsIn, include: PlanInclude, field: str, engine: ModelSpec) -> PlanOptions:
     """``plan_options`` plus the engine's checks against its model (decision index, top-D), errors
     naming the request's field."""
     opts = plan_options(o, include)
@@ -125,7 +125,7 @@ def edit_options(o: EditIn) -> EditOptions:
 
 
 def counterfactual_list(
-    cfs: list[ActionsIn], offsets: list[float], field: str, engine: WorldActionModel, scene: Scene
+    cfs: list[ActionsIn], offsets: list[float], field: str, engine: ModelSpec, scene: Scene
 ) -> list[Actions | LateralShift]:
     out: list[Actions | LateralShift] = [
         checked_actions(a, f"{field}[{k}]", engine, scene)
@@ -139,7 +139,7 @@ def _floats(a: np.ndarray, digits: int = 4) -> list:
     return np.round(np.asarray(a, dtype=np.float64), digits).tolist()
 
 
-def decision_out(engine: WorldActionModel, index: int, probability: float) -> dict:
+def decision_out(engine: ModelSpec, index: int, probability: float) -> dict:
     m = engine.decisions.meaning(index)
     return {
         "index": index,
@@ -151,7 +151,7 @@ def decision_out(engine: WorldActionModel, index: int, probability: float) -> di
     }
 
 
-def plan_result_out(engine: WorldActionModel, r: PlanResult, include: PlanInclude) -> dict:
+def plan_result_out(engine: ModelSpec, r: PlanResult, include: PlanInclude) -> dict:
     samples = []
     for s in r.samples:
         out = {
@@ -176,12 +176,12 @@ def plan_result_out(engine: WorldActionModel, r: PlanResult, include: PlanInclud
     return {"samples": samples, "decision_topk": [decision_out(engine, k, p) for k, p in r.decision_topk]}
 
 
-def future_frame_times(engine: WorldActionModel) -> list[float]:
+def future_frame_times(engine: ModelSpec) -> list[float]:
     cfg = engine.cfg
     return [round((k + 1) * cfg.future_frame_interval_s, 3) for k in range(cfg.n_future_frames)]
 
 
-def imagine_out(engine: WorldActionModel, r, return_frames: bool, return_tokens: bool) -> dict:
+def imagine_out(engine: ModelSpec, r, return_frames: bool, return_tokens: bool) -> dict:
     return {
         "frames_png": [encode_png(f) for f in r.frames] if return_frames and r.frames is not None else None,
         "frame_times_s": future_frame_times(engine),
@@ -191,7 +191,7 @@ def imagine_out(engine: WorldActionModel, r, return_frames: bool, return_tokens:
     }
 
 
-def surprise_out(engine: WorldActionModel, r, n_counterfactuals: int, offsets: list[float]) -> dict:
+def surprise_out(engine: ModelSpec, r, n_counterfactuals: int, offsets: list[float]) -> dict:
     items = []
     for k in range(len(r.overall)):
         lateral = k >= n_counterfactuals

@@ -1,8 +1,10 @@
 """One handler per call kind, in LitServe's shape: ``decode`` (a validated request body -> checked,
 typed work items, errors naming the request's field, before anything is queued), ``predict`` (a
 batch of one kind's work -> the engine's results), ``encode`` (the results -> the answer's JSON,
-the response model's fields). The HTTP routes, the model runner (and so the Ray replicas) and the
-one-shot CLI all go through these, so a call kind's rules live here once."""
+the response model's fields). Decoding and encoding need the model's description alone
+(``model_core.ModelSpec``: config, tokenizers, vocabulary), not its weights. The HTTP routes, the
+model runner (and so the Ray replicas) and the one-shot CLI all go through these, so a call
+kind's rules live here once."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ from typing import Any, ClassVar
 
 from pydantic import BaseModel
 
-from model_core import WorldActionModel
+from model_core import ModelSpec, WorldActionModel
 from model_core.calls import Cancelled
 
 from . import convert
@@ -42,21 +44,21 @@ class PlanHandler:
     def scenes(self, body: PlanRequest) -> list[SceneIn]:
         return body.all_scenes()
 
-    def decode(self, body: PlanRequest, engine: WorldActionModel, limits: Limits) -> list[Work]:
+    def decode(self, body: PlanRequest, spec: ModelSpec, limits: Limits) -> list[Work]:
         scenes_in = self.scenes(body)
         if len(scenes_in) > limits.max_scenes:
             raise convert.FieldError("body.scenes", f"at most {limits.max_scenes} scenes per request")
         if body.options.n_samples > limits.max_samples:
             raise convert.FieldError("body.options.n_samples", f"at most {limits.max_samples}")
-        opts = convert.checked_plan_options(body.options, body.include, "body.options", engine)
+        opts = convert.checked_plan_options(body.options, body.include, "body.options", spec)
         pairs = zip(scenes_in, body.scene_fields(), strict=True)
-        return [PlanWork(convert.to_scene(s, f, engine, limits.max_image_pixels), opts) for s, f in pairs]
+        return [PlanWork(convert.to_scene(s, f, spec, limits.max_image_pixels), opts) for s, f in pairs]
 
     def predict(self, engine: WorldActionModel, works: list[PlanWork], cancelled: Cancelled | None = None) -> list:
         return engine.plan([w.scene for w in works], [w.options for w in works], cancelled=cancelled)
 
-    def encode(self, engine: WorldActionModel, body: PlanRequest, results: list) -> dict[str, Any]:
-        return {"results": [convert.plan_result_out(engine, r, body.include) for r in results]}
+    def encode(self, spec: ModelSpec, body: PlanRequest, results: list) -> dict[str, Any]:
+        return {"results": [convert.plan_result_out(spec, r, body.include) for r in results]}
 
     def round_stats(self, result) -> list:
         """Each editing run's per-round stats (the rounds metrics): one per sample."""
@@ -71,9 +73,9 @@ class ImagineHandler:
     def scenes(self, body: ImagineRequest) -> list[SceneIn]:
         return [body.scene]
 
-    def decode(self, body: ImagineRequest, engine: WorldActionModel, limits: Limits) -> list[Work]:
-        scene = convert.to_scene(body.scene, "body.scene", engine, limits.max_image_pixels)
-        actions = convert.checked_actions(body.actions, "body.actions", engine, scene)
+    def decode(self, body: ImagineRequest, spec: ModelSpec, limits: Limits) -> list[Work]:
+        scene = convert.to_scene(body.scene, "body.scene", spec, limits.max_image_pixels)
+        actions = convert.checked_actions(body.actions, "body.actions", spec, scene)
         return [ImagineWork(scene, actions, convert.edit_options(body.options), body.return_frames)]
 
     def predict(self, engine: WorldActionModel, works: list[ImagineWork], cancelled: Cancelled | None = None) -> list:
@@ -85,9 +87,9 @@ class ImagineHandler:
             cancelled=cancelled,
         )
 
-    def encode(self, engine: WorldActionModel, body: ImagineRequest, results: list) -> dict[str, Any]:
+    def encode(self, spec: ModelSpec, body: ImagineRequest, results: list) -> dict[str, Any]:
         (r,) = results
-        return convert.imagine_out(engine, r, body.return_frames, body.return_tokens)
+        return convert.imagine_out(spec, r, body.return_frames, body.return_tokens)
 
     def round_stats(self, result) -> list:
         return [result.rounds]
@@ -101,15 +103,15 @@ class SurpriseHandler:
     def scenes(self, body: SurpriseRequest) -> list[SceneIn]:
         return [body.scene]
 
-    def decode(self, body: SurpriseRequest, engine: WorldActionModel, limits: Limits) -> list[Work]:
+    def decode(self, body: SurpriseRequest, spec: ModelSpec, limits: Limits) -> list[Work]:
         for name in ("counterfactuals", "lateral_offsets"):
             if len(getattr(body, name)) > limits.max_counterfactuals:
                 raise convert.FieldError(f"body.{name}", f"at most {limits.max_counterfactuals}")
-        scene = convert.to_scene(body.scene, "body.scene", engine, limits.max_image_pixels)
+        scene = convert.to_scene(body.scene, "body.scene", spec, limits.max_image_pixels)
         cfs = convert.counterfactual_list(
-            body.counterfactuals, body.lateral_offsets, "body.counterfactuals", engine, scene
+            body.counterfactuals, body.lateral_offsets, "body.counterfactuals", spec, scene
         )
-        factual = convert.checked_actions(body.factual, "body.factual", engine, scene)
+        factual = convert.checked_actions(body.factual, "body.factual", spec, scene)
         return [SurpriseWork(scene, factual, cfs, convert.edit_options(body.options), body.pixel_l1)]
 
     def predict(self, engine: WorldActionModel, works: list[SurpriseWork], cancelled: Cancelled | None = None) -> list:
@@ -122,9 +124,9 @@ class SurpriseHandler:
             cancelled=cancelled,
         )
 
-    def encode(self, engine: WorldActionModel, body: SurpriseRequest, results: list) -> dict[str, Any]:
+    def encode(self, spec: ModelSpec, body: SurpriseRequest, results: list) -> dict[str, Any]:
         (r,) = results
-        return convert.surprise_out(engine, r, len(body.counterfactuals), list(body.lateral_offsets))
+        return convert.surprise_out(spec, r, len(body.counterfactuals), list(body.lateral_offsets))
 
     def round_stats(self, result) -> list:
         return []  # the rounds metrics count plans' and imagined futures' edits

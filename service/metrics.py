@@ -45,6 +45,11 @@ class Metrics:
             registry=r,
         )
         self.model_info = Info("dwam_model", "the loaded model", registry=r)
+        self.weights_bytes = Gauge(
+            "dwam_model_weights_bytes",
+            "bytes of model weights this process holds (0: the model runs elsewhere)",
+            registry=r,
+        )
 
     def observe_batch(self, kind: str, size: int, compute_s: float, queue_waits: list[float]) -> None:
         self.batch_size.labels(kind).observe(size)

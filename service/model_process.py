@@ -171,15 +171,16 @@ class ModelProcess:
                     fut.set_exception(ModelLost("the model process is not running; retry") if lost else e)
 
     def load(self, warmup: bool) -> concurrent.futures.Future:
-        """Load (and warm up) the worker's engine, and meanwhile on a thread this process's (the
-        checks and the answers' encoding use its config, vocabularies and tokenizer)."""
+        """Load (and warm up) the worker's engine, and meanwhile on a thread this process's model
+        description (``ModelRunner.load_spec``: the checks and the answers' encoding use its config,
+        vocabularies and tokenizer; no weights)."""
         self._warmup = warmup
         remote = self._send(("load", warmup))
         done: concurrent.futures.Future = concurrent.futures.Future()
 
         def local() -> None:
             try:
-                self.runner.load()
+                self.runner.load_spec()
                 remote.result()
                 self._loaded = True
                 done.set_result(None)

@@ -142,27 +142,27 @@ async def _wait_disconnect(request: Request) -> None:
 
 
 def _model_id(state: ServiceState) -> dict:
-    return {"name": state.engine.name, "checkpoint": state.engine.checkpoint_id}
+    return {"name": state.spec.name, "checkpoint": state.spec.checkpoint_id}
 
 
 async def _answer(kind: str, body: Any, request: Request, state: ServiceState) -> AnswerResponse:
     """Decode (checks naming the field; images decoded off the event loop, token scenes on it: a
     thread hop costs more than their checks), queue, encode."""
-    handler, engine = HANDLERS[kind], state.engine
+    handler, spec = HANDLERS[kind], state.spec
     limits = Limits.of(state.settings)
     if any(s.frames for s in handler.scenes(body)):
-        works = await asyncio.to_thread(handler.decode, body, engine, limits)
+        works = await asyncio.to_thread(handler.decode, body, spec, limits)
     else:
-        works = handler.decode(body, engine, limits)
+        works = handler.decode(body, spec, limits)
     results = await _run_items(request, state, [WorkItem(w) for w in works], body.deadline_ms)
     for r, _ in results:
         for rounds in handler.round_stats(r):
             state.metrics.observe_rounds(kind, rounds)
     plain = [r for r, _ in results]
     out = (
-        await asyncio.to_thread(handler.encode, engine, body, plain)
+        await asyncio.to_thread(handler.encode, spec, body, plain)
         if handler.heavy_encode
-        else handler.encode(engine, body, plain)
+        else handler.encode(spec, body, plain)
     )
     return AnswerResponse({"model": _model_id(state), **out, "timings": results[0][1]})
 
@@ -194,7 +194,7 @@ async def surprise(body: SurpriseRequest, request: Request, state: State) -> Any
 @v1.get("/model", response_model=ModelInfoResponse, responses=INFO_ERRORS)
 async def model_info(state: State) -> Any:
     """The loaded model: config, presets, schedulers with their parameter schemas, limits."""
-    eng, s = state.engine, state.settings
+    eng, s = state.spec, state.settings
     return {
         **eng.describe(),
         "presets": sorted(PRESETS),
@@ -243,7 +243,7 @@ async def readyz(state: State) -> Any:
         return JSONResponse({"status": "failed", "reason": state.load_error}, status_code=503)
     if not state.ready:
         return JSONResponse({"status": "loading"}, status_code=503)
-    return {"status": "ready", "checkpoint": state.engine.checkpoint_id}
+    return {"status": "ready", "checkpoint": state.spec.checkpoint_id}
 
 
 @probes.get(

@@ -7,7 +7,7 @@ import logging
 import time
 from typing import Any
 
-from model_core import WorldActionModel, load_checkpoint
+from model_core import ModelSpec, WorldActionModel, load_checkpoint, load_spec
 from model_core.calls import Cancelled
 
 from .handlers import HANDLERS
@@ -20,14 +20,23 @@ class ModelRunner:
     def __init__(self, checkpoint: str, device: str = "cpu", dtype: str = "auto", pass_rows: int | None = None) -> None:
         self.checkpoint, self.device, self.dtype = checkpoint, device, dtype
         self.pass_rows = pass_rows  # the engine's world-model passes (``WorldActionModel.pass_rows``)
-        self.engine: WorldActionModel | None = None
+        self.engine: WorldActionModel | None = None  # the model, where this process runs it
+        self.spec: ModelSpec | None = None  # what checks the requests and writes the answers
 
     def load(self) -> WorldActionModel:
         t = time.perf_counter()
         self.engine = load_checkpoint(self.checkpoint, device=self.device, dtype=self.dtype)
         self.engine.pass_rows = self.pass_rows
+        self.spec = self.engine
         log.info("loaded %s (%s) in %.2f s", self.checkpoint, self.engine.checkpoint_id, time.perf_counter() - t)
         return self.engine
+
+    def load_spec(self) -> ModelSpec:
+        """The checkpoint's description alone, no weights: for a process whose model runs elsewhere
+        (a worker process, Ray replicas)."""
+        self.spec = load_spec(self.checkpoint, device=self.device, dtype=self.dtype)
+        log.info("read %s (%s), no weights", self.checkpoint, self.spec.checkpoint_id)
+        return self.spec
 
     def warmup(self) -> None:
         assert self.engine is not None

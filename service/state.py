@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from model_core import WorldActionModel
+from model_core import ModelSpec
 
 from .batcher import Batcher
 from .metrics import Metrics
@@ -25,6 +25,8 @@ class ServiceState:
     tasks: list = field(default_factory=list)
 
     @property
-    def engine(self) -> WorldActionModel:
-        assert self.runner.engine is not None
-        return self.runner.engine
+    def spec(self) -> ModelSpec:
+        """The model's description: what checks the requests and writes the answers (the model
+        itself where this process runs it, else its config, tokenizers and card alone)."""
+        assert self.runner.spec is not None
+        return self.runner.spec

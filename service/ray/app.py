@@ -6,10 +6,10 @@ of N replicas, each loading the checkpoint once (memory-mapped) and batching wit
     dwam serve --ray --replicas 2                     # a local Ray instance on 127.0.0.1
     serve run deploy/ray/serve_config.yaml            # against a running cluster
 
-The ingress loads the checkpoint too (memory-mapped, so on one machine the pages are shared): it
-checks inputs against the model and writes the answers, as the single-process service does; the
-replicas run the model. A request sent to a replica that dies is sent again (the work is
-deterministic for its seed), so a killed replica loses nothing accepted.
+The ingress reads the checkpoint's description alone (``ModelRunner.load_spec``: config,
+tokenizers, decision vocabulary, card; no weights): it checks inputs and writes the answers, as the
+single-process service does; the replicas run the model. A request sent to a replica that dies is
+sent again (the work is deterministic for its seed), so a killed replica loses nothing accepted.
 """
 
 from __future__ import annotations
@@ -123,7 +123,7 @@ class RemoteBatcher:
 
     def __init__(self, handle: DeploymentHandle, state: ServiceState) -> None:
         self.handle, self.state = handle, state
-        # loads this process's engine (checks and answers), off the event loop
+        # reads this process's model description (checks and answers), off the event loop
         self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dwam-load")
         self.waiting = dict.fromkeys(KINDS, 0)
 
@@ -131,8 +131,9 @@ class RemoteBatcher:
         pass
 
     def load(self, warmup: bool) -> concurrent.futures.Future:
-        """This process's engine, for the checks and the answers (the replicas warm up their own)."""
-        return self.executor.submit(self.state.runner.load)
+        """This process's model description, for the checks and the answers: no weights (the
+        replicas load and warm up their own)."""
+        return self.executor.submit(self.state.runner.load_spec)
 
     async def stop(self) -> None:
         self.executor.shutdown(wait=False)
@@ -185,7 +186,7 @@ class Ingress:
     """The HTTP app: ``create_app`` with the model deployment behind it."""
 
     def __init__(self, model: DeploymentHandle, settings: dict) -> None:
-        # the ingress's own engine only checks inputs and writes answers: no warm-up run
+        # the ingress only checks inputs and writes answers: no weights, no warm-up run
         self.model, self.settings = model, Settings(**{**settings, "warmup": False})
 
     def __serve_build_asgi_app__(self):

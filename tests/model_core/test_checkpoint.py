@@ -1,10 +1,21 @@
 import json
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import save_file
 
-from model_core import CheckpointError, build_model, load_checkpoint, save_checkpoint
+from model_core import (
+    CheckpointError,
+    InputError,
+    ModelSpec,
+    PlanOptions,
+    Scene,
+    build_model,
+    load_checkpoint,
+    load_spec,
+    save_checkpoint,
+)
 from model_core.checkpoint import MANIFEST_FILE, load_model, sha256_file
 
 
@@ -213,3 +224,33 @@ def test_a_version_1_config_reads_as_it_was_served(tmp_path, model):
     _edit_config(d, lambda r: r["model"].update(decision_paths="clothoids"))
     with pytest.raises(CheckpointError, match="model: decision_paths='clothoids' is not a known path set"):
         load_model(d)
+
+
+def test_a_checkpoints_spec_reads_no_weights_and_checks_as_the_engine(tmp_path, model):
+    """``load_spec``: the config, identity, card, device and dtype the engine has, the same
+    description, the same input errors, and no weights (the weights file need not even be
+    there); the engine itself is a spec with its model."""
+    save_checkpoint(model, tmp_path / "ck", card={"name": "m"})
+    engine = load_checkpoint(tmp_path / "ck")
+    (tmp_path / "ck" / "model.safetensors").unlink()
+    spec = load_spec(tmp_path / "ck")
+    assert isinstance(engine, ModelSpec) and not hasattr(spec, "model")
+    assert spec.describe() == engine.describe() and spec.weights_bytes == 0 < engine.weights_bytes
+    cfg = spec.cfg
+    bad = [
+        Scene(
+            velocity=(1.0, 0.0), frame_tokens=np.full((cfg.n_context_frames, cfg.tokens_per_frame), cfg.codebook_size)
+        ),
+        Scene(velocity=(1.0, 0.0), frames=np.zeros((cfg.n_context_frames, 10, 100, 3), np.uint8)),
+        Scene(velocity=(float("nan"), 0.0), frame_tokens=np.zeros((cfg.n_context_frames, cfg.tokens_per_frame), int)),
+    ]
+    for scene in bad:
+        errors = []
+        for checker in (spec, engine):
+            with pytest.raises(InputError) as e:
+                checker.check_scene(scene)
+            errors.append((e.value.field, e.value.message))
+        assert errors[0] == errors[1], errors
+    for checker in (spec, engine):
+        with pytest.raises(InputError, match="decision index"):
+            checker.check_plan_options(PlanOptions(decision=cfg.n_decisions))

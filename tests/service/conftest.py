@@ -1,5 +1,6 @@
 import base64
 import io
+import re
 import socket
 import threading
 import time
@@ -108,3 +109,8 @@ def scene_body(cfg: ModelConfig, seed: int = 0, pixels: bool = False, fmt: str =
         return {"frames": frames, "ego": ego, "command": "straight"}
     tokens = rng.integers(0, cfg.codebook_size, (cfg.n_context_frames, cfg.tokens_per_frame)).tolist()
     return {"frame_tokens": tokens, "ego": ego, "command": "left"}
+
+
+def weights_metric(text: str) -> float:
+    """``dwam_model_weights_bytes`` of a /metrics exposition: the weights the serving process holds."""
+    return float(re.search(r"^dwam_model_weights_bytes (\S+)$", text, re.M).group(1))

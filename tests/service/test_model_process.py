@@ -17,7 +17,7 @@ from service.model_process import ModelLost, ModelProcess
 from service.runner import ModelRunner
 from service.work import PlanWork, WorkItem
 
-from .conftest import scene_body, start_server
+from .conftest import scene_body, start_server, weights_metric
 
 CFG = ModelConfig.from_name("test")
 
@@ -28,6 +28,9 @@ class ScriptedRunner(ModelRunner):
     dies; 4: an input error."""
 
     def load(self):
+        return None
+
+    def load_spec(self):
         return None
 
     def warmup(self):
@@ -54,7 +57,8 @@ def _item(rounds: int) -> WorkItem:
 
 def test_a_server_with_the_model_in_a_worker_process_answers_as_one_without(checkpoint):
     """Plans and imagined futures equal the in-process server's; the model runs in a process of
-    its own at ``model_nice`` below the server's priority, which is gone once the server stops."""
+    its own at ``model_nice`` below the server's priority, which is gone once the server stops;
+    the server's own process holds no weights (it checks and answers by the model's description)."""
     split = start_server(checkpoint, model_process=True)
     local = start_server(checkpoint)
     try:
@@ -71,6 +75,9 @@ def test_a_server_with_the_model_in_a_worker_process_answers_as_one_without(chec
             assert {k: v for k, v in a.json().items() if k != "timings"} == {
                 k: v for k, v in b.json().items() if k != "timings"
             }
+        assert split.app.state.svc.runner.engine is None and local.app.state.svc.runner.engine is not None
+        assert weights_metric(httpx.get(split.url + "/metrics").text) == 0
+        assert weights_metric(httpx.get(local.url + "/metrics").text) > 1e5
     finally:
         split.stop()
         local.stop()

@@ -18,7 +18,7 @@ import yaml  # noqa: E402  (Ray's own dependency)
 from model_core import ModelConfig  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
-from .conftest import free_port, scene_body  # noqa: E402
+from .conftest import free_port, scene_body, weights_metric  # noqa: E402
 
 CFG = ModelConfig.from_name("test")
 pytestmark = pytest.mark.ray
@@ -108,6 +108,7 @@ def test_same_metric_names(ray_url, server):
     assert a.headers["content-type"] == b.headers["content-type"]
     assert _metric_names(a.text) == _metric_names(b.text) and "dwam_batch_size" in _metric_names(a.text)
     assert re.search(r'^dwam_batch_size_count\{kind="plan"\} [1-9]', a.text, re.M)
+    assert weights_metric(a.text) == 0 and weights_metric(b.text) > 1e5  # the ingress holds no weights
 
 
 def test_a_killed_replica_loses_nothing(ray_url):
