@@ -1,6 +1,8 @@
 """The engine's calls: their inputs (``Scene``, ``Actions``, ``LateralShift``), options
 (``PlanOptions``, ``EditOptions``) and results, and the checks every call shares; an
-``InputError`` names the field at fault.
+``InputError`` names the field at fault. Options checked for a model (``checked_options``:
+``CheckedPlanOptions``, ``CheckedEditOptions``) carry the scheduler their editing run uses, built
+once, and are not checked again by the call that runs them.
 
 Units and frames: ego frame at the current time, x forward, y left; metres, seconds, radians,
 m/s and m/s^2.
@@ -9,12 +11,12 @@ m/s and m/s^2.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
-from schedulers import DEFAULT_SCHEDULER, RoundStats, make_scheduler
+from schedulers import DEFAULT_SCHEDULER, REGISTRY, RoundStats, Scheduler, make_scheduler
 
 from .config import ModelConfig
 
@@ -120,6 +122,22 @@ class EditOptions:
 
 
 @dataclass
+class CheckedPlanOptions(PlanOptions):
+    """``PlanOptions`` checked for a model, with the scheduler built for them (``checked_options``)."""
+
+    built: Scheduler | None = field(default=None, compare=False, repr=False)
+    checked_for: ModelConfig | None = field(default=None, compare=False, repr=False)
+
+
+@dataclass
+class CheckedEditOptions(EditOptions):
+    """``EditOptions`` checked, with the scheduler built for them (``checked_options``)."""
+
+    built: Scheduler | None = field(default=None, compare=False, repr=False)
+    checked_for: ModelConfig | None = field(default=None, compare=False, repr=False)
+
+
+@dataclass
 class PlanSample:
     decision_index: int
     decision_probability: float
@@ -198,10 +216,30 @@ def check_plan_options(where: str, o: PlanOptions, cfg: ModelConfig) -> None:
         raise InputError(f"{where}.temperature", f"must lie in [0, {MAX_TEMPERATURE:g}]")
 
 
-def check_edit(where: str, scheduler: str, params: dict, rounds: int):
+def check_edit(where: str, scheduler: str, params: dict, rounds: int) -> Scheduler:
+    """Rounds and scheduler checked; the scheduler built (errors name ``.scheduler`` for an unknown
+    one, ``.scheduler_params`` for its parameters)."""
     if isinstance(rounds, bool) or not isinstance(rounds, int) or not 1 <= rounds <= MAX_ROUNDS:
         raise InputError(f"{where}.rounds", f"must be an integer in [1, {MAX_ROUNDS}], got {rounds!r}")
     try:
         return make_scheduler(scheduler, params)
     except (TypeError, ValueError) as e:
-        raise InputError(f"{where}.scheduler", str(e)) from None
+        known = isinstance(scheduler, str) and scheduler in REGISTRY
+        raise InputError(f"{where}.scheduler_params" if known else f"{where}.scheduler", str(e)) from None
+
+
+def checked_options(where: str, o, cfg: ModelConfig):
+    """``PlanOptions`` or ``EditOptions`` checked for ``cfg`` (``InputError`` naming the field), as
+    ``CheckedPlanOptions`` / ``CheckedEditOptions`` with their scheduler built: the same object
+    where it was checked for this config already, so the edge checks and the engine runs."""
+    if isinstance(o, CheckedPlanOptions | CheckedEditOptions) and o.checked_for == cfg:
+        return o
+    plan = isinstance(o, PlanOptions)
+    if not plan and not isinstance(o, EditOptions):
+        raise InputError(where, f"must be PlanOptions or EditOptions, got {type(o).__name__}")
+    built = check_edit(where, o.scheduler, o.scheduler_params, o.rounds)
+    if plan:
+        check_plan_options(where, o, cfg)
+    base = PlanOptions if plan else EditOptions
+    kind = CheckedPlanOptions if plan else CheckedEditOptions
+    return kind(**{f.name: getattr(o, f.name) for f in fields(base)}, built=built, checked_for=cfg)

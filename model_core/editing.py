@@ -9,9 +9,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from schedulers import RoundInput, RoundStats
+from schedulers import RoundInput, RoundStats, make_scheduler
 
-from .calls import Abandoned, Cancelled, check_edit, sampled
+from .calls import Abandoned, Cancelled, sampled
 from .runtime import generator
 
 
@@ -34,19 +34,23 @@ def candidates(probs: Tensor, temperature: float, gen: torch.Generator) -> Tenso
     return torch.multinomial(p.cpu(), 1, generator=gen).view(probs.shape[:-1]).to(probs.device)
 
 
-def edit_groups(row_req: list[int], opts: list, device: torch.device, where: str = "options") -> list[EditGroup]:
+def edit_groups(row_req: list[int], opts: list, device: torch.device) -> list[EditGroup]:
     """Rows sharing scheduler, parameters and rounds (and drawing no random candidates) are
-    edited as one group by one scheduler; a row's answer is the same in any group."""
+    edited as one group by one scheduler; a row's answer is the same in any group. ``opts``:
+    checked options (``calls.checked_options``), each group edited by its first request's
+    scheduler (one that an earlier group of this run took already is built afresh: a scheduler
+    keeps state over its run)."""
     by_key: dict[Any, list[int]] = {}
     for row, req in enumerate(row_req):
         o = opts[req]
         temperature = getattr(o, "temperature", 0.0)
         key = req if sampled(temperature) else (o.scheduler, tuple(sorted(o.scheduler_params.items())), o.rounds)
         by_key.setdefault(key, []).append(row)
-    groups = []
+    groups, taken = [], set()
     for rows in by_key.values():
         o = opts[row_req[rows[0]]]
-        sched = check_edit(f"{where}[{row_req[rows[0]]}]", o.scheduler, o.scheduler_params, o.rounds)
+        sched = o.built if id(o.built) not in taken else make_scheduler(o.scheduler, o.scheduler_params)
+        taken.add(id(sched))
         temperature = getattr(o, "temperature", 0.0)
         index = slice(0, len(row_req)) if len(rows) == len(row_req) else torch.tensor(rows, device=device)
         groups.append(EditGroup(sched, rows, index, o.rounds, temperature, generator(o.seed, "edit-sample")))

@@ -7,13 +7,15 @@ checks (``scene_tokens``, ``scene_state``, ``action_tokens``) need only a ``spec
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from .calls import Actions, InputError, Scene, finite, pair
+from .config import ModelConfig
 from .layouts import nav_token
 from .vision import check_image_size
 
@@ -26,6 +28,32 @@ class Context:
     ego: Tensor  # (B, 5) float32
     nav: Tensor  # (B,) long
     velocity: Tensor  # (B, 2) float64
+
+
+@dataclass
+class CheckedScene(Scene):
+    """A ``Scene`` checked for a model (``checked_scene``): its frame tokens (F * N,) or its pixels
+    (F, H, W, 3) as tensors, its ego state and navigation token; the call that runs it checks it
+    no more."""
+
+    tokens: Any = None
+    pixels: Any = None
+    state: Any = None  # velocity, acceleration, yaw rate: 5 floats
+    nav: int = 0
+    checked_for: ModelConfig | None = None
+
+
+def checked_scene(eng, where: str, s: Scene) -> CheckedScene:
+    """``s`` checked for ``eng``'s model (``InputError`` naming the field): as it is where it was
+    checked for this config already."""
+    if isinstance(s, CheckedScene) and s.checked_for == eng.cfg:
+        return s
+    if not isinstance(s, Scene):
+        raise InputError(where, f"must be a Scene, got {type(s).__name__}")
+    tokens, pixels = scene_tokens(eng, where, s)
+    state, nav = scene_state(where, s)
+    given = {f.name: getattr(s, f.name) for f in fields(Scene)}
+    return CheckedScene(**given, tokens=tokens, pixels=pixels, state=state, nav=nav, checked_for=eng.cfg)
 
 
 def scene_state(where: str, s: Scene) -> tuple[list[float], int]:
@@ -70,21 +98,20 @@ def scene_tokens(eng, where: str, s: Scene) -> tuple[Tensor | None, Tensor | Non
 
 
 def context(eng, scenes: list[Scene]) -> Context:
-    """Check and tokenise a call's scenes (``scenes[i]`` in the errors)."""
+    """Check (where not checked already) and tokenise a call's scenes (``scenes[i]`` in the errors)."""
     if not scenes:
         raise InputError("scenes", "at least one scene is required")
     tokens: list[Tensor | None] = []
     to_encode: list[tuple[int, Tensor]] = []
     ego, nav, vel = [], [], []
     for i, s in enumerate(scenes):
-        t, fr = scene_tokens(eng, f"scenes[{i}]", s)
-        tokens.append(t)
-        if fr is not None:
-            to_encode.append((i, fr))
-        values, nav_id = scene_state(f"scenes[{i}]", s)
-        nav.append(nav_id)
-        ego.append(values)
-        vel.append(values[:2])
+        c = checked_scene(eng, f"scenes[{i}]", s)
+        tokens.append(c.tokens)
+        if c.pixels is not None:
+            to_encode.append((i, c.pixels))
+        nav.append(c.nav)
+        ego.append(c.state)
+        vel.append(c.state[:2])
     if to_encode:
         # the tokenizer over every frame that came as pixels
         frames = [eng.model.vq.prepare(fr) for _, fr in to_encode]

@@ -13,7 +13,7 @@ from torch import Tensor
 from schedulers.base import normalized_entropy
 
 from . import inputs
-from .calls import Cancelled, PlanOptions, PlanResult, PlanSample, Scene, per_request
+from .calls import Cancelled, PlanOptions, PlanResult, PlanSample, Scene, checked_options, per_request
 from .editing import edit, edit_groups
 from .inputs import Context
 from .layouts import Kind, Layout, Special
@@ -66,8 +66,7 @@ def plan(
     opts = per_request(options, len(scenes), PlanOptions)
     ctx = inputs.context(eng, scenes)
     cfg, L = eng.cfg, eng.policy_layout
-    for i, o in enumerate(opts):
-        eng.check_plan_options(o, f"options[{i}]")
+    opts = [checked_options(f"options[{i}]", o, cfg) for i, o in enumerate(opts)]
     with torch.inference_mode():
         x_ctx, cache, dprobs = decision_prefix(eng, L, ctx, use_cache)
         # choose decisions per sample; expand rows over samples

@@ -12,7 +12,16 @@ import torch
 
 from . import inputs
 from .action_tokens import ActionTokenizer
-from .calls import Actions, PlanOptions, Scene, check_edit, check_plan_options, pair
+from .calls import (
+    Actions,
+    CheckedEditOptions,
+    CheckedPlanOptions,
+    EditOptions,
+    PlanOptions,
+    Scene,
+    checked_options,
+    pair,
+)
 from .checkpoint import checkpoint_hash, read_config
 from .config import CONFIG_VERSION, ModelConfig
 from .decisions import DecisionVocabulary
@@ -51,11 +60,11 @@ class ModelSpec:
         return 0
 
     # ------------------------------------------------------------------ validation
-    def check_scene(self, scene: Scene, where: str = "scene") -> None:
+    def check_scene(self, scene: Scene, where: str = "scene") -> inputs.CheckedScene:
         """Validate one scene without running the model; raises InputError naming the field
-        (``scene.frames``, ``scene.velocity`` ...)."""
-        inputs.scene_tokens(self, where, scene)
-        inputs.scene_state(where, scene)
+        (``scene.frames``, ``scene.velocity`` ...). The checked scene, given to a call, is not
+        checked again."""
+        return inputs.checked_scene(self, where, scene)
 
     def check_actions(self, actions: Actions, scene: Scene, where: str = "actions") -> None:
         """Validate an action sequence for a scene; raises InputError naming the field."""
@@ -63,10 +72,14 @@ class ModelSpec:
             self, where, actions, torch.tensor(pair(scene.velocity, "scene.velocity"), dtype=torch.float64)
         )
 
-    def check_plan_options(self, o: PlanOptions, where: str = "options") -> None:
-        """Validate planning options for this model; raises InputError naming the field."""
-        check_edit(where, o.scheduler, o.scheduler_params, o.rounds)
-        check_plan_options(where, o, self.cfg)
+    def check_plan_options(self, o: PlanOptions, where: str = "options") -> CheckedPlanOptions:
+        """Validate planning options for this model; raises InputError naming the field. The
+        checked options carry their scheduler, built once; a call given them checks them no more."""
+        return checked_options(where, o, self.cfg)
+
+    def check_edit_options(self, o: EditOptions, where: str = "options") -> CheckedEditOptions:
+        """Validate ``imagine``'s and ``surprise``'s editing options, as ``check_plan_options``."""
+        return checked_options(where, o, self.cfg)
 
     def describe(self) -> dict:
         return {

@@ -22,7 +22,7 @@ from .calls import (
     PlanOptions,
     Scene,
     SurpriseResult,
-    check_edit,
+    checked_options,
     finite,
     per_request,
 )
@@ -118,8 +118,7 @@ def imagine(
         raise InputError("actions", f"one action sequence per scene: {len(scenes)} scenes, {len(actions)} actions")
     opts = per_request(options, len(scenes), EditOptions)
     ctx = inputs.context(eng, scenes)
-    for i, o in enumerate(opts):
-        check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
+    opts = [checked_options(f"options[{i}]", o, eng.cfg) for i, o in enumerate(opts)]
     with torch.inference_mode():
         rows = torch.arange(len(scenes), device=eng.device)
         need = [i for i, a in enumerate(actions) if a is None]
@@ -174,8 +173,7 @@ def surprise(
         raise InputError("factual", "one factual sequence and one list of counterfactuals per scene")
     opts = per_request(options, len(scenes), EditOptions)
     ctx = inputs.context(eng, scenes)
-    for i, o in enumerate(opts):
-        check_edit(f"options[{i}]", o.scheduler, o.scheduler_params, o.rounds)
+    opts = [checked_options(f"options[{i}]", o, eng.cfg) for i, o in enumerate(opts)]
     for i, cfs in enumerate(counterfactuals):
         if not cfs:
             raise InputError(f"counterfactuals[{i}]", "at least one counterfactual is required")

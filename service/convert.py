@@ -7,6 +7,7 @@ import numpy as np
 
 from model_core import Actions, EditOptions, InputError, LateralShift, ModelSpec, PlanOptions, Scene
 from model_core.calls import PlanResult
+from model_core.inputs import CheckedScene
 
 from .images import ImageError, decode_image, encode_png
 from .schemas import ActionsIn, EditIn, PlanInclude, PlanOptionsIn, SceneIn
@@ -32,9 +33,10 @@ def rebase(err: InputError, engine_prefix: str, field: str) -> FieldError:
     return FieldError(name, err.message)
 
 
-def to_scene(s: SceneIn, field: str, engine: ModelSpec, max_pixels: int) -> Scene:
+def to_scene(s: SceneIn, field: str, engine: ModelSpec, max_pixels: int) -> CheckedScene:
     """Decode and check a scene (pixels through the image checks, shapes and ranges through the
-    engine's own checks) so that errors name the request's field before anything is queued."""
+    model's own checks) so that errors name the request's field before anything is queued; the
+    checked scene is not checked again where it runs."""
     frames = None
     if s.frames is not None:
         decoded = []
@@ -56,10 +58,9 @@ def to_scene(s: SceneIn, field: str, engine: ModelSpec, max_pixels: int) -> Scen
         frame_tokens=None if s.frame_tokens is None else _token_array(s.frame_tokens, f"{field}.frame_tokens"),
     )
     try:
-        engine.check_scene(scene)
+        return engine.check_scene(scene)
     except InputError as e:
         raise rebase(e, "scene", field) from None
-    return scene
 
 
 def _token_array(rows: list[list[int]], field: str) -> np.ndarray:
@@ -95,14 +96,12 @@ def _rect(rows: list[list[float]]) -> np.ndarray:
 
 
 def checked_plan_options(o: PlanOptionsIn, include: PlanInclude, field: str, engine: ModelSpec) -> PlanOptions:
-    """``plan_options`` plus the engine's checks against its model (decision index, top-D), errors
-    naming the request's field."""
-    opts = plan_options(o, include)
+    """``plan_options`` plus the model's checks (scheduler and its parameters, decision index,
+    top-D), errors naming the request's field; the scheduler built once, here."""
     try:
-        engine.check_plan_options(opts)
+        return engine.check_plan_options(plan_options(o, include))
     except InputError as e:
         raise rebase(e, "options", field) from None
-    return opts
 
 
 def plan_options(o: PlanOptionsIn, include: PlanInclude) -> PlanOptions:
@@ -120,8 +119,13 @@ def plan_options(o: PlanOptionsIn, include: PlanInclude) -> PlanOptions:
     )
 
 
-def edit_options(o: EditIn) -> EditOptions:
-    return EditOptions(scheduler=o.scheduler, scheduler_params=dict(o.scheduler_params), rounds=o.rounds, seed=o.seed)
+def checked_edit_options(o: EditIn, field: str, engine: ModelSpec) -> EditOptions:
+    """The editing options of ``imagine`` and ``surprise``, checked as ``checked_plan_options``."""
+    opts = EditOptions(scheduler=o.scheduler, scheduler_params=dict(o.scheduler_params), rounds=o.rounds, seed=o.seed)
+    try:
+        return engine.check_edit_options(opts)
+    except InputError as e:
+        raise rebase(e, "options", field) from None
 
 
 def counterfactual_list(

@@ -76,7 +76,8 @@ class ImagineHandler:
     def decode(self, body: ImagineRequest, spec: ModelSpec, limits: Limits) -> list[Work]:
         scene = convert.to_scene(body.scene, "body.scene", spec, limits.max_image_pixels)
         actions = convert.checked_actions(body.actions, "body.actions", spec, scene)
-        return [ImagineWork(scene, actions, convert.edit_options(body.options), body.return_frames)]
+        opts = convert.checked_edit_options(body.options, "body.options", spec)
+        return [ImagineWork(scene, actions, opts, body.return_frames)]
 
     def predict(self, engine: WorldActionModel, works: list[ImagineWork], cancelled: Cancelled | None = None) -> list:
         return engine.imagine(
@@ -112,7 +113,8 @@ class SurpriseHandler:
             body.counterfactuals, body.lateral_offsets, "body.counterfactuals", spec, scene
         )
         factual = convert.checked_actions(body.factual, "body.factual", spec, scene)
-        return [SurpriseWork(scene, factual, cfs, convert.edit_options(body.options), body.pixel_l1)]
+        opts = convert.checked_edit_options(body.options, "body.options", spec)
+        return [SurpriseWork(scene, factual, cfs, opts, body.pixel_l1)]
 
     def predict(self, engine: WorldActionModel, works: list[SurpriseWork], cancelled: Cancelled | None = None) -> list:
         return engine.surprise(

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
 from model_core.calls import (
     ACCEL_MAX_MPS2,
@@ -21,7 +21,7 @@ from model_core.calls import (
     SPEED_MAX_MPS,
     YAW_RATE_MAX_RADPS,
 )
-from schedulers import DEFAULT_SCHEDULER, REGISTRY, make_scheduler
+from schedulers import DEFAULT_SCHEDULER, REGISTRY
 
 from .settings import LIST_MAX
 
@@ -218,13 +218,6 @@ class EditIn(BaseModel):
             raise ValueError(f"unknown scheduler; known: {sorted(REGISTRY)}")
         return v
 
-    @field_validator("scheduler_params")
-    @classmethod
-    def _valid_params(cls, v: dict, info: ValidationInfo) -> dict:
-        name = info.data.get("scheduler")
-        if name is not None:
-            make_scheduler(name, v)  # ValueError naming the parameter and its bounds
-        return v
 
 
 class VisualEditIn(EditIn):

@@ -239,7 +239,7 @@ def test_bad_scenes_raise_value_errors_naming_the_field(engine, bad, field):
         (PlanOptions(rounds=0), "options[0].rounds"),
         (PlanOptions(rounds=31), "options[0].rounds"),
         (PlanOptions(scheduler="nope"), "options[0].scheduler"),
-        (PlanOptions(scheduler_params={"threshold": 2}), "options[0].scheduler"),
+        (PlanOptions(scheduler_params={"threshold": 2}), "options[0].scheduler_params"),
         (PlanOptions(decision=400), "options[0].decision"),
         (PlanOptions(n_samples=17), "options[0].n_samples"),
         (PlanOptions(decoding="median"), "options[0].decoding"),

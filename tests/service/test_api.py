@@ -3,6 +3,7 @@
 import base64
 import concurrent.futures
 import io
+from collections import Counter
 
 import httpx
 import numpy as np
@@ -10,12 +11,42 @@ import pytest
 from PIL import Image
 from prometheus_client.parser import text_string_to_metric_families
 
+import model_core.calls
+import model_core.editing
+import model_core.inputs
 from model_core import ModelConfig, load_checkpoint
 from service.client import AsyncClient
 
 from .conftest import scene_body
 
 CFG = ModelConfig.from_name("test")
+
+
+def test_a_request_builds_its_scheduler_once_and_checks_each_scene_once(client, monkeypatch):
+    """Over HTTP, a plan of two scenes builds its scheduler once (where the request is decoded; the
+    editing run uses that one) and checks each scene once (there too; the engine takes the
+    checked scenes as they are); an imagine with its actions given, the same."""
+    counts: Counter = Counter()
+
+    def counting(name, fn):
+        def wrapped(*args, **kwargs):
+            counts[name] += 1
+            return fn(*args, **kwargs)
+
+        return wrapped
+
+    for module in (model_core.calls, model_core.editing):
+        monkeypatch.setattr(module, "make_scheduler", counting("scheduler", module.make_scheduler))
+    monkeypatch.setattr(model_core.inputs, "scene_tokens", counting("scene", model_core.inputs.scene_tokens))
+    options = {"rounds": 3, "scheduler": "replace_js_freeze", "scheduler_params": {"freeze_after": 1}}
+    r = client.http.post("/v1/plan", json={"scenes": [scene_body(CFG, 1), scene_body(CFG, 2)], "options": options})
+    assert r.status_code == 200 and len(r.json()["results"]) == 2
+    assert counts == {"scheduler": 1, "scene": 2}
+    counts.clear()
+    body = {"scene": scene_body(CFG, 3), "actions": {"accelerations": [[0.5, 0.0]] * 40}, "return_tokens": True}
+    r = client.http.post("/v1/imagine", json=body)
+    assert r.status_code == 200, r.text
+    assert counts == {"scheduler": 1, "scene": 1}
 
 
 def test_plan_answer(client):
