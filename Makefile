@@ -68,7 +68,7 @@ dagger: setup-train
 	$(PY) -m training.train --run $(DRUN) --stage 3 --steps 300 3000 1500 --mix 0.4 0.2 0.1 0.1 0.2 --full-noise 0.5 --out $(DRUN)/checkpoint
 # post-training (paper 3.2): the stage-3 model (checkpoints/stage3) drives 10 training seeds per
 # scenario, forked every second (the GRPO states), then GRPO from it, the test split's evaluation
-# and the card into runs/grpo/card (recipes/grpo.toml; training/grpo.py)
+# and the card into runs/grpo/card (recipes/grpo.toml; training/grpo/)
 GRPO_RECIPE ?= recipes/grpo.toml
 grpo: setup-train
 	$(PY) -m training.recipe $(GRPO_RECIPE) all

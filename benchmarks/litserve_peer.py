@@ -18,8 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from model_core import load_checkpoint  # noqa: E402
-from service import convert  # noqa: E402
-from service.schemas import PlanRequest  # noqa: E402
+from service.calls.common import to_scene  # noqa: E402
+from service.calls.plan import PlanRequest, plan_options, plan_result_out  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
 
@@ -34,8 +34,8 @@ class PlanAPI(ls.LitAPI):
 
     def decode_request(self, request):
         body = PlanRequest.model_validate(request)
-        scene = convert.to_scene(body.all_scenes()[0], "body.scene", self.engine, self.max_pixels)
-        return scene, convert.plan_options(body.options, body.include), body.include
+        scene = to_scene(body.all_scenes()[0], "body.scene", self.engine, self.max_pixels)
+        return scene, plan_options(body.options, body.include), body.include
 
     def predict(self, batch):
         results = self.engine.plan([b[0] for b in batch], [b[1] for b in batch])
@@ -43,7 +43,7 @@ class PlanAPI(ls.LitAPI):
 
     def encode_response(self, output):
         result, include = output
-        return {"results": [convert.plan_result_out(self.engine, result, include)]}
+        return {"results": [plan_result_out(self.engine, result, include)]}
 
 
 def main() -> None:

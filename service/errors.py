@@ -12,7 +12,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from model_core import InputError
 
 from .batcher import DeadlineExceeded, Draining, QueueFull
-from .convert import FieldError
+from .calls.common import FieldError
 from .model_process import ModelLost
 
 

@@ -12,9 +12,10 @@ from pydantic import BaseModel, ValidationError
 
 from model_core import InputError, WorldActionModel
 
-from . import convert, pictures
+from . import pictures
+from .calls import HANDLERS
+from .calls.common import FieldError
 from .client import Client
-from .handlers import HANDLERS, Limits
 from .images import ImageError, decode_image
 from .settings import Settings
 
@@ -46,8 +47,8 @@ def local_answer(engine: WorldActionModel, route: str, body: BaseModel) -> dict:
     same handler, with the default settings' limits."""
     handler = HANDLERS[route]
     try:
-        works = handler.decode(body, engine, Limits.of(Settings()))
-    except (InputError, convert.FieldError) as e:
+        works = handler.decode(body, engine, Settings())
+    except (InputError, FieldError) as e:
         raise BodyError(str(e)) from None
     results = handler.predict(engine, works)
     return {"model": {"name": engine.name, "checkpoint": engine.checkpoint_id}, **handler.encode(engine, body, results)}

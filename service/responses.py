@@ -10,18 +10,6 @@ from pydantic import BaseModel, Field
 from .schemas import CLOSED
 
 
-class DecisionOut(BaseModel):
-    """A decision token: a lateral path primitive and a longitudinal speed profile."""
-
-    model_config = CLOSED
-    index: int = Field(description="the decision's index (GET /v1/model)")
-    probability: float = Field(description="p(decision | scene)")
-    lateral: str = Field(description="the path primitive, in words")
-    longitudinal: str = Field(description="the speed profile, in words")
-    curvature_per_m: float = Field(description="the path's curvature, 1/m, left positive")
-    longitudinal_accel_mps2: float = Field(description="the profile's acceleration, m/s^2")
-
-
 class RoundStatsOut(BaseModel):
     """One editing round."""
 
@@ -31,38 +19,6 @@ class RoundStatsOut(BaseModel):
     accepted_confidence: float | None = Field(description="mean probability of the replaced tokens' candidates")
     rejected_confidence: float | None = Field(description="mean probability of the kept tokens' candidates")
     mean_normalized_entropy: float = Field(description="mean normalised entropy of the predictions, in [0, 1]")
-
-
-class TokenTopK(BaseModel):
-    """The most probable action tokens at one position."""
-
-    model_config = CLOSED
-    tokens: list[int] = Field(description="token ids, most probable first")
-    probabilities: list[float] = Field(description="their probabilities")
-
-
-class PlanSampleOut(BaseModel):
-    """One planned trajectory."""
-
-    model_config = CLOSED
-    poses: list[list[float]] = Field(description="40 x (x, y, heading) at 0.1 .. 4.0 s; m and rad, ego frame")
-    navsim_poses: list[list[float]] = Field(description="8 x (x, y, heading) at 0.5 .. 4.0 s")
-    accelerations: list[list[float]] = Field(description="40 x (a_x, a_y), m/s^2, the car's own frame")
-    decision: DecisionOut = Field(description="the decision the actions were planned under")
-    confidence: list[float] = Field(description="probability of each final action token")
-    entropy: list[float] = Field(description="normalised entropy of each token's distribution, in [0, 1]")
-    rounds_used: int = Field(description="editing rounds run")
-    round_stats: list[RoundStatsOut] | None = Field(None, description="per round (include.round_stats)")
-    action_tokens: list[int] | None = Field(None, description="the 40 action token ids (include.tokens)")
-    probabilities: list[TokenTopK] | None = Field(None, description="per token (include.probabilities)")
-
-
-class PlanResultOut(BaseModel):
-    """A scene's plans."""
-
-    model_config = CLOSED
-    samples: list[PlanSampleOut] = Field(description="n_samples trajectories")
-    decision_topk: list[DecisionOut] = Field(description="the top-D decisions, most probable first")
 
 
 class Timings(BaseModel):
@@ -79,50 +35,6 @@ class ModelId(BaseModel):
     model_config = CLOSED
     name: str = Field(description="the checkpoint's name")
     checkpoint: str = Field(description="the checkpoint's hash (sha256 of its manifest, 16 hex digits)")
-
-
-class PlanResponse(BaseModel):
-    """Plans, one result per scene, in the request's order."""
-
-    model_config = CLOSED
-    model: ModelId = Field(description="which model answered")
-    results: list[PlanResultOut] = Field(description="one per scene")
-    timings: Timings = Field(description="where the time went")
-
-
-class ImagineResponse(BaseModel):
-    """The imagined future."""
-
-    model_config = CLOSED
-    model: ModelId = Field(description="which model answered")
-    frames_png: list[str] | None = Field(None, description="base64 PNG per future frame (return_frames)")
-    frame_times_s: list[float] = Field(description="each future frame's time, s from now")
-    visual_tokens: list[list[int]] | None = Field(None, description="token ids per future frame (return_tokens)")
-    action_tokens: list[int] = Field(description="the action tokens imagined under")
-    round_stats: list[RoundStatsOut] = Field(description="per editing round of the visual tokens")
-    timings: Timings = Field(description="where the time went")
-
-
-class SurpriseItem(BaseModel):
-    """One counterfactual's surprise."""
-
-    model_config = CLOSED
-    index: int = Field(description="position in the request: counterfactuals first, then lateral_offsets")
-    kind: Literal["counterfactual", "lateral_offset"] = Field(description="which list it came from")
-    lateral_offset_m: float | None = Field(None, description="the offset, for a lateral_offset")
-    surprise: float = Field(description="mean over future frames of the per-token KL, nats")
-    per_frame: list[float] = Field(description="per future frame, nats")
-    pixel_l1: float | None = Field(None, description="mean absolute pixel difference (pixel_l1)")
-
-
-class SurpriseResponse(BaseModel):
-    """Counterfactuals, riskiest first."""
-
-    model_config = CLOSED
-    model: ModelId = Field(description="which model answered")
-    items: list[SurpriseItem] = Field(description="riskiest (highest surprise) first")
-    frame_times_s: list[float] = Field(description="each future frame's time, s from now")
-    timings: Timings = Field(description="where the time went")
 
 
 class SchedulerOut(BaseModel):

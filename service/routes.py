@@ -1,4 +1,4 @@
-"""HTTP routes: thin. Decode -> queue -> encode, by each call kind's handler (``handlers``)."""
+"""HTTP routes: thin. Decode -> queue -> encode, by each call kind's handler (``calls``)."""
 
 from __future__ import annotations
 
@@ -16,20 +16,14 @@ from model_core import PRESETS
 from model_core.calls import MAX_ROUNDS
 from schedulers import DEFAULT_SCHEDULER, REGISTRY
 
-from . import convert
 from .auth import key_accepted
 from .batcher import DeadlineExceeded
-from .handlers import HANDLERS, Limits
-from .responses import (
-    ErrorResponse,
-    HealthResponse,
-    ImagineResponse,
-    ModelInfoResponse,
-    PlanResponse,
-    ReadyResponse,
-    SurpriseResponse,
-)
-from .schemas import ImagineRequest, PlanRequest, SurpriseRequest
+from .calls import HANDLERS
+from .calls.common import future_frame_times
+from .calls.imagine import ImagineRequest, ImagineResponse
+from .calls.plan import PlanRequest, PlanResponse
+from .calls.surprise import SurpriseRequest, SurpriseResponse
+from .responses import ErrorResponse, HealthResponse, ModelInfoResponse, ReadyResponse
 from .state import ServiceState
 from .work import KINDS, WorkItem
 
@@ -149,11 +143,10 @@ async def _answer(kind: str, body: Any, request: Request, state: ServiceState) -
     """Decode (checks naming the field; images decoded off the event loop, token scenes on it: a
     thread hop costs more than their checks), queue, encode."""
     handler, spec = HANDLERS[kind], state.spec
-    limits = Limits.of(state.settings)
     if any(s.frames for s in handler.scenes(body)):
-        works = await asyncio.to_thread(handler.decode, body, spec, limits)
+        works = await asyncio.to_thread(handler.decode, body, spec, state.settings)
     else:
-        works = handler.decode(body, spec, limits)
+        works = handler.decode(body, spec, state.settings)
     results = await _run_items(request, state, [WorkItem(w) for w in works], body.deadline_ms)
     for r, _ in results:
         for rounds in handler.round_stats(r):
@@ -208,7 +201,7 @@ async def model_info(state: State) -> Any:
             "longitudinal": eng.cfg.n_longitudinal,
             "top_d": eng.cfg.top_d,
         },
-        "future_frame_times_s": convert.future_frame_times(eng),
+        "future_frame_times_s": future_frame_times(eng),
         "limits": {
             "max_scenes": s.max_scenes,
             "max_counterfactuals": s.max_counterfactuals,

@@ -10,8 +10,8 @@ from typing import Any
 from model_core import ModelSpec, WorldActionModel, load_checkpoint, load_spec
 from model_core.calls import Cancelled
 
-from .handlers import HANDLERS
-from .work import KIND_OF, WorkItem
+from .calls import HANDLERS
+from .work import WorkItem
 
 log = logging.getLogger("dwam.runner")
 
@@ -66,7 +66,7 @@ class ModelRunner:
     def _run(self, kind: str, items: list[WorkItem], cancelled: Cancelled | None) -> list[Any]:
         assert self.engine is not None, "runner not loaded"
         works = [it.work for it in items]
-        if any(KIND_OF[type(w)] != kind for w in works):
+        if any(w.kind != kind for w in works):
             raise ValueError(f"a {kind} batch holds other work")
         return HANDLERS[kind].predict(self.engine, works, cancelled)
 

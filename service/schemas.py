@@ -15,15 +15,10 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_valida
 from model_core.calls import (
     ACCEL_MAX_MPS2,
     MAX_ROUNDS,
-    MAX_SAMPLES,
-    MAX_TEMPERATURE,
-    MIN_TEMPERATURE,
     SPEED_MAX_MPS,
     YAW_RATE_MAX_RADPS,
 )
 from schedulers import DEFAULT_SCHEDULER, REGISTRY
-
-from .settings import LIST_MAX
 
 STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 CLOSED = ConfigDict(extra="forbid")  # answers: exactly the documented fields
@@ -219,119 +214,8 @@ class EditIn(BaseModel):
         return v
 
 
-
 class VisualEditIn(EditIn):
     """Editing options of the future frames' visual tokens."""
 
     scheduler: str = Field("full_replace", description="which tokens each editing round replaces")
     rounds: Int = Field(1, ge=1, le=MAX_ROUNDS, description="editing rounds at most")
-
-
-class PlanOptionsIn(EditIn):
-    """Planning options: the editing options, and how the decision and the candidates are chosen."""
-
-    decision: (
-        Literal["argmax", "sample"]
-        | Annotated[int, Field(ge=0, le=INT32_MAX, description="decision index"), BeforeValidator(integral)]
-    ) = Field("argmax", description="argmax, sample from the top-D, or a decision index (see GET /v1/model)")
-    top_d: Annotated[int, Field(ge=1, le=INT32_MAX), BeforeValidator(integral)] | None = Field(
-        None, description="decisions kept for sampling and for decision_topk (default: the model's)"
-    )
-    n_samples: Int = Field(1, ge=1, le=MAX_SAMPLES, description="trajectories per scene")
-    decoding: Literal["expectation", "mode_aware"] = Field(
-        "expectation", description="how a token's distribution becomes a control: its mean, or its main mode's"
-    )
-    temperature: float = Field(
-        0.0,
-        ge=0.0,
-        le=MAX_TEMPERATURE,
-        description=f"the candidate tokens' sampling temperature; below {MIN_TEMPERATURE:g} (0 included) the "
-        "candidates are the argmax",
-    )
-
-
-class PlanInclude(BaseModel):
-    """Optional parts of a plan's answer."""
-
-    model_config = STRICT
-    tokens: bool = Field(False, description="the 40 action token ids")
-    round_stats: bool = Field(True, description="per editing round: accept ratio, confidences, entropy")
-    probabilities: bool = Field(False, description="per token, the 8 most probable action tokens")
-
-
-class PlanRequest(BaseModel):
-    """One scene (``scene``) or several (``scenes``) to plan from."""
-
-    model_config = contract(
-        example={"scene": EXAMPLE_SCENE, "options": {"scheduler": "replace_confidence", "rounds": 3, "seed": 7}},
-        exactly_one=("scene", "scenes"),
-    )
-    scene: SceneIn | None = Field(None, description="one scene")
-    scenes: list[SceneIn] | None = Field(
-        None, min_length=1, max_length=LIST_MAX, description="several scenes, answered in order (at most max_scenes)"
-    )
-    options: PlanOptionsIn = Field(default_factory=PlanOptionsIn, description="planning options")
-    include: PlanInclude = Field(default_factory=PlanInclude, description="optional parts of the answer")
-    deadline_ms: float | None = DEADLINE
-
-    refuse_null_ = field_validator("scene", "scenes", mode="before")(refuse_null)
-
-    @model_validator(mode="after")
-    def _scene_or_scenes(self) -> PlanRequest:
-        check_exactly_one(self, ("scene", "scenes"))
-        return self
-
-    def all_scenes(self) -> list[SceneIn]:
-        return [self.scene] if self.scene is not None else list(self.scenes or [])
-
-    def scene_fields(self) -> list[str]:
-        """Each of ``all_scenes``' field path, for errors: ``body.scene`` or ``body.scenes[i]``."""
-        if self.scene is not None:
-            return ["body.scene"]
-        return [f"body.scenes[{i}]" for i in range(len(self.scenes or []))]
-
-
-class ImagineRequest(BaseModel):
-    """A scene and the actions whose future frames to imagine."""
-
-    model_config = contract(example={"scene": EXAMPLE_SCENE, "actions": {"accelerations": [[0.0, 0.0]] * 40}})
-    scene: SceneIn = Field(description="the scene")
-    actions: ActionsIn | None = Field(None, description="omit to imagine the model's own plan")
-    options: VisualEditIn = Field(default_factory=VisualEditIn, description="editing of the visual tokens")
-    return_frames: bool = Field(True, description="decode the imagined frames to PNG")
-    return_tokens: bool = Field(False, description="return the imagined frames' visual token ids")
-    deadline_ms: float | None = DEADLINE
-
-
-class SurpriseRequest(BaseModel):
-    """A scene, its factual actions and counterfactual ones (and/or lateral offsets of the factual
-    trajectory) to score by how much they change the imagined future."""
-
-    model_config = contract(
-        example={"scene": EXAMPLE_SCENE, "lateral_offsets": [-3.0, -1.5, 1.5, 3.0]},
-        nonempty_one=("counterfactuals", "lateral_offsets"),
-    )
-    scene: SceneIn = Field(description="the scene")
-    factual: ActionsIn | None = Field(None, description="omit to use the model's own plan")
-    counterfactuals: list[ActionsIn] = Field(
-        default_factory=list,
-        max_length=LIST_MAX,
-        description="alternative action sequences (at most max_counterfactuals)",
-    )
-    lateral_offsets: list[
-        Annotated[float, Field(ge=-LATERAL_OFFSET_MAX_M, le=LATERAL_OFFSET_MAX_M, description="m")]
-    ] = Field(
-        default_factory=list,
-        max_length=LIST_MAX,
-        description=f"metres left (+) / right (-) of the factual trajectory, each within +-{LATERAL_OFFSET_MAX_M:g} "
-        "(at most max_counterfactuals)",
-    )
-    options: VisualEditIn = Field(default_factory=VisualEditIn, description="editing of the visual tokens")
-    pixel_l1: bool = Field(False, description="also the mean absolute pixel difference of the decoded futures")
-    deadline_ms: float | None = DEADLINE
-
-    @model_validator(mode="after")
-    def _something_to_compare(self) -> SurpriseRequest:
-        if not self.counterfactuals and not self.lateral_offsets:
-            raise ValueError("give counterfactuals or lateral_offsets (or both)")
-        return self

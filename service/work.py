@@ -1,40 +1,24 @@
-"""The service's typed work: one scene's checked call, as ``handlers`` decode it and the batcher
-queues it; batches hold items of one kind."""
+"""The service's typed work: one scene's checked call, as a call kind's ``decode`` makes it
+(``service.calls``) and the batcher queues it; batches hold items of one kind."""
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import ClassVar, Protocol
 
-from model_core import Actions, EditOptions, LateralShift, PlanOptions, Scene
-
-
-@dataclass
-class PlanWork:
-    scene: Scene
-    options: PlanOptions
+KINDS = ("plan", "imagine", "surprise")
 
 
-@dataclass
-class ImagineWork:
-    scene: Scene
-    actions: Actions | None  # None: the model's own plan
-    options: EditOptions
-    decode: bool  # decode the imagined frames to pixels
+class Work(Protocol):
+    """What every call kind's work (``PlanWork``, ``ImagineWork``, ``SurpriseWork``) tells the queue."""
 
+    kind: ClassVar[str]
 
-@dataclass
-class SurpriseWork:
-    scene: Scene
-    factual: Actions | None  # None: the model's own plan
-    counterfactuals: list[Actions | LateralShift]
-    options: EditOptions
-    pixel_l1: bool
-
-
-Work = PlanWork | ImagineWork | SurpriseWork
-KIND_OF: dict[type, str] = {PlanWork: "plan", ImagineWork: "imagine", SurpriseWork: "surprise"}
-KINDS = tuple(KIND_OF.values())
+    @property
+    def rows(self) -> int:
+        """The sequences the model runs for it (what a batch's size counts)."""
+        ...
 
 
 @dataclass
@@ -47,15 +31,8 @@ class WorkItem:
 
     @property
     def kind(self) -> str:
-        return KIND_OF[type(self.work)]
+        return self.work.kind
 
     @property
     def rows(self) -> int:
-        """The sequences the model runs for it: a plan's samples, a surprise's factual and
-        counterfactuals, one imagined future."""
-        w = self.work
-        if isinstance(w, PlanWork):
-            return w.options.n_samples
-        if isinstance(w, SurpriseWork):
-            return 1 + len(w.counterfactuals)
-        return 1
+        return self.work.rows

@@ -32,7 +32,7 @@ from model_core.path_head import PathHead, frame_grid, path_points
 from model_core.policy import decision_hidden
 from model_core.transformer import ContextKV, DecisionTower, KVCache
 
-from .grpo_states import State
+from .grpo.states import State
 from .train import soft_ce
 
 # a batch's logits from (the module being fitted, the head's rows, the rows of the states)

@@ -15,7 +15,7 @@ the scene it is asked (frame tokens, ego motion, command) is kept with the score
 next 4 s, the other cars' privileged future from a fork of the simulator with the expert at the
 wheel (``sim.oracle.privileged_scene``). With ``--beta`` the oracle's pick is followed at that
 share of the replans (DAgger's mixture): states near the road the oracle keeps as well as where
-the model's own driving drifts. One pickle of ``grpo_states.State`` per episode,
+the model's own driving drifts. One pickle of ``grpo.states.State`` per episode,
 ``<out>/<split>/<scenario>-<seed:05d>.pkl`` (written last: a resumed run skips it).
 
 Outcomes (``fit``): every decision's coarse trajectory scored by ``scoring.rank`` (what the
@@ -73,7 +73,7 @@ from .decision_heads import (
     path_logits,
     tower_logits,
 )
-from .grpo_states import State
+from .grpo.states import State
 from .logs import SPLITS, split_seeds
 from .scoring import label_decision, rank, reference_distance
 from .sim.driver import ModelDriver, drive

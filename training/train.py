@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
@@ -33,13 +32,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
-from torch import Tensor, nn
+from torch import Tensor
 
 from model_core import ActionTokenizer, ModelConfig, build_model, save_checkpoint
 from model_core.layouts import Special, policy_layout, world_layout, world_policy_layout
 from model_core.model import DiscreteWAM
 
 from .common import BRAKE_MPS2, RunLog, cosine_lr, load_state, save_state, seed_everything
+from .lora import ADAPTER_CONFIG, add_lora, remove_lora
 
 STAGES = {
     1: {"tasks": {"world": 0.75, "world_policy": 0.25}, "losses": "vision", "lr": 1e-3, "lora": False},
@@ -48,8 +48,6 @@ STAGES = {
 }
 BATCH = {"policy": 8, "world": 4, "world_policy": 2}
 WEIGHTS = {"v": 1.0, "a": 1.0, "acc": 0.2, "traj": 0.05, "pos": 0.1, "s": 0.1, "dec": 0.5}
-LORA_RANK, LORA_ALPHA = 16, 32
-LORA_TARGETS = ("wqkv", "wo", "w_gate_up", "w_down")
 
 
 class Scenes:
@@ -236,61 +234,6 @@ class Trainer:
         return out
 
 
-# ----------------------------------------------------------------------------- LoRA
-class LoRALinear(nn.Module):
-    def __init__(self, base: nn.Linear, rank: int, alpha: float, gen: torch.Generator) -> None:
-        super().__init__()
-        self.base = base
-        self.scale = alpha / rank
-        self.lora_A = nn.Parameter(torch.randn(rank, base.in_features, generator=gen) / math.sqrt(base.in_features))
-        self.lora_B = nn.Parameter(torch.zeros(base.out_features, rank))
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.base(x) + F.linear(F.linear(x, self.lora_A), self.lora_B) * self.scale
-
-
-def policy_heads(model: DiscreteWAM) -> tuple[nn.Linear, ...]:
-    """The output heads stage 3 trains in full beside its adapters."""
-    return model.action_head, model.decision_head, model.pos_x_head, model.pos_y_head, model.special_head
-
-
-def add_lora(model: DiscreteWAM, seed: int) -> dict[str, LoRALinear]:
-    """Freeze the backbone and wrap its projections with adapters; the heads stay trainable."""
-    gen = torch.Generator().manual_seed(seed)
-    for p in model.parameters():
-        p.requires_grad_(False)
-    for head in policy_heads(model):
-        head.weight.requires_grad_(True)
-    wrapped = {}
-    for name, module in list(model.backbone.named_modules()):
-        for attr in LORA_TARGETS:
-            lin = getattr(module, attr, None)
-            if isinstance(lin, nn.Linear):
-                lora = LoRALinear(lin, LORA_RANK, LORA_ALPHA, gen)
-                setattr(module, attr, lora)
-                wrapped[f"backbone.{name}.{attr}.weight"] = lora
-    return wrapped
-
-
-def remove_lora(model: DiscreteWAM, wrapped: dict[str, LoRALinear]) -> dict[str, Tensor]:
-    """Put the base layers back; returns the adapter tensors for ``save_checkpoint``."""
-    adapter = {}
-    for name, lora in wrapped.items():
-        parent = model.get_submodule(name.rsplit(".", 2)[0])
-        setattr(parent, name.rsplit(".", 2)[1], lora.base)
-        adapter[f"{name}.lora_A"] = lora.lora_A.detach().clone()
-        adapter[f"{name}.lora_B"] = lora.lora_B.detach().clone()
-    return adapter
-
-
-def add_lora_back(model, wrapped: dict) -> dict:
-    """Re-install adapters removed by ``remove_lora`` (after an export mid-run)."""
-    for name, lora in wrapped.items():
-        parent = model.get_submodule(name.rsplit(".", 2)[0])
-        setattr(parent, name.rsplit(".", 2)[1], lora)
-    return wrapped
-
-
 # ----------------------------------------------------------------------------- running a stage
 def run_stage(
     stage: int,
@@ -390,7 +333,7 @@ def export(cfg: ModelConfig, run: Path, out: Path, card: dict) -> Path:
         dtype=torch.bfloat16,
         card=card,
         adapter=adapter,
-        adapter_config={"rank": LORA_RANK, "alpha": LORA_ALPHA, "targets": list(LORA_TARGETS)},
+        adapter_config=ADAPTER_CONFIG,
     )
 
 

@@ -11,9 +11,11 @@ import pytest
 
 from model_core import EditOptions, LateralShift, ModelConfig, PlanOptions, Scene
 from service import batcher as batcher_module
+from service.calls.plan import PlanWork
+from service.calls.surprise import SurpriseWork
 from service.model_thread import ModelThread
 from service.runner import ModelRunner
-from service.work import PlanWork, SurpriseWork, WorkItem
+from service.work import WorkItem
 
 from .conftest import scene_body, start_server
 

@@ -13,9 +13,10 @@ import pytest
 from model_core import InputError, ModelConfig, PlanOptions, Scene
 from model_core.calls import Abandoned
 from service.batcher import Batcher
+from service.calls.plan import PlanWork
 from service.model_process import ModelLost, ModelProcess
 from service.runner import ModelRunner
-from service.work import PlanWork, WorkItem
+from service.work import WorkItem
 
 from .conftest import scene_body, start_server, weights_metric
 

@@ -12,9 +12,12 @@ from model_core.action_tokens import ActionTokenizer
 from model_core.checkpoint import load_model
 from model_core.layouts import policy_layout
 from model_core.runtime import generator
-from training import grpo, grpo_sampling, grpo_states
-from training import grpo_objective as objective
+from training import grpo
 from training.common import load_state
+from training.configs import GRPOConfig
+from training.grpo import objective
+from training.grpo import sampling as grpo_sampling
+from training.grpo import states as grpo_states
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +112,7 @@ def _final_lateral(trainer, states, seed=0):
 def test_a_toy_reward_moves_the_sampled_plans(checkpoint):
     """reward = -(lateral position at 4 s): a few GRPO steps move the sampled plans to the right."""
     cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(steps=30, rounds=1, lr=1e-2, warmup=1, kl=0.0, temperature=1.0, expert=False)
+    c = GRPOConfig(steps=30, rounds=1, lr=1e-2, warmup=1, kl=0.0, temperature=1.0, expert=False)
     trainer = grpo.PostTrainer(checkpoint, c, reward=lambda s, p: -torch.tensor(p[:, :, -1, 1]).float())
     states = toy_states(cfg)
     before = np.mean([_final_lateral(trainer, states, k) for k in range(3)])
@@ -123,7 +126,7 @@ def test_a_toy_reward_moves_the_sampled_plans(checkpoint):
 def test_resuming_continues_the_same_run(checkpoint, tmp_path):
     """Four steps in one go equal two, a save, a fresh trainer loading it, and two more."""
     cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(steps=4, group=4, rounds=1, states_per_step=2)
+    c = GRPOConfig(steps=4, group=4, rounds=1, states_per_step=2)
     states = toy_states(cfg, 2)
     reward = lambda s, p: -torch.tensor(np.abs(p[:, :, -1, 1])).float()  # noqa: E731
     a = grpo.PostTrainer(checkpoint, c, reward)
@@ -196,7 +199,7 @@ def test_the_expert_takes_the_last_place_of_each_group(checkpoint):
     """With ``expert``, each group's last plan is the state's expert tokens (under the group's
     decision), the others the policy's samples; its poses integrate those tokens."""
     cfg = ModelConfig.from_name("test")
-    c = grpo.GRPOConfig(group=4, rounds=1, expert=True, temperature=1.0)
+    c = GRPOConfig(group=4, rounds=1, expert=True, temperature=1.0)
     trainer = grpo.PostTrainer(checkpoint, c)
     states = toy_states(cfg, 2)
     decisions, tokens, poses = grpo_sampling.plan_groups(trainer.engine, states, c, 0)

@@ -9,7 +9,8 @@ from training.logs import to_ego
 
 pytest.importorskip("highway_env")
 
-from training import grpo_sampling, grpo_states  # noqa: E402
+from training.grpo import sampling as grpo_sampling  # noqa: E402
+from training.grpo import states as grpo_states  # noqa: E402
 from training.sim import driver as sim_driver  # noqa: E402
 from training.sim import env as sim_env  # noqa: E402
 from training.sim import expert as sim_expert  # noqa: E402

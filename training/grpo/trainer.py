@@ -1,39 +1,5 @@
-"""Reward-guided post-training (paper section 3.2, "Post Training"): GRPO over the engine's own
-token-edit plans, rewarded by the scorer's PDMS.
-
-    python -m training.grpo --init checkpoints/stage3 --states data/grpo/states0 --run runs/grpo \\
-        --out runs/grpo/checkpoint
-
-States (``grpo_states``): the forks of the current model's closed-loop drives, each with the
-scorer's view of its next 4 s and the expert's path there; logged scenes (``--logs``) can be mixed
-in. With ``--refresh-every`` the current policy drives new training seeds every so often and its
-forks replace the oldest states (on-policy; kept in the run directory for a resumed run).
-
-Sampling. Per state a group of G plans from the engine's own token-edit planner, under the most
-probable decision, decoded as served (``--temperature`` 0: the plans differ by their initial
-noise). With ``--expert`` the expert's plan (its path as action tokens) takes the last place of
-each group: an off-policy candidate, scored and weighted like the others, so that a group in a
-curve holds a plan that follows it even where the policy samples none (its ratio is taken against
-the sampling policy's probability of those tokens, as for the others). The decision level is
-``training.outcomes``: every decision's outcome, exact, with no sampled group.
-
-Estimator. The action tokens' log-probabilities come from one forward pass over a corrupted
-input (``grpo_objective.estimator_inputs``): a causal suffix of uniform length replaced by noise,
-and for a share ``--estimator-full`` of the rows every token, as d1 masks the whole completion and
-as the planner's first round starts (a clean prefix teaches continuations the planner rarely asks).
-
-Reward. PDMS of each plan against its state's future (``scoring.score``: NC, DAC, TTC, EP,
-comfort), minus ``--penalty`` for each of a collision and leaving the drivable area.
-
-Objective (the paper's equation; ``grpo_objective``): group-relative advantages; for actions and
-decision the clipped surrogate with rho = pi_theta / pi_old against the policy that sampled the
-group (the paper's equation writes pi_ref in the ratio; we clip against the sampling policy, as GRPO
-does, and keep the reference in the KL term), minus beta KL to the frozen initial (stage-3) model.
-
-LoRA (rank 16; the heads and the decision embedding in full),
-bf16 autocast, AdamW, seeded, resumable (``<run>/grpo_state.pt``). Curves in ``<run>/grpo.jsonl``
-(reward, KL, clip fraction, held-out reward), plotted to ``<run>/grpo.png``.
-"""
+"""GRPO's run: the trainer (``PostTrainer``) and the command (``python -m training.grpo``); the
+package's docstring says what it does."""
 
 from __future__ import annotations
 
@@ -53,9 +19,10 @@ from model_core import PlanOptions, WorldActionModel, save_checkpoint
 from model_core.checkpoint import load_model
 from model_core.layouts import policy_layout
 
-from .common import RunLog, cosine_lr, load_state, plot_curves, save_state, seed_everything
-from .configs import GRPOConfig, add_flags, from_flags
-from .grpo_objective import (
+from ..common import RunLog, cosine_lr, load_state, plot_curves, save_state, seed_everything
+from ..configs import GRPOConfig, add_flags, from_flags
+from ..lora import ADAPTER_CONFIG, add_lora, add_lora_back, policy_heads, remove_lora
+from .objective import (
     Batch,
     estimator_inputs,
     group_advantages,
@@ -63,17 +30,8 @@ from .grpo_objective import (
     policy_logprobs,
     scene_tensors,
 )
-from .grpo_sampling import plan_groups, rewards
-from .grpo_states import Refreshes, State, fork_states, log_states, refresh_states
-from .train import (
-    LORA_ALPHA,
-    LORA_RANK,
-    LORA_TARGETS,
-    add_lora,
-    add_lora_back,
-    policy_heads,
-    remove_lora,
-)
+from .sampling import plan_groups, rewards
+from .states import Refreshes, State, fork_states, log_states, refresh_states
 
 
 # ----------------------------------------------------------------------------- the run
@@ -181,7 +139,7 @@ class PostTrainer:
                 dtype=torch.bfloat16,
                 card=card,
                 adapter=adapter,
-                adapter_config={"rank": LORA_RANK, "alpha": LORA_ALPHA, "targets": list(LORA_TARGETS)},
+                adapter_config=ADAPTER_CONFIG,
             )
         finally:
             self.wrapped = add_lora_back(self.model, self.wrapped)
@@ -256,7 +214,3 @@ def main(argv: list[str] | None = None) -> None:
     if args.out:
         trainer.export(Path(args.out), card)
         print(f"wrote {args.out}")
-
-
-if __name__ == "__main__":
-    main()

@@ -9,8 +9,8 @@ from torch import Tensor
 
 from model_core import PlanOptions, WorldActionModel
 
-from .grpo_states import State
-from .scoring import score
+from ..scoring import score
+from .states import State
 
 
 def plan_groups(engine: WorldActionModel, states: list[State], c, seed: int):

@@ -20,7 +20,7 @@ from torch import Tensor
 from model_core import Scene
 from model_core.layouts import Special, nav_token
 
-from .train import context_payloads, forward
+from ..train import context_payloads, forward
 
 
 def group_advantages(rewards: Tensor, groups: Tensor, normalise: bool = False, eps: float = 1e-6) -> Tensor:
