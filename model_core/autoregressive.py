@@ -9,7 +9,6 @@ import torch
 
 from schedulers import decode_autoregressive
 
-from . import inputs
 from .calls import Scene
 from .engine import WorldActionModel
 from .layouts import Kind
@@ -20,47 +19,48 @@ def plan_autoregressive(engine: WorldActionModel, scenes: list[Scene], use_cache
     """The paper's AR latency baseline: argmax decision, then 40 action tokens one at a time
     under a causal action mask; with the KV cache (one token per step) or without it (the
     whole sequence rerun every step, as the paper times it). Returns poses (40, 3) per scene."""
-    ctx = inputs.context(engine, scenes)
-    L = engine.policy_ar_layout
+    runs = engine.runs
+    ctx = runs.context(scenes)
+    L = runs.policy_ar_layout
     with torch.inference_mode():
-        x_ctx, cache, dprobs = decision_prefix(engine, L, ctx)
+        x_ctx, cache, dprobs = decision_prefix(runs, L, ctx)
         dec = dprobs.argmax(-1)
-        x_dec = engine.model.embed(Kind.DECISION, dec[:, None])
+        x_dec = runs.model.embed(Kind.DECISION, dec[:, None])
         a0 = L.starts["actions"]
         outside = None  # (B, 40, V) -inf outside each row's tube
-        if engine.cfg.decision_tube_mps2 is not None:
-            lo, hi = decision_tube(engine, ctx.velocity, dec.tolist())
-            allowed = engine.tokenizer.tube_mask(lo, hi).to(engine.device)
-            outside = torch.zeros(allowed.shape, device=engine.device).masked_fill_(allowed == 0, float("-inf"))
+        if runs.cfg.decision_tube_mps2 is not None:
+            lo, hi = decision_tube(runs, ctx.velocity, dec.tolist())
+            allowed = runs.tokenizer.tube_mask(lo, hi).to(runs.device)
+            outside = torch.zeros(allowed.shape, device=runs.device).masked_fill_(allowed == 0, float("-inf"))
 
         def in_tube(logits, t: int):
             return logits if outside is None else logits + outside[:, t]
 
         class Cached:
             def first_logits(self):
-                hd = engine.run(L, x_dec, "decision", "decision", cache)
-                return in_tube(engine.model.logits(engine.model.action_head, hd[:, -1]), 0)
+                hd = runs.run(L, x_dec, "decision", "decision", cache)
+                return in_tube(runs.model.logits(runs.model.action_head, hd[:, -1]), 0)
 
             def next_logits(self, toks):
                 t = toks.shape[1] - 1
-                x = engine.model.embed(Kind.ACTION, toks[:, -1:])
-                pos = L.positions()[:, a0 + t : a0 + t + 1].to(engine.device)
-                hd = engine.model.hidden(x, pos, None, cache, a0 + t)
-                return in_tube(engine.model.logits(engine.model.action_head, hd[:, -1]), t + 1)
+                x = runs.model.embed(Kind.ACTION, toks[:, -1:])
+                pos = L.positions()[:, a0 + t : a0 + t + 1].to(runs.device)
+                hd = runs.model.hidden(x, pos, None, cache, a0 + t)
+                return in_tube(runs.model.logits(runs.model.action_head, hd[:, -1]), t + 1)
 
         class Uncached:
             def first_logits(self):
-                hd = engine.run(L, torch.cat([x_ctx, x_dec], 1), "task", "decision", None)
-                return in_tube(engine.model.logits(engine.model.action_head, hd[:, -1]), 0)
+                hd = runs.run(L, torch.cat([x_ctx, x_dec], 1), "task", "decision", None)
+                return in_tube(runs.model.logits(runs.model.action_head, hd[:, -1]), 0)
 
             def next_logits(self, toks):
-                x = torch.cat([x_ctx, x_dec, engine.model.embed(Kind.ACTION, toks)], 1)
+                x = torch.cat([x_ctx, x_dec, runs.model.embed(Kind.ACTION, toks)], 1)
                 end = a0 + toks.shape[1]
-                mask = L.mask()[:end, :end].to(engine.device)
-                hd = engine.model.hidden(x, L.positions()[:, :end].to(engine.device), mask)
-                return in_tube(engine.model.logits(engine.model.action_head, hd[:, -1]), toks.shape[1])
+                mask = L.mask()[:end, :end].to(runs.device)
+                hd = runs.model.hidden(x, L.positions()[:, :end].to(runs.device), mask)
+                return in_tube(runs.model.logits(runs.model.action_head, hd[:, -1]), toks.shape[1])
 
-        tokens, probs = decode_autoregressive(Cached() if use_cache else Uncached(), engine.cfg.n_action_tokens)
-        acc = engine.tokenizer.expectation(probs.cpu())
-        poses = engine.tokenizer.integrate(acc, ctx.velocity)
+        tokens, probs = decode_autoregressive(Cached() if use_cache else Uncached(), runs.cfg.n_action_tokens)
+        acc = runs.tokenizer.expectation(probs.cpu())
+        poses = runs.tokenizer.integrate(acc, ctx.velocity)
     return [p.numpy() for p in poses]

@@ -14,10 +14,10 @@ draw's purpose and sample index, so an answer never depends on the other request
 
 The engine is a facade over modules with one job each: ``spec`` is the model's description
 without its weights (config, tokenizers, the input checks; the engine is a spec with its model);
-``inputs`` checks a call's scenes and actions once and tokenises them; ``policy`` plans (decision,
-action editing, decoding); ``world`` imagines and scores surprise; ``editing`` is the round loop
-both share; ``autoregressive`` is the paper's latency baseline. The engine keeps the model, the
-layouts and the runs against the cache.
+``inputs`` checks a call's scenes and actions once; ``runs`` holds the model and runs it (a call's
+context, the runs against the KV cache); ``policy`` plans (decision, action editing, decoding) and
+``world`` imagines and scores surprise, both on ``runs``; ``editing`` is the round loop both share;
+``autoregressive`` is the paper's latency baseline.
 
 Units and frames: ego frame at the current time, x forward, y left; metres, seconds, radians,
 m/s and m/s^2.
@@ -29,7 +29,6 @@ import os
 
 import numpy as np
 import torch
-from torch import Tensor
 
 from . import policy, world
 from .calls import (
@@ -43,12 +42,10 @@ from .calls import (
     SurpriseResult,
 )
 from .checkpoint import load_model
-from .inputs import Context
-from .layouts import TASK_TOKEN, Kind, Layout, policy_layout, world_layout
 from .model import DiscreteWAM
+from .runs import ModelRuns
 from .runtime import resolve_dtype, tune_allocator
 from .spec import ModelSpec, spec_fields
-from .transformer import KVCache
 
 
 # ---------------------------------------------------------------------- the engine
@@ -63,79 +60,46 @@ class WorldActionModel(ModelSpec):
     ) -> None:
         tune_allocator()
         super().__init__(model.cfg, name=name, checkpoint_id=checkpoint_id, card=card)
-        self.model = model.eval()
-        self.policy_layout = policy_layout(self.cfg)
-        self.policy_ar_layout = policy_layout(self.cfg, causal_actions=True)
-        self.world_layout = world_layout(self.cfg)
-        self.pass_rows: int | None = None  # the most rows of one world-model pass (None: a call's all)
+        self.runs = ModelRuns(self, model)
+
+    @property
+    def model(self) -> DiscreteWAM:
+        return self.runs.model
+
+    @property
+    def pass_rows(self) -> int | None:
+        """The most rows of one world-model pass (None: a call's all)."""
+        return self.runs.pass_rows
+
+    @pass_rows.setter
+    def pass_rows(self, rows: int | None) -> None:
+        self.runs.pass_rows = rows
 
     @property
     def device(self) -> torch.device:
-        return self.model.action_head.weight.device
+        return self.runs.device
 
     @property
     def dtype(self) -> torch.dtype:
-        return self.model.action_head.weight.dtype
+        return self.runs.dtype
 
     @property
     def weights_bytes(self) -> int:
         return sum(t.numel() * t.element_size() for t in self.model.state_dict().values())
 
     # ------------------------------------------------------------------ the tokenizer
-    def encode_prepared(self, x: Tensor) -> Tensor:
-        """VQ ids of prepared frames (B, 3, H, W), one frame per pass, so that a frame's tokens
-        never depend on the frames it is batched with: in bf16 the convolution kernels give a
-        frame slightly different sums at different batch sizes and even at different places in
-        one batch (one pass over a scene's frames against one frame at a time changed up to 8 of
-        384 tokens and moved plans by 3 m). The closed loop (a frame at a time) and the service
-        (every frame of a batch) then see the same tokens."""
-        vq = self.model.vq
-        x = x.to(self.device, self.dtype)
-        return torch.cat([vq.quantize(vq.quant_conv(vq.encoder(x[k : k + 1])))[1] for k in range(len(x))])
-
     def encode_frames(self, frames) -> np.ndarray:
         """uint8 RGB (B, H, W, 3) -> VQ ids (B, tokens_per_frame)."""
         frames = np.asarray(frames)
         if not frames.flags.writeable:  # e.g. a PIL image's buffer: torch warns on read-only memory
             frames = frames.copy()
         with torch.inference_mode():
-            return self.encode_prepared(self.model.vq.prepare(torch.as_tensor(frames))).cpu().numpy()
+            return self.runs.encode_prepared(self.model.vq.prepare(torch.as_tensor(frames))).cpu().numpy()
 
     def decode_frames(self, tokens) -> np.ndarray:
         """VQ ids (B, tokens_per_frame) -> uint8 RGB (B, H, W, 3)."""
         with torch.inference_mode():
             return self.model.vq.decode(torch.as_tensor(np.asarray(tokens)).long()).numpy()
-
-    # ------------------------------------------------------------------ running the model
-    def segment_embeds(self, layout: Layout, ctx: Context) -> Tensor:
-        """Embeddings of the context segments [task, frames, ego, nav] of ``layout``."""
-        B = ctx.nav.shape[0]
-        task = torch.full((B, 1), int(TASK_TOKEN[layout.mode]), dtype=torch.long, device=self.device)
-        payloads = {"task": task, "frames": ctx.frame_tokens, "ego": ctx.ego, "nav": ctx.nav[:, None]}
-        return self.model.embed_segments(layout, payloads, "task", "nav")
-
-    def special(self, n: int, token) -> Tensor:
-        return self.model.embed(Kind.SPECIAL, torch.full((n, 1), int(token), dtype=torch.long, device=self.device))
-
-    def run(self, layout: Layout, x: Tensor, first: str, last: str, cache: KVCache | None) -> Tensor:
-        """Run segments ``first``..``last`` (embeddings ``x``) against the cache (or alone when
-        ``cache`` is None and ``first`` is the layout's first segment). Returns hidden states."""
-        start, end = layout.starts[first], layout.end_of(last)
-        if x.shape[1] != end - start:
-            raise AssertionError(f"embeddings cover {x.shape[1]} positions, segments {first}..{last} {end - start}")
-        mask = layout.mask()[start:end, :end]
-        mask = None if bool(mask.all()) else mask.to(self.device)
-        pos = layout.positions()[:, start:end].to(self.device)
-        return self.model.hidden(x, pos, mask, cache, start)
-
-    def prefill(self, layout: Layout, x: Tensor, last: str) -> tuple[KVCache, Tensor]:
-        cache = KVCache.empty(self.cfg, x.shape[0], layout.length, self.device, self.dtype)
-        h = self.run(layout, x, layout.segments[0].name, last, cache)
-        cache.length = layout.end_of(last)
-        return cache, h
-
-    def probs(self, head, h: Tensor) -> Tensor:
-        return torch.softmax(self.model.logits(head, h), dim=-1)
 
     # ------------------------------------------------------------------ plan
     def plan(
@@ -156,7 +120,7 @@ class WorldActionModel(ModelSpec):
         at 0.5 .. 4.0 s. ``use_cache=False`` recomputes the whole sequence every round (the
         benchmark's reference; results agree with the cached path).
         """
-        return policy.plan(self, scenes, options, use_cache, cancelled)
+        return policy.plan(self.runs, scenes, options, use_cache, cancelled)
 
     # ------------------------------------------------------------------ world model (``world``)
     def imagine(
@@ -168,7 +132,7 @@ class WorldActionModel(ModelSpec):
         cancelled: Cancelled | None = None,
     ) -> list[ImagineResult]:
         """Action-conditioned future frames, p(V_future | C, A): ``world.imagine``."""
-        return world.imagine(self, scenes, actions, options, decode, cancelled)
+        return world.imagine(self.runs, scenes, actions, options, decode, cancelled)
 
     def surprise(
         self,
@@ -180,7 +144,7 @@ class WorldActionModel(ModelSpec):
         cancelled: Cancelled | None = None,
     ) -> list[SurpriseResult]:
         """S = KL(p(V_future | A, C) || p(V_future | A~, C)) per counterfactual: ``world.surprise``."""
-        return world.surprise(self, scenes, factual, counterfactuals, options, pixel_l1, cancelled)
+        return world.surprise(self.runs, scenes, factual, counterfactuals, options, pixel_l1, cancelled)
 
     # ------------------------------------------------------------------ misc
     def warmup(self) -> None:

@@ -1,23 +1,31 @@
 """A call's inputs, checked once and turned into tensors: scenes into a ``Context`` (frame tokens,
 ego state, navigation token, velocity), action sequences into soft action tokens. Every check
 raises ``InputError`` naming the field (``scenes[1].frames``, ``actions[0].trajectory`` ...); what
-comes out of here the engine trusts. Functions of the engine (``eng``: a ``WorldActionModel``, not
-imported here so that the engine can import this module): its config, tokenizers and device; the
-checks (``scene_tokens``, ``scene_state``, ``action_tokens``) need only a ``spec.ModelSpec``."""
+comes out of here the engine trusts. Every check takes the model's description (``Checks``: a
+``spec.ModelSpec``, whose methods call these), not its weights; ``runs.ModelRuns.context`` turns
+checked scenes into a ``Context``."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from .action_tokens import ActionTokenizer
 from .calls import Actions, InputError, Scene, finite, pair
 from .config import ModelConfig
 from .layouts import nav_token
 from .vision import check_image_size
+
+
+class Checks(Protocol):
+    """What the checks read of a model: its config and action tokenizer (``spec.ModelSpec``)."""
+
+    cfg: ModelConfig
+    tokenizer: ActionTokenizer
 
 
 @dataclass
@@ -43,7 +51,7 @@ class CheckedScene(Scene):
     checked_for: ModelConfig | None = None
 
 
-def checked_scene(eng, where: str, s: Scene) -> CheckedScene:
+def checked_scene(eng: Checks, where: str, s: Scene) -> CheckedScene:
     """``s`` checked for ``eng``'s model (``InputError`` naming the field): as it is where it was
     checked for this config already."""
     if isinstance(s, CheckedScene) and s.checked_for == eng.cfg:
@@ -69,9 +77,9 @@ def scene_state(where: str, s: Scene) -> tuple[list[float], int]:
         raise InputError(f"{where}.command", str(e)) from None
 
 
-def scene_tokens(eng, where: str, s: Scene) -> tuple[Tensor | None, Tensor | None]:
+def scene_tokens(eng: Checks, where: str, s: Scene) -> tuple[Tensor | None, Tensor | None]:
     """(frame tokens (F * N,), None) where the scene gives tokens, (None, frames (F, H, W, 3)) where
-    it gives pixels (size checked; the tokenizer runs in ``context``, over all pixel scenes at once)."""
+    it gives pixels (size checked; the tokenizer runs in ``ModelRuns.context``, over all pixel scenes at once)."""
     cfg = eng.cfg
     F, N = cfg.n_context_frames, cfg.tokens_per_frame
     if (s.frames is None) == (s.frame_tokens is None):
@@ -97,38 +105,7 @@ def scene_tokens(eng, where: str, s: Scene) -> tuple[Tensor | None, Tensor | Non
     return None, fr
 
 
-def context(eng, scenes: list[Scene]) -> Context:
-    """Check (where not checked already) and tokenise a call's scenes (``scenes[i]`` in the errors)."""
-    if not scenes:
-        raise InputError("scenes", "at least one scene is required")
-    tokens: list[Tensor | None] = []
-    to_encode: list[tuple[int, Tensor]] = []
-    ego, nav, vel = [], [], []
-    for i, s in enumerate(scenes):
-        c = checked_scene(eng, f"scenes[{i}]", s)
-        tokens.append(c.tokens)
-        if c.pixels is not None:
-            to_encode.append((i, c.pixels))
-        nav.append(c.nav)
-        ego.append(c.state)
-        vel.append(c.state[:2])
-    if to_encode:
-        # the tokenizer over every frame that came as pixels
-        frames = [eng.model.vq.prepare(fr) for _, fr in to_encode]
-        with torch.inference_mode():
-            ids = eng.encode_prepared(torch.cat(frames))
-        per = ids.view(len(to_encode), -1)
-        for (i, _), row in zip(to_encode, per, strict=True):
-            tokens[i] = row.cpu()
-    return Context(
-        frame_tokens=torch.stack(tokens).to(eng.device),  # type: ignore[arg-type]
-        ego=torch.tensor(ego, dtype=torch.float32, device=eng.device)[:, : eng.cfg.ego_state_dim],
-        nav=torch.tensor(nav, dtype=torch.long, device=eng.device),
-        velocity=torch.tensor(vel, dtype=torch.float64),
-    )
-
-
-def action_tokens(eng, where: str, a: Actions, velocity: Tensor) -> tuple[Tensor, Tensor]:
+def action_tokens(eng: Checks, where: str, a: Actions, velocity: Tensor) -> tuple[Tensor, Tensor]:
     """An ``Actions`` -> (ids (40, 4), weights (40, 4)) soft action tokens, from ``velocity`` (2,)."""
     given = [x is not None for x in (a.trajectory, a.accelerations, a.tokens)]
     if sum(given) != 1:

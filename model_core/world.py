@@ -1,8 +1,8 @@
 """The world model's calls (``WorldActionModel.imagine`` and ``.surprise`` delegate here):
 action-conditioned future frames and counterfactual surprise, both one rollout of the future
 visual block over the world context's cache, expanded over a request's action sequences.
-Functions of the engine (``eng``: a ``WorldActionModel``, not imported here so that the engine can
-import this module), which keeps the context (``ctx``), the caches' prefill and the heads."""
+Functions of ``runs.ModelRuns`` (the model, its layouts, the runs against the cache); a call's own
+plan is ``policy.plan``'s."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import inputs
+from . import inputs, policy
 from .calls import (
     Abandoned,
     Actions,
@@ -28,40 +28,43 @@ from .calls import (
 )
 from .editing import edit, edit_groups
 from .layouts import Kind
+from .runs import ModelRuns
 from .runtime import generator
 
 
 def action_payload(
-    eng, where: str, a: Actions | None, req: int, ctx, plans: dict[int, Tensor]
+    runs: ModelRuns, where: str, a: Actions | None, req: int, ctx, plans: dict[int, Tensor]
 ) -> tuple[Tensor, Tensor]:
     """Soft action tokens (ids (40, 4), weights (40, 4)) on the device; None = the own plan."""
     if a is None:
-        ids, w = eng.tokenizer.soft_labels(plans[req])
+        ids, w = runs.tokenizer.soft_labels(plans[req])
     else:
-        ids, w = inputs.action_tokens(eng, where, a, ctx.velocity[req])
-    return ids.to(eng.device), w.to(eng.device)
+        ids, w = inputs.action_tokens(runs, where, a, ctx.velocity[req])
+    return ids.to(runs.device), w.to(runs.device)
 
 
-def shifted(eng, where: str, factual: tuple[Tensor, Tensor], offset_m: float, velocity: Tensor):
+def shifted(runs: ModelRuns, where: str, factual: tuple[Tensor, Tensor], offset_m: float, velocity: Tensor):
     """Soft tokens of the factual trajectory shifted sideways by ``offset_m``."""
     offset = finite(offset_m, f"{where}.offset_m")
     ids, w = factual
-    dense = torch.zeros(ids.shape[0], eng.cfg.action_vocab, dtype=torch.float64)
+    dense = torch.zeros(ids.shape[0], runs.cfg.action_vocab, dtype=torch.float64)
     dense.scatter_add_(-1, ids.cpu(), w.cpu().double())
-    poses = eng.tokenizer.integrate(eng.tokenizer.expectation(dense)[None], velocity[None])[0].numpy()
-    si, sw = eng.tokenizer.encode(eng.tokenizer.shift_laterally(poses, offset), velocity.numpy())
-    return si.to(eng.device), sw.to(eng.device)
+    poses = runs.tokenizer.integrate(runs.tokenizer.expectation(dense)[None], velocity[None])[0].numpy()
+    si, sw = runs.tokenizer.encode(runs.tokenizer.shift_laterally(poses, offset), velocity.numpy())
+    return si.to(runs.device), sw.to(runs.device)
 
 
-def own_plans(eng, scenes: list[Scene], need: list[int], seed_of, cancelled=None) -> dict[int, Tensor]:
+def own_plans(runs: ModelRuns, scenes: list[Scene], need: list[int], seed_of, cancelled=None) -> dict[int, Tensor]:
     if not need:
         return {}
-    res = eng.plan([scenes[i] for i in need], [PlanOptions(seed=seed_of(i)) for i in need], cancelled=cancelled)
+    res = policy.plan(
+        runs, [scenes[i] for i in need], [PlanOptions(seed=seed_of(i)) for i in need], cancelled=cancelled
+    )
     return {i: torch.from_numpy(r.samples[0].accelerations) for i, r in zip(need, res, strict=True)}
 
 
 def rollout(
-    eng,
+    runs: ModelRuns,
     ctx,
     rows: Tensor,
     ids: Tensor,
@@ -73,29 +76,29 @@ def rollout(
     """Prefill the world context once per request, expand over ``rows`` (row j belongs to
     request ``rows[j]``), append the clean action blocks and edit the future visual block with
     each request's options. Returns (tokens, committed probs, stats). The rows run in passes of
-    at most ``eng.pass_rows`` (a heavy surprise's KV cache and activations are then those of
+    at most ``runs.pass_rows`` (a heavy surprise's KV cache and activations are then those of
     one pass, and ``cancelled()`` is also asked between passes); a row's answer does not depend
     on its pass (its noise is its own, the world model's edits draw no random candidates)."""
-    L, cfg = eng.world_layout, eng.cfg
-    context, _ = eng.prefill(L, eng.segment_embeds(L, ctx), "nav")
+    L, cfg = runs.world_layout, runs.cfg
+    context, _ = runs.prefill(L, runs.segment_embeds(L, ctx), "nav")
     n = cfg.n_future_frames * cfg.tokens_per_frame
     init = torch.stack([torch.randint(0, cfg.codebook_size, (n,), generator=generator(*k)) for k in noise_keys])
     R = len(rows)
-    size = R if eng.pass_rows is None else eng.pass_rows
+    size = R if runs.pass_rows is None else runs.pass_rows
     tokens, committed, stats = [], [], []
     for start in range(0, R, size):
         part = slice(start, min(start + size, R))
         if start and cancelled is not None and cancelled():
             raise Abandoned()
         cache = context.select(rows[part])
-        eng.run(L, eng.model.embed(Kind.ACTION, (ids[part], ws[part])), "actions", "actions", cache)
+        runs.run(L, runs.model.embed(Kind.ACTION, (ids[part], ws[part])), "actions", "actions", cache)
 
         def step(tok: Tensor, cache=cache) -> Tensor:
-            h = eng.run(L, eng.model.embed(Kind.VISION, tok), "future", "future", cache)
-            return eng.probs(eng.model.vision_head, h)
+            h = runs.run(L, runs.model.embed(Kind.VISION, tok), "future", "future", cache)
+            return runs.probs(runs.model.vision_head, h)
 
-        groups = edit_groups(rows[part].tolist(), opts, eng.device)
-        t, c, st = edit(step, init[part].to(eng.device), groups, cancelled)
+        groups = edit_groups(rows[part].tolist(), opts, runs.device)
+        t, c, st = edit(step, init[part].to(runs.device), groups, cancelled)
         tokens.append(t)
         committed.append(c)
         stats += st
@@ -103,7 +106,7 @@ def rollout(
 
 
 def imagine(
-    eng,
+    runs: ModelRuns,
     scenes: list[Scene],
     actions: list[Actions | None],
     options=None,
@@ -117,28 +120,28 @@ def imagine(
     if len(actions) != len(scenes):
         raise InputError("actions", f"one action sequence per scene: {len(scenes)} scenes, {len(actions)} actions")
     opts = per_request(options, len(scenes), EditOptions)
-    ctx = inputs.context(eng, scenes)
-    opts = [checked_options(f"options[{i}]", o, eng.cfg) for i, o in enumerate(opts)]
+    ctx = runs.context(scenes)
+    opts = [checked_options(f"options[{i}]", o, runs.cfg) for i, o in enumerate(opts)]
     with torch.inference_mode():
-        rows = torch.arange(len(scenes), device=eng.device)
+        rows = torch.arange(len(scenes), device=runs.device)
         need = [i for i, a in enumerate(actions) if a is None]
-        plans = own_plans(eng, scenes, need, lambda i: opts[i].seed, cancelled)
-        pay = [action_payload(eng, f"actions[{i}]", a, i, ctx, plans) for i, a in enumerate(actions)]
+        plans = own_plans(runs, scenes, need, lambda i: opts[i].seed, cancelled)
+        pay = [action_payload(runs, f"actions[{i}]", a, i, ctx, plans) for i, a in enumerate(actions)]
         ids, ws = torch.stack([p[0] for p in pay]), torch.stack([p[1] for p in pay])
         keys = [(o.seed, "imagine-noise") for o in opts]
-        tokens, _, stats = rollout(eng, ctx, rows, ids, ws, opts, keys, cancelled)
+        tokens, _, stats = rollout(runs, ctx, rows, ids, ws, opts, keys, cancelled)
         frames = None
         if decode:
-            F, N = eng.cfg.n_future_frames, eng.cfg.tokens_per_frame
-            frames = eng.model.vq.decode(tokens.reshape(-1, N)).reshape(
-                len(scenes), F, eng.cfg.image_height, eng.cfg.image_width, 3
+            F, N = runs.cfg.n_future_frames, runs.cfg.tokens_per_frame
+            frames = runs.model.vq.decode(tokens.reshape(-1, N)).reshape(
+                len(scenes), F, runs.cfg.image_height, runs.cfg.image_width, 3
             )
     out = []
     for i in range(len(scenes)):
         nearest = ids[i].gather(-1, ws[i].argmax(-1, keepdim=True)).squeeze(-1)
         out.append(
             ImagineResult(
-                future_tokens=tokens[i].reshape(eng.cfg.n_future_frames, -1).cpu().numpy(),
+                future_tokens=tokens[i].reshape(runs.cfg.n_future_frames, -1).cpu().numpy(),
                 frames=None if frames is None else frames[i].numpy(),
                 rounds=stats[i],
                 action_tokens=nearest.cpu().numpy(),
@@ -148,7 +151,7 @@ def imagine(
 
 
 def surprise(
-    eng,
+    runs: ModelRuns,
     scenes: list[Scene],
     factual: list[Actions | None],
     counterfactuals: list[list[Actions | LateralShift]],
@@ -172,26 +175,26 @@ def surprise(
     if len(factual) != len(scenes) or len(counterfactuals) != len(scenes):
         raise InputError("factual", "one factual sequence and one list of counterfactuals per scene")
     opts = per_request(options, len(scenes), EditOptions)
-    ctx = inputs.context(eng, scenes)
-    opts = [checked_options(f"options[{i}]", o, eng.cfg) for i, o in enumerate(opts)]
+    ctx = runs.context(scenes)
+    opts = [checked_options(f"options[{i}]", o, runs.cfg) for i, o in enumerate(opts)]
     for i, cfs in enumerate(counterfactuals):
         if not cfs:
             raise InputError(f"counterfactuals[{i}]", "at least one counterfactual is required")
     with torch.inference_mode():
         need = [i for i, a in enumerate(factual) if a is None]
-        plans = own_plans(eng, scenes, need, lambda i: opts[i].seed, cancelled)
+        plans = own_plans(runs, scenes, need, lambda i: opts[i].seed, cancelled)
         # unique action sequences per request: row 0 of each request is the factual
         row_req: list[int] = []
         ids_rows, ws_rows = [], []
         alias: list[list[int]] = []  # per request, per counterfactual: its row
         for i in range(len(scenes)):
-            seqs = [action_payload(eng, f"factual[{i}]", factual[i], i, ctx, plans)]
+            seqs = [action_payload(runs, f"factual[{i}]", factual[i], i, ctx, plans)]
             alias.append([])
             for k, a in enumerate(counterfactuals[i]):
                 if isinstance(a, LateralShift):
-                    ci, cw = shifted(eng, f"counterfactuals[{i}][{k}]", seqs[0], a.offset_m, ctx.velocity[i])
+                    ci, cw = shifted(runs, f"counterfactuals[{i}][{k}]", seqs[0], a.offset_m, ctx.velocity[i])
                 else:
-                    ci, cw = action_payload(eng, f"counterfactuals[{i}][{k}]", a, i, ctx, plans)
+                    ci, cw = action_payload(runs, f"counterfactuals[{i}][{k}]", a, i, ctx, plans)
                 found = next(
                     (j for j, (si, sw) in enumerate(seqs) if torch.equal(si, ci) and torch.equal(sw, cw)), None
                 )
@@ -202,11 +205,11 @@ def surprise(
             row_req += [i] * len(seqs)
             ids_rows += [si for si, _ in seqs]
             ws_rows += [sw for _, sw in seqs]
-        rows = torch.tensor(row_req, device=eng.device)
+        rows = torch.tensor(row_req, device=runs.device)
         first_row = [row_req.index(i) for i in range(len(scenes))]
         # rows of one request share its options and its noise
         tokens, committed, _ = rollout(
-            eng,
+            runs,
             ctx,
             rows,
             torch.stack(ids_rows),
@@ -215,11 +218,11 @@ def surprise(
             [(opts[r].seed, "surprise-noise") for r in row_req],
             cancelled,
         )
-        F, N = eng.cfg.n_future_frames, eng.cfg.tokens_per_frame
+        F, N = runs.cfg.n_future_frames, runs.cfg.tokens_per_frame
         logp = committed.clamp_min(1e-30).log()
         images = None
         if pixel_l1:
-            images = eng.model.vq.decode(tokens.reshape(-1, N)).reshape(len(row_req), F, -1).float()
+            images = runs.model.vq.decode(tokens.reshape(-1, N)).reshape(len(row_req), F, -1).float()
         results = []
         for i in range(len(scenes)):
             f = first_row[i]

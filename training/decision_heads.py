@@ -26,7 +26,6 @@ from torch import Tensor, nn
 
 from model_core import WorldActionModel
 from model_core.decisions import DecisionVocabulary
-from model_core.inputs import context
 from model_core.layouts import Special
 from model_core.path_head import PathHead, frame_grid, path_points
 from model_core.policy import decision_hidden
@@ -91,13 +90,13 @@ def fit_early_stopped(
 def contexts(engine: WorldActionModel, states: list[State], batch: int = 32) -> Tensor:
     """Every state's context keys and values before the decision query, as the backbone computes
     them: (states, layers, 2 (k, v), kv heads, positions, head_dim), bf16 (the tower's input)."""
-    L, cfg = engine.policy_layout, engine.cfg
+    L, cfg = engine.runs.policy_layout, engine.cfg
     q = L.starts["decision_query"]
     out = torch.empty((len(states), cfg.n_layers, 2, cfg.n_kv_heads, q, cfg.head_dim), dtype=torch.bfloat16)
     with torch.inference_mode():
         for k in range(0, len(states), batch):
-            ctx = context(engine, [s.scene for s in states[k : k + batch]])
-            cache = decision_hidden(engine, L, ctx, use_cache=True)[1]
+            ctx = engine.runs.context([s.scene for s in states[k : k + batch]])
+            cache = decision_hidden(engine.runs, L, ctx, use_cache=True)[1]
             for i in range(cfg.n_layers):
                 out[k : k + batch, i, 0] = cache.k[i][:, :, :q].cpu()
                 out[k : k + batch, i, 1] = cache.v[i][:, :, :q].cpu()
@@ -109,10 +108,10 @@ class TowerInput:
     tables and the states' context keys and values (``contexts``)."""
 
     def __init__(self, engine: WorldActionModel) -> None:
-        L = engine.policy_layout
+        L = engine.runs.policy_layout
         self.q = L.starts["decision_query"]
         with torch.no_grad():
-            self.x = engine.special(1, Special.DECISION_QUERY).float().cpu()
+            self.x = engine.runs.special(1, Special.DECISION_QUERY).float().cpu()
             pos = L.positions()[:, self.q : self.q + 1]
             self.cos, self.sin = engine.model.backbone.rotary(pos.to(engine.device), torch.float32)
             self.cos, self.sin = self.cos.cpu(), self.sin.cpu()
@@ -147,10 +146,12 @@ def path_features(
     H, frames = [], []
     with torch.inference_mode():
         for k in range(0, len(states), batch):
-            ctx = context(engine, [s.scene for s in states[k : k + batch]])
-            x_ctx, _, h = decision_hidden(engine, engine.policy_layout, ctx, use_cache=False)
+            ctx = engine.runs.context([s.scene for s in states[k : k + batch]])
+            x_ctx, _, h = decision_hidden(engine.runs, engine.runs.policy_layout, ctx, use_cache=False)
             H.append(h.float().cpu())
-            frames.append(frame_grid(engine.cfg, x_ctx, engine.policy_layout.starts["frames"]).to(torch.bfloat16).cpu())
+            frames.append(
+                frame_grid(engine.cfg, x_ctx, engine.runs.policy_layout.starts["frames"]).to(torch.bfloat16).cpu()
+            )
     speeds = [float(np.hypot(*s.scene.velocity)) for s in states]
     return torch.cat(H), torch.cat(frames), path_points(vocab, speeds)
 

@@ -59,7 +59,6 @@ from torch import Tensor
 from model_core import WorldActionModel, load_checkpoint, save_checkpoint
 from model_core.config import PATH_SETS
 from model_core.decisions import DecisionVocabulary
-from model_core.inputs import context
 from model_core.policy import decision_hidden
 
 from .configs import FitConfig, StatesConfig, add_flags, from_flags
@@ -184,8 +183,8 @@ def hidden_states(engine: WorldActionModel, states: list[State], batch: int = 32
     out = []
     with torch.inference_mode():
         for k in range(0, len(states), batch):
-            ctx = context(engine, [s.scene for s in states[k : k + batch]])
-            out.append(decision_hidden(engine, engine.policy_layout, ctx, use_cache=False)[2].float())
+            ctx = engine.runs.context([s.scene for s in states[k : k + batch]])
+            out.append(decision_hidden(engine.runs, engine.runs.policy_layout, ctx, use_cache=False)[2].float())
     return torch.cat(out)
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model_core import PlanOptions, inputs
+from model_core import PlanOptions
 from model_core.policy import decision_prefix
 
 from .common import BRAKE_MPS2
@@ -192,7 +192,9 @@ def decision_following(engine, scenes, top_d: int = 16, batch: int = 32) -> dict
     a plan spread near 0 and a following error near the reachable spread."""
     vocab = engine.decisions
     with torch.inference_mode():
-        _, _, dprobs = decision_prefix(engine, engine.policy_layout, inputs.context(engine, scenes), use_cache=False)
+        _, _, dprobs = decision_prefix(
+            engine.runs, engine.runs.policy_layout, engine.runs.context(scenes), use_cache=False
+        )
     tops = [vocab.top_d(p.float().cpu().numpy(), top_d) for p in dprobs]
     argmax = [int(p.argmax()) for p in dprobs]
     hardest = int(np.argmin(vocab.longitudinal_accels))

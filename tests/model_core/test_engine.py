@@ -13,7 +13,6 @@ from model_core import (
     Scene,
     WorldActionModel,
     build_model,
-    inputs,
 )
 from model_core.autoregressive import plan_autoregressive
 from model_core.calls import MIN_TEMPERATURE
@@ -290,7 +289,7 @@ def test_frame_tokens_do_not_depend_on_the_batch():
     assert np.array_equal(eng.encode_frames(frames[3:]), alone[3:])
     F = cfg.n_context_frames
     scenes = [Scene(velocity=(5.0, 0.0), frames=frames[k : k + F]) for k in range(8 - F + 1)]
-    ctx = inputs.context(eng, scenes)
+    ctx = eng.runs.context(scenes)
     for k in range(len(scenes)):
         assert np.array_equal(ctx.frame_tokens[k].cpu().numpy(), alone[k : k + F].reshape(-1))
 
