@@ -40,12 +40,10 @@ class Context:
 
 @dataclass
 class CheckedScene(Scene):
-    """A ``Scene`` checked for a model (``checked_scene``): its frame tokens (F * N,) or its pixels
-    (F, H, W, 3) as tensors, its ego state and navigation token; the call that runs it checks it
-    no more."""
+    """A ``Scene`` checked for a model (``checked_scene``): its frame tokens (F, N) or its pixels
+    (F, H, W, 3) as the checked tensors (in place of what was given, not beside it), its ego state
+    and navigation token; the call that runs it checks it no more."""
 
-    tokens: Any = None
-    pixels: Any = None
     state: Any = None  # velocity, acceleration, yaw rate: 5 floats
     nav: int = 0
     checked_for: ModelConfig | None = None
@@ -60,8 +58,8 @@ def checked_scene(eng: Checks, where: str, s: Scene) -> CheckedScene:
         raise InputError(where, f"must be a Scene, got {type(s).__name__}")
     tokens, pixels = scene_tokens(eng, where, s)
     state, nav = scene_state(where, s)
-    given = {f.name: getattr(s, f.name) for f in fields(Scene)}
-    return CheckedScene(**given, tokens=tokens, pixels=pixels, state=state, nav=nav, checked_for=eng.cfg)
+    given = {f.name: getattr(s, f.name) for f in fields(Scene)} | {"frames": pixels, "frame_tokens": tokens}
+    return CheckedScene(**given, state=state, nav=nav, checked_for=eng.cfg)
 
 
 def scene_state(where: str, s: Scene) -> tuple[list[float], int]:
@@ -78,7 +76,7 @@ def scene_state(where: str, s: Scene) -> tuple[list[float], int]:
 
 
 def scene_tokens(eng: Checks, where: str, s: Scene) -> tuple[Tensor | None, Tensor | None]:
-    """(frame tokens (F * N,), None) where the scene gives tokens, (None, frames (F, H, W, 3)) where
+    """(frame tokens (F, N), None) where the scene gives tokens, (None, frames (F, H, W, 3)) where
     it gives pixels (size checked; the tokenizer runs in ``ModelRuns.context``, over all pixel scenes at once)."""
     cfg = eng.cfg
     F, N = cfg.n_context_frames, cfg.tokens_per_frame
@@ -92,7 +90,7 @@ def scene_tokens(eng: Checks, where: str, s: Scene) -> tuple[Tensor | None, Tens
             raise InputError(f"{where}.frame_tokens", "must be integers")
         if int(t.min()) < 0 or int(t.max()) >= cfg.codebook_size:
             raise InputError(f"{where}.frame_tokens", f"ids must lie in [0, {cfg.codebook_size})")
-        return t.long().reshape(-1), None
+        return t.long(), None
     fr = torch.as_tensor(np.asarray(s.frames))
     if fr.dim() != 4 or fr.shape[0] != F or fr.shape[-1] != 3:
         raise InputError(f"{where}.frames", f"needs {F} RGB frames (oldest first), got shape {tuple(fr.shape)}")

@@ -87,9 +87,9 @@ class ModelRuns:
         ego, nav, vel = [], [], []
         for i, s in enumerate(scenes):
             c = checked_scene(self.spec, f"scenes[{i}]", s)
-            tokens.append(c.tokens)
-            if c.pixels is not None:
-                to_encode.append((i, c.pixels))
+            tokens.append(None if c.frame_tokens is None else c.frame_tokens.reshape(-1))
+            if c.frames is not None:
+                to_encode.append((i, c.frames))
             nav.append(c.nav)
             ego.append(c.state)
             vel.append(c.state[:2])

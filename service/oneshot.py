@@ -1,6 +1,6 @@
 """``dwam plan|imagine|surprise``: one request body from a file, answered by a local engine (the
 same schemas and conversion code as the HTTP API) or by a running server (``--url``), and told as
-a short summary, the whole answer as JSON, and/or a picture (``service.pictures``)."""
+a short summary, the whole answer as JSON, and/or a picture (``service.answer_pictures``)."""
 
 from __future__ import annotations
 
@@ -12,11 +12,11 @@ from pydantic import BaseModel, ValidationError
 
 from model_core import InputError, WorldActionModel
 
-from . import pictures
+from . import answer_pictures
 from .calls import HANDLERS
 from .calls.common import FieldError
 from .client import Client
-from .images import ImageError, decode_image
+from .frame_codec import ImageError, decode_image
 from .settings import Settings
 
 MAX_PIXELS = 1 << 24
@@ -75,12 +75,12 @@ def context_frames(body: BaseModel, cfg: dict, engine: WorldActionModel | None) 
 def picture(route: str, answer: dict, body: BaseModel, cfg: dict, engine: WorldActionModel | None):
     """The answer's picture (a PIL image)."""
     if route == "surprise":
-        return pictures.surprise_chart(answer)
+        return answer_pictures.surprise_chart(answer)
     frames = context_frames(body, cfg, engine)
     if route == "plan":
-        return pictures.plan_picture(frames[-1], answer, cfg)
+        return answer_pictures.plan_picture(frames[-1], answer, cfg)
     imagined = [decode_image(f, MAX_PIXELS) for f in answer["frames_png"] or []]
-    return pictures.imagine_strip(frames, imagined, answer["frame_times_s"], cfg)
+    return answer_pictures.imagine_strip(frames, imagined, answer["frame_times_s"], cfg)
 
 
 def summary(route: str, answer: dict) -> str:

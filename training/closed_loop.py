@@ -10,7 +10,7 @@ import os
 import numpy as np
 
 from .common import load_worker_engine
-from .logs import split_seeds
+from .log_format import split_seeds
 from .sim.driver import POLICIES, drive
 from .sim.env import SCENARIOS
 

@@ -1,4 +1,4 @@
-"""Driving logs from highway-env, driven by an IDM + MOBIL expert (format: ``training/logs.py``).
+"""Driving logs from highway-env, driven by an IDM + MOBIL expert (format: ``training/log_format.py``).
 
     python -m training.collect --out data/logs --episodes 40 --workers 2
 
@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .logs import DT, FRAME_EVERY, SPLITS, split_of
+from .log_format import DT, FRAME_EVERY, SPLITS, split_of
 from .sim.env import SCENARIOS, make_env
 from .sim.expert import car_ahead, install_expert, lead_brakes, perturbations, push
 from .sim.record import LogRows, log_meta

@@ -9,7 +9,7 @@ the model drives highway-env on training seeds as ``sim.driver.drive`` does (the
 second, then the model replanning every 0.5 s). Every ``--fork-every`` seconds of its driving
 the simulator is copied and, in the copy, the IDM + MOBIL expert takes the wheel from exactly
 that state (keeping its lane nearest the car, its route and the scenario's target speed) and
-drives 4 s. Each fork is one log (format: ``logs.py``) of the model's last second, its history,
+drives 4 s. Each fork is one log (format: ``log_format.py``) of the model's last second, its history,
 followed by the expert's 4 s: ``perturbed`` marks the model's steps, so ``scene_at`` cuts one
 scene from each fork, at the moment the expert took over, with the expert's future as its label.
 Forks are taken only while the car is on the road (``--fork-off-road`` for all). With
@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from .common import load_worker_engine
-from .logs import DT, SPLITS, split_of, split_seeds
+from .log_format import DT, SPLITS, split_of, split_seeds
 from .sim.driver import drive, warmup_steps
 from .sim.env import SCENARIOS
 from .sim.forks import HISTORY_S, ForkRecorder

@@ -27,7 +27,7 @@ from model_core import ActionTokenizer, DecisionVocabulary, ModelConfig
 from model_core.layouts import NAV_COMMANDS
 from model_core.vision import VQVAE
 
-from .logs import SPLITS, Episode, episodes, scene_at
+from .log_format import SPLITS, Episode, episodes, scene_at
 from .scoring import ScoringScene, label_decision, score
 
 LABEL_CANDIDATES = 64
@@ -161,7 +161,7 @@ def load_vq(cfg: ModelConfig, run: Path) -> VQVAE:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--logs", nargs="+", default=["data/logs"], help="log roots (logs.py's format), pooled")
+    ap.add_argument("--logs", nargs="+", default=["data/logs"], help="log roots (log_format.py's format), pooled")
     ap.add_argument("--run", default="runs/default")
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--splits", nargs="*", default=list(SPLITS))

@@ -23,9 +23,9 @@ import numpy as np
 from tqdm import tqdm
 
 from model_core import ModelConfig
+from service.answer_pictures import plan_picture
 from service.client import APIError, Client
-from service.images import encode_png
-from service.pictures import plan_picture
+from service.frame_codec import encode_png
 
 from .sim.driver import SceneDriver, drive
 

@@ -6,7 +6,7 @@ import numpy as np
 
 from model_core import PlanOptions, Scene
 
-from .logs import Episode, episodes, scene_at
+from .log_format import Episode, episodes, scene_at
 
 
 def test_scenes(engine, logs: str, split: str, every: int, limit: int | None):

@@ -42,7 +42,7 @@ from model_core import Actions, EditOptions, LateralShift, PlanOptions, load_che
 
 from .closed_loop import closed_loop
 from .eval_scenes import plan_all, test_scenes, to_scene
-from .logs import split_seeds
+from .log_format import split_seeds
 from .probes import braking_response, curve_speed_response, decision_following, lane_response
 from .scoring import ScoringScene, score
 from .sim.driver import POLICIES, resized

@@ -24,9 +24,9 @@ from PIL import Image
 
 from model_core import load_checkpoint
 from service import oneshot
-from service.images import encode_png
+from service.frame_codec import encode_png
 
-from .logs import Episode, SceneRecord, episodes, scene_at
+from .log_format import Episode, SceneRecord, episodes, scene_at
 from .sim.driver import resized
 
 ROUTES = ("plan", "imagine", "surprise")

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .logs import DT, split_of, split_seeds
+from .log_format import DT, split_of, split_seeds
 from .sim.env import SCENARIOS, make_env
 from .sim.expert import install_expert
 from .sim.forks import offset_log

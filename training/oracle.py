@@ -24,7 +24,7 @@ from model_core.config import PATH_SETS
 from model_core.decisions import DecisionVocabulary
 
 from .closed_loop import closed_summary
-from .logs import SPLITS, split_seeds
+from .log_format import SPLITS, split_seeds
 from .sim.driver import OraclePlans, drive
 from .sim.env import SCENARIOS
 from .sim.oracle import OracleChoice

@@ -73,7 +73,7 @@ from .decision_heads import (
     tower_logits,
 )
 from .grpo.states import State
-from .logs import SPLITS, split_seeds
+from .log_format import SPLITS, split_seeds
 from .scoring import label_decision, rank, reference_distance
 from .sim.driver import ModelDriver, drive
 from .sim.env import SCENARIOS

@@ -15,7 +15,7 @@ from model_core.policy import decision_prefix
 
 from .common import BRAKE_MPS2
 from .eval_scenes import plan_all, test_scenes, to_scene
-from .logs import Episode, scene_at
+from .log_format import Episode, scene_at
 from .scoring import arc_length
 from .sim.env import SCENARIOS, make_env
 from .sim.expert import install_expert

@@ -342,7 +342,9 @@ def main(argv=None) -> None:
     ap.add_argument("--run", default="runs/default")
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--stage", default="all", choices=["1", "2", "3", "all"])
-    ap.add_argument("--steps", type=int, nargs=3, default=[300, 1800, 800], help="steps of stages 1, 2, 3")
+    ap.add_argument(
+        "--steps", type=int, nargs=3, default=[300, 3000, 1500], help="steps of stages 1, 2, 3 (the default's recipe)"
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="after stage 3, write the checkpoint here")
     ap.add_argument("--init", default=None, help="start the first stage run from these full weights (.safetensors)")

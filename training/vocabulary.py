@@ -26,7 +26,7 @@ import numpy as np
 from model_core import ModelConfig
 from model_core.decisions import MAX_CURVATURE, PROFILE_MAX_CURVATURE
 
-from .logs import split_seeds, to_ego
+from .log_format import split_seeds, to_ego
 from .sim.env import SCENARIOS, make_env
 from .sim.expert import HORIZON_STEPS, install_expert
 

@@ -24,7 +24,7 @@ from model_core.model import init_parameters
 from model_core.vision import VQVAE
 
 from .common import RunLog, cosine_lr, load_state, save_state, seed_everything
-from .logs import Episode, episodes
+from .log_format import Episode, episodes
 
 FOREGROUND_WEIGHT = 20.0
 BACKGROUND = 100 / 127.5 - 1  # highway-env's grey, in [-1, 1]

@@ -9,7 +9,7 @@ import numpy as np
 from model_core import Actions, EditOptions, InputError, ModelSpec, Scene
 from model_core.inputs import CheckedScene
 
-from ..images import ImageError, decode_image
+from ..frame_codec import ImageError, decode_image
 from ..schemas import ActionsIn, EditIn, SceneIn
 
 

@@ -11,7 +11,7 @@ from model_core import Actions, EditOptions, ModelSpec, WorldActionModel
 from model_core.calls import Cancelled
 from model_core.inputs import CheckedScene
 
-from ..images import encode_png
+from ..frame_codec import encode_png
 from ..responses import ModelId, RoundStatsOut, Timings
 from ..schemas import CLOSED, DEADLINE, EXAMPLE_SCENE, ActionsIn, SceneIn, VisualEditIn, contract
 from ..settings import Settings

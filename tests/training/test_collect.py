@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from training.logs import RASTER, Episode, scene_at, to_ego
+from training.log_format import RASTER, Episode, scene_at, to_ego
 
 highway_env = pytest.importorskip("highway_env")
 
@@ -176,7 +176,7 @@ def test_pure_pursuit_follows_a_circle_in_the_simulator():
 def test_ego_motion_from_positions():
     """Velocity, acceleration and yaw rate from the last positions: on a 20 m circle at 8 m/s the
     acceleration points to the centre at v^2 / R; braking on a straight line shows as -a_x."""
-    from training.logs import ego_motion
+    from training.log_format import ego_motion
 
     r, v, dt = 20.0, 8.0, 0.1
     ang = v * dt / r * np.arange(3)  # highway-env world: y down, headings clockwise
@@ -213,7 +213,7 @@ def test_closed_loop_command():
 
 
 def test_from_ego_inverts_to_ego():
-    from training.logs import from_ego
+    from training.log_format import from_ego
 
     rng = np.random.default_rng(0)
     world, ego, heading = rng.normal(0, 50, (20, 2)), rng.normal(0, 50, 2), 2.3

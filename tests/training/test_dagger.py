@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from training.logs import Episode, scene_at, to_ego
+from training.log_format import Episode, scene_at, to_ego
 from training.scoring import rank
 
 pytest.importorskip("highway_env")

@@ -11,7 +11,7 @@ from tests.service.conftest import start_server
 pytest.importorskip("highway_env")
 
 from training.drive import ServiceDriver  # noqa: E402
-from training.logs import ego_motion  # noqa: E402
+from training.log_format import ego_motion  # noqa: E402
 from training.sim import driver as sim_driver  # noqa: E402
 from training.sim.env import SCENARIOS  # noqa: E402
 

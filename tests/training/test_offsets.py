@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from training.logs import Episode, scene_at
+from training.log_format import Episode, scene_at
 
 pytest.importorskip("highway_env")
 

@@ -12,7 +12,7 @@ pytest.importorskip("highway_env")
 
 from model_core import PlanOptions, Scene, load_checkpoint  # noqa: E402
 from training import card, collect, dagger, dataset, evaluate, offsets, probes, train, vq  # noqa: E402
-from training.logs import Episode, scene_at, split_of  # noqa: E402
+from training.log_format import Episode, scene_at, split_of  # noqa: E402
 from training.sim import env as sim_env  # noqa: E402
 
 

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from model_core import ModelConfig, WorldActionModel, build_model
-from training.logs import to_ego
+from training.log_format import to_ego
 
 pytest.importorskip("highway_env")
 

@@ -22,7 +22,7 @@ import torch
 from model_core import Scene, WorldActionModel
 
 from .. import dagger
-from ..logs import Episode, SceneRecord, episodes, scene_at, split_seeds
+from ..log_format import Episode, SceneRecord, episodes, scene_at, split_seeds
 from ..scoring import ScoringScene
 from ..sim.driver import resized
 from ..sim.env import SCENARIOS

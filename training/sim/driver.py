@@ -13,7 +13,7 @@ import numpy as np
 from model_core import PlanOptions, Scene
 from model_core.decisions import DecisionVocabulary
 
-from ..logs import ego_motion, from_ego, to_ego
+from ..log_format import ego_motion, from_ego, to_ego
 from .env import EGO_COLOUR, SCENARIOS, ego_frame_image, make_env, on_road
 from .expert import bicycle_steering, expert_future, install_expert, route_ahead
 from .oracle import OracleChoice

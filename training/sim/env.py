@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-from ..logs import DT, RASTER, from_ego
+from ..log_format import DT, RASTER, from_ego
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 # SDL turns SIGTERM and SIGINT into quit events nobody reads: a process that has rendered a frame
@@ -116,7 +116,7 @@ def _lane_local(lane, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def drivable_raster(road, ego_xy: np.ndarray, ego_heading: float) -> np.ndarray:
-    """Bit-packed drivable area around the ego, in its frame (see logs.py)."""
+    """Bit-packed drivable area around the ego, in its frame (see log_format.py)."""
     g = RASTER
     xs = g["raster_x0"] + g["raster_res"] * (np.arange(g["raster_nx"]) + 0.5)
     ys = g["raster_y0"] + g["raster_res"] * (np.arange(g["raster_ny"]) + 0.5)

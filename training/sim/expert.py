@@ -8,7 +8,7 @@ import copy
 
 import numpy as np
 
-from ..logs import DT, FRAME_EVERY
+from ..log_format import DT, FRAME_EVERY
 from .env import EGO_COLOUR
 from .record import LogRows
 

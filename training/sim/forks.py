@@ -14,7 +14,7 @@ import copy
 
 import numpy as np
 
-from ..logs import DT, FRAME_EVERY
+from ..log_format import DT, FRAME_EVERY
 from .env import on_road
 from .expert import expert_future
 from .record import LogRows
@@ -67,7 +67,7 @@ HISTORY_STEPS = round(HISTORY_S / DT)
 def offset_log(env, route: list, target_speed: float, lateral: float, heading: float) -> dict | None:
     """Copy the simulator; carry the ego 1 s along a line ``heading`` rad off its lane's direction
     (left positive), ending ``lateral`` m off the lane's centre (left positive), at its present
-    speed; then the keep-lane expert drives 4 s. Returns the log's arrays (``logs.py``, the
+    speed; then the keep-lane expert drives 4 s. Returns the log's arrays (``log_format.py``, the
     carried steps ``perturbed``), or None where the line leaves the lane segment, the car collides
     or leaves the road on it. The original simulator is left as it was."""
     u = copy.deepcopy(env.unwrapped)

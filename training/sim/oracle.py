@@ -16,7 +16,7 @@ import numpy as np
 
 from model_core.decisions import DecisionVocabulary
 
-from ..logs import RASTER, ego_heading, to_ego
+from ..log_format import RASTER, ego_heading, to_ego
 from ..scoring import ScoringScene, label_decision
 from .env import drivable_raster
 from .expert import HORIZON_STEPS, expert_future

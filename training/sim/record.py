@@ -1,10 +1,10 @@
-"""Recording the simulator as a log (format: ``training/logs.py``)."""
+"""Recording the simulator as a log (format: ``training/log_format.py``)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..logs import DT, FRAME_EVERY, RASTER, split_of
+from ..log_format import DT, FRAME_EVERY, RASTER, split_of
 from .env import (
     AGENT_RADIUS_M,
     EGO_PX,
@@ -19,7 +19,7 @@ from .env import (
 
 
 class LogRows:
-    """A log's rows as they are recorded (format: logs.py): per step the ego, the other vehicles
+    """A log's rows as they are recorded (format: log_format.py): per step the ego, the other vehicles
     and whether the ego is in a collision; per frame the camera frame and the drivable raster."""
 
     def __init__(self) -> None:
@@ -75,7 +75,7 @@ class LogRows:
 
 
 def log_meta(scenario: str, seed: int, **extra) -> dict:
-    """A log's ``meta`` (logs.py): the episode, the steps and frames, camera and raster geometry,
+    """A log's ``meta`` (log_format.py): the episode, the steps and frames, camera and raster geometry,
     the scenario's setup, and ``extra``."""
     return {
         "scenario": scenario,

@@ -21,7 +21,7 @@ import pickle
 
 import numpy as np
 
-from ..logs import DT
+from ..log_format import DT
 from .driver import PlanFollower
 from .env import no_rewards, on_road
 from .expert import install_expert, lean_step, near_cars_only, route_ahead
