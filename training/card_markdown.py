@@ -21,6 +21,15 @@ def _pct(x: float) -> str:
     return f"{100 * x:.0f}%"
 
 
+def _num(x: float | None, digits: int = 2) -> str:
+    return "n/a" if x is None else f"{x:.{digits}f}"
+
+
+def _objects(m: dict) -> str:
+    """A horizon's car metrics: recall / precision / centre error."""
+    return f"{_num(m['recall'])} / {_num(m['precision'])} / {_num(m['centre_error_m'])} m"
+
+
 def _bullets(text: str) -> list[str]:
     """``describe_logs``' one sentence, split into bullets at its semicolons outside parentheses."""
     parts, depth, start = [], 0, 0
@@ -173,6 +182,11 @@ def markdown(card: dict, config: dict | None = None, n_parameters: int | None = 
             f"| surprise against PDMS over lateral sweeps | Spearman {su['spearman_per_scene_mean']:.2f} "
             f"per scene, {su['spearman_pooled']:.2f} pooled |"
         )
+        if uv := su.get("unsafe_vs_safe"):
+            probes.append(
+                f"| surprise as a score of unsafe ({uv['unsafe']}) against safe ({uv['safe']}) counterfactuals | "
+                f"AUROC {_num(uv['surprise'])} (the distance from the factual path: {_num(uv['distance'])}) |"
+            )
     if la := ev.get("lane_response"):
         probes.append(
             f"| lane response (plans from off-centre states) | slope {la['slope_y2']:.2f} "
@@ -201,6 +215,18 @@ def markdown(card: dict, config: dict | None = None, n_parameters: int | None = 
         )
     if probes:
         lines += ["", "World model, surprise and response probes:", "", "| probe | result |", "|---|---|", *probes]
+    if objects := (ev.get("world_model") or {}).get("objects"):
+        lines += [
+            "",
+            "The other cars in the imagined frames, matched one to one with the real ones (recall / "
+            "precision / centre error):",
+            "",
+            "| horizon | model | the last frame repeated | VQ round trip |",
+            "|---|---|---|---|",
+        ]
+        for o in objects:
+            cells = [_objects(o[k]) for k in ("model", "copy_last", "vq_round_trip")]
+            lines.append(f"| +{o['horizon_s']:g} s | " + " | ".join(cells) + " |")
     if card.get("limitations"):
         lines += ["", "## Limitations and failure modes", ""] + [f"- {x}" for x in card["limitations"]]
     lines += [

@@ -11,9 +11,12 @@ tables printed, JSON and PNG plots written.
   controller follows the plan from where the car is), collisions, off-road (off every lane of the
   road network), progress and mean speed, against the IDM expert and constant velocity;
 - world model: imagined futures (the log's actions) against the real future frames: token
-  accuracy and PSNR, and a PNG strip;
-- surprise: lateral counterfactual sweeps of held-out scenes scored by PDMS and by surprise, and
-  the Spearman correlation between them;
+  accuracy and PSNR, a PNG strip, and per horizon the other cars found in them, matched one to
+  one with the real ones (recall, precision, centre error, the ego's own error; ``world_metrics``)
+  beside the last context frame repeated and the VQ round trip of the real frame;
+- surprise: lateral counterfactual sweeps of held-out scenes scored by PDMS and by surprise: the
+  Spearman correlation between them, and the AUROC of unsafe against safe counterfactuals,
+  pooled and per scenario, beside the counterfactual's distance from the factual path;
 - lane response: the car set off its lane's centre or direction on the highways, the model's
   plans against the keep-lane expert's way back (slope 1 is the expert's answer, 0 none);
 - braking response: the plans' mean acceleration against the log's where the log brakes;
@@ -46,6 +49,7 @@ from .log_format import split_seeds
 from .probes import braking_response, curve_speed_response, decision_following, lane_response
 from .scoring import ScoringScene, score
 from .sim.driver import POLICIES, resized
+from .world_metrics import auroc, frame_metrics
 
 SCHEDULER_TABLE = [
     ("full_replace", 1),
@@ -73,6 +77,8 @@ SECTIONS = (
 # the sections that read the logs' scenes of the split
 LOGGED_SECTIONS = ("open_loop", "schedulers", "world", "surprise", "braking", "curve_speed", "decisions")
 OFFSETS = (-6.0, -4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0, 6.0)
+SAFE_PDMS = 0.8  # a counterfactual at least this good by the scorer is safe (unsafe: NC or DAC 0)
+WORLD_ROWS = ("model", "copy_last", "vq_round_trip")  # the imagined frames and their two yardsticks
 
 
 def constant_velocity(rec, steps: int = 40, dt: float = 0.1) -> np.ndarray:
@@ -144,12 +150,22 @@ def scheduler_table(engine, data) -> list[dict]:
 
 # ----------------------------------------------------------------------------- world model, surprise
 def world_model(engine, data, out_dir: Path, n_strip: int = 3) -> dict:
+    """Imagined futures under the log's own actions against the frames the camera saw: token
+    accuracy, PSNR, and per horizon the cars in them (``world_metrics``) beside the last context
+    frame repeated and the real future through the tokenizer and back."""
+    cfg = engine.cfg
     acc, psnr = [], []
     strips = []
+    pairs: dict[str, list[list]] = {k: [[] for _ in range(cfg.n_future_frames)] for k in WORLD_ROWS}
     for i, (ep, rec) in enumerate(data):
-        real = resized(ep.frames[rec.future_frames], engine.cfg)
+        real = resized(ep.frames[rec.future_frames], cfg)
+        last = resized(ep.frames[rec.context_frames[-1:]], cfg)[0]
         (r,) = engine.imagine([to_scene(ep, rec)], [Actions(trajectory=rec.future)], EditOptions(rounds=2))
         real_tokens = engine.encode_frames(real)
+        round_trip = engine.decode_frames(real_tokens)
+        for h in range(cfg.n_future_frames):
+            for k, frame in zip(WORLD_ROWS, (r.frames[h], last, round_trip[h]), strict=True):
+                pairs[k][h].append((real[h], frame))
         acc.append(float((r.future_tokens == real_tokens).mean()))
         mse = ((r.frames.astype(float) - real.astype(float)) ** 2).mean()
         psnr.append(float(10 * np.log10(255.0**2 / max(mse, 1e-6))))
@@ -159,11 +175,25 @@ def world_model(engine, data, out_dir: Path, n_strip: int = 3) -> dict:
         from PIL import Image
 
         Image.fromarray(np.concatenate(strips, 0)).save(out_dir / "imagined_vs_real.png")
-    return {"token_accuracy": float(np.mean(acc)), "psnr_db": float(np.mean(psnr)), "scenes": len(data)}
+    objects = [
+        {"horizon_s": (h + 1) * cfg.future_frame_interval_s, **{k: frame_metrics(pairs[k][h], cfg) for k in WORLD_ROWS}}
+        for h in range(cfg.n_future_frames)
+    ]
+    return {
+        "token_accuracy": float(np.mean(acc)),
+        "psnr_db": float(np.mean(psnr)),
+        "scenes": len(data),
+        "objects": objects,
+    }
 
 
 def surprise_sweep(engine, data) -> dict:
+    """Lateral counterfactual sweeps of the scenes: surprise against PDMS (Spearman), and as a
+    score of unsafe (no collision or drivable area 0) against safe (PDMS at least ``SAFE_PDMS``)
+    counterfactuals by the scorer against the true future: AUROC pooled and per scenario, beside
+    the plain distance of the counterfactual from the factual path."""
     s_all, p_all, per_scene = [], [], []
+    judged: list[tuple[str, float, float, bool]] = []  # scenario, surprise, distance, unsafe
     tok = engine.tokenizer
     for ep, rec in data:
         (r,) = engine.surprise(
@@ -175,9 +205,14 @@ def surprise_sweep(engine, data) -> dict:
         scene = ScoringScene.from_record(rec)
         shifted = np.stack([tok.shift_laterally(rec.future, o) for o in OFFSETS])
         shifted[..., 2] = rec.future[None, :, 2]
-        pdms = score(shifted, scene)["pdms"]
+        sub = score(shifted, scene)
+        pdms = sub["pdms"]
         s_all += list(r.overall)
         p_all += list(pdms)
+        unsafe = (sub["nc"] == 0) | (sub["dac"] == 0)
+        distance = np.linalg.norm(shifted[..., :2] - rec.future[None, :, :2], axis=-1).mean(-1)
+        for k in np.flatnonzero(unsafe | (pdms >= SAFE_PDMS)):
+            judged.append((ep.meta["scenario"], float(r.overall[k]), float(distance[k]), bool(unsafe[k])))
         if np.ptp(pdms) > 0 and np.ptp(r.overall) > 0:
             per_scene.append(spearmanr(r.overall, pdms).statistic)
     pooled = spearmanr(s_all, p_all).statistic
@@ -188,7 +223,19 @@ def surprise_sweep(engine, data) -> dict:
         "offsets_m": list(OFFSETS),
         "surprise_when_pdms0": float(np.mean([s for s, p in zip(s_all, p_all, strict=True) if p == 0] or [np.nan])),
         "surprise_when_pdms1": float(np.mean([s for s, p in zip(s_all, p_all, strict=True) if p == 1] or [np.nan])),
+        "unsafe_vs_safe": unsafe_vs_safe(judged),
     }
+
+
+def unsafe_vs_safe(judged: list[tuple[str, float, float, bool]]) -> dict:
+    """AUROC of surprise and of the distance baseline, unsafe against safe: pooled and per scenario."""
+
+    def rows(items) -> dict:
+        _, s, d, u = zip(*items, strict=True) if items else ((), (), (), ())
+        return {"unsafe": int(sum(u)), "safe": len(u) - int(sum(u)), "surprise": auroc(s, u), "distance": auroc(d, u)}
+
+    by = sorted({j[0] for j in judged})
+    return {**rows(judged), "by_scenario": {sc: rows([j for j in judged if j[0] == sc]) for sc in by}}
 
 
 def loss_plot(run: Path, out_dir: Path) -> None:

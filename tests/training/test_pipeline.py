@@ -87,7 +87,7 @@ def test_pipeline_end_to_end(tmp_path, engine, monkeypatch):
     # the evaluation's command on the test split (one merge episode, seed 0), the closed loop
     # screened with one policy: every scenario driven once at that seed
     ev = tmp_path / "eval"
-    skip = ["--skip", "schedulers", "world", "surprise", "lane_response", "--policies", "constant_velocity"]
+    skip = ["--skip", "schedulers", "lane_response", "--policies", "constant_velocity"]
     skip += ["--closed-loop-seeds", "1"]
     evaluate.main(["--checkpoint", str(out), "--logs", str(logs), "--run", str(run), "--out", str(ev), *skip])
     report = json.loads((ev / "report.json").read_text())
@@ -96,6 +96,11 @@ def test_pipeline_end_to_end(tmp_path, engine, monkeypatch):
     assert list(report["closed_loop"]) == ["constant_velocity"]
     assert report["braking"]["braking_scenes"] >= 2  # the merge episode brakes twice
     assert -1.0 < report["braking"]["correlation"] <= 1.0
+    objects = report["world_model"]["objects"]  # per horizon, the model beside its two yardsticks
+    assert [o["horizon_s"] for o in objects] == [2.0, 4.0]  # the test preset: 2 future frames, 2 s apart
+    assert all(o[k]["frames"] == report["world_model"]["scenes"] for o in objects for k in evaluate.WORLD_ROWS)
+    judged = report["surprise"]["unsafe_vs_safe"]
+    assert judged["unsafe"] + judged["safe"] > 0 and set(judged["by_scenario"]) <= set(sim_env.SCENARIOS)
 
     # the braking response of plans that are the log's own future: slope 1, no distance error
     def oracle(engine, recs, options):
