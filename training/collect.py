@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .configs import CollectConfig, add_flags, from_flags
 from .log_format import DT, FRAME_EVERY, SPLITS, split_of
 from .sim.env import SCENARIOS, make_env
 from .sim.expert import car_ahead, install_expert, lead_brakes, perturbations, push
@@ -119,22 +120,8 @@ def _job(args: tuple[str, int, str, dict]) -> tuple[str, int, int]:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="data/logs")
-    ap.add_argument("--episodes", type=int, default=40, help="episodes per scenario")
-    ap.add_argument("--first-seed", type=int, default=0)
-    ap.add_argument("--split", choices=SPLITS, default=None, help="only the seeds of this split among them")
-    ap.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
-    ap.add_argument("--perturb", action="store_true", help="push the expert off now and then (recovery data)")
-    ap.add_argument("--push-scale", type=float, default=1.0, help="with --perturb: push magnitudes times this")
-    ap.add_argument("--lead-brake", action="store_true", help="make the car ahead brake now and then")
-    ap.add_argument(
-        "--headway", type=float, nargs=2, metavar=("LO", "HI"), help="the expert's time gap (s), per episode"
-    )
-    ap.add_argument(
-        "--speed-range", type=float, nargs=2, metavar=("LO", "HI"), help="the expert's speed (m/s), per episode"
-    )
-    ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
-    args = ap.parse_args(argv)
+    add_flags(ap, CollectConfig, {"split": list(SPLITS), "scenarios": sorted(SCENARIOS)})
+    args = from_flags(CollectConfig, ap.parse_args(argv))
     from tqdm import tqdm
 
     options = {
@@ -145,9 +132,12 @@ def main(argv: list[str] | None = None) -> None:
         "speed_range": args.speed_range,
     }
     seeds = [s for s in range(args.first_seed, args.first_seed + args.episodes) if args.split in (None, split_of(s))]
-    jobs = [(sc, seed, args.out, options) for seed in seeds for sc in args.scenarios]
+    jobs = [(sc, seed, args.out, options) for seed in seeds for sc in args.scenarios or sorted(SCENARIOS)]
     steps = 0
-    with mp.get_context("spawn").Pool(args.workers) as pool, tqdm(total=len(jobs), desc="episodes") as bar:
+    with (
+        mp.get_context("spawn").Pool(args.workers or os.cpu_count() or 1) as pool,
+        tqdm(total=len(jobs), desc="episodes") as bar,
+    ):
         for scenario, seed, n in pool.imap_unordered(_job, jobs):
             steps += max(n, 0)
             bar.set_postfix_str(f"{scenario}-{seed} {'exists' if n < 0 else f'{n} steps'}")

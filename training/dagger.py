@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from .common import load_worker_engine
+from .configs import DaggerConfig, add_flags, from_flags
 from .log_format import DT, SPLITS, split_of, split_seeds
 from .sim.driver import drive, warmup_steps
 from .sim.env import SCENARIOS
@@ -95,36 +96,20 @@ def _job(args: tuple[str, int, str, float, float, bool, bool]) -> tuple[str, int
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True, help="the model that drives")
-    ap.add_argument("--out", default="data/dagger")
-    ap.add_argument("--episodes", type=int, default=30, help="seeds of the split per scenario")
-    ap.add_argument("--split", default="train", choices=SPLITS, help="whose seeds it drives (val: to measure on)")
-    ap.add_argument("--first-seed", type=int, default=0)
-    ap.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
-    ap.add_argument("--seconds", type=float, default=20.0, help="of driving per episode (at most the scenario's)")
-    ap.add_argument("--fork-every", type=float, default=1.0, help="seconds between the expert's forks")
-    ap.add_argument(
-        "--fork-off-road", action="store_true", help="fork also where the car is off the road (default: on it only)"
-    )
-    ap.add_argument(
-        "--keep-lane",
-        action="store_true",
-        help="the forks' expert keeps the lane nearest the car (no MOBIL lane change): labels that bring "
-        "the car back to its lane's centre and heading rather than into the next lane",
-    )
-    ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
-    args = ap.parse_args(argv)
+    add_flags(ap, DaggerConfig, {"split": list(SPLITS), "scenarios": sorted(SCENARIOS)})
+    args = from_flags(DaggerConfig, ap.parse_args(argv))
     from tqdm import tqdm
 
     jobs = [
         (sc, seed, args.out, args.seconds, args.fork_every, args.fork_off_road, not args.keep_lane)
         for seed in split_seeds(args.split, args.episodes, args.first_seed)
-        for sc in args.scenarios
+        for sc in args.scenarios or sorted(SCENARIOS)
     ]
-    threads = max(1, (os.cpu_count() or 2) // args.workers)
+    workers = args.workers or os.cpu_count() or 1
+    threads = max(1, (os.cpu_count() or 2) // workers)
     outcomes = []
     with (
-        mp.get_context("spawn").Pool(args.workers, _init_worker, (args.checkpoint, threads)) as pool,
+        mp.get_context("spawn").Pool(workers, _init_worker, (args.checkpoint, threads)) as pool,
         tqdm(total=len(jobs), desc="episodes") as bar,
     ):
         for scenario, seed, outcome in pool.imap_unordered(_job, jobs):

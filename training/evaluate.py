@@ -44,6 +44,7 @@ from scipy.stats import spearmanr
 from model_core import Actions, EditOptions, LateralShift, PlanOptions, load_checkpoint
 
 from .closed_loop import closed_loop
+from .configs import EvaluateConfig, add_flags, from_flags
 from .eval_scenes import plan_all, test_scenes, to_scene
 from .log_format import split_seeds
 from .probes import braking_response, curve_speed_response, decision_following, lane_response
@@ -262,31 +263,9 @@ def loss_plot(run: Path, out_dir: Path) -> None:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", default="checkpoints/default")
-    ap.add_argument("--logs", default="data/logs")
-    ap.add_argument("--run", default="runs/default")
-    ap.add_argument("--out", default="runs/default/eval")
-    ap.add_argument("--every", type=int, default=4, help="take every k-th frame of each test episode as a scene")
-    ap.add_argument("--limit", type=int, default=400)
-    ap.add_argument("--closed-loop-seeds", type=int, default=4, help="episodes per scenario")
-    ap.add_argument(
-        "--split", default="test", choices=["val", "test"], help="scenes and closed-loop seeds (val: to choose)"
-    )
-    ap.add_argument(
-        "--skip",
-        nargs="*",
-        default=[],
-        choices=SECTIONS,
-    )
-    ap.add_argument(
-        "--policies",
-        nargs="+",
-        default=list(POLICIES),
-        choices=POLICIES,
-        help="the closed loop's (model alone: to screen)",
-    )
-    ap.add_argument("--workers", type=int, default=1, help="processes for the closed loop's episodes")
-    args = ap.parse_args(argv)
+    choices = {"split": ["val", "test"], "skip": list(SECTIONS), "policies": list(POLICIES)}
+    add_flags(ap, EvaluateConfig, choices)
+    args = from_flags(EvaluateConfig, ap.parse_args(argv))
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(0)
@@ -329,7 +308,7 @@ def main(argv=None) -> None:
         print("decision following:", report["decisions"])
     if "closed_loop" not in args.skip:
         report["closed_loop"] = closed_loop(
-            engine, args.closed_loop_seeds, args.split, args.policies, args.checkpoint, args.workers
+            engine, args.closed_loop_seeds, args.split, args.policies or list(POLICIES), args.checkpoint, args.workers
         )
         cols = ["episodes", "collision_rate", "offroad_rate", "failure_rate", "progress_m", "mean_speed"]
         _print_rows("closed loop", [{"policy": k, **v} for k, v in report["closed_loop"].items()], ["policy", *cols])

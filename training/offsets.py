@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .configs import OffsetsConfig, add_flags, from_flags
 from .log_format import DT, split_of, split_seeds
 from .sim.env import SCENARIOS, make_env
 from .sim.expert import install_expert
@@ -94,25 +95,20 @@ def _job(args: tuple[str, int, str, float, float, float, float]) -> tuple[str, i
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="data/offsets")
-    ap.add_argument("--episodes", type=int, default=24, help="training seeds per scenario")
-    ap.add_argument("--first-seed", type=int, default=400)
-    ap.add_argument("--scenarios", nargs="*", default=sorted(SCENARIOS))
-    ap.add_argument("--seconds", type=float, default=20.0, help="of each episode (at most the scenario's)")
-    ap.add_argument("--every", type=float, default=1.0, help="seconds between the copies (a multiple of 0.5)")
-    ap.add_argument("--max-lateral", type=float, default=1.5, help="m off the lane's centre, at most")
-    ap.add_argument("--max-heading", type=float, default=0.05, help="rad off the lane's direction, at most")
-    ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
-    args = ap.parse_args(argv)
+    add_flags(ap, OffsetsConfig, {"scenarios": sorted(SCENARIOS)})
+    args = from_flags(OffsetsConfig, ap.parse_args(argv))
     from tqdm import tqdm
 
     jobs = [
         (sc, seed, args.out, args.seconds, args.every, args.max_lateral, args.max_heading)
         for seed in split_seeds("train", args.episodes, args.first_seed)
-        for sc in args.scenarios
+        for sc in args.scenarios or sorted(SCENARIOS)
     ]
     total = 0
-    with mp.get_context("spawn").Pool(args.workers) as pool, tqdm(total=len(jobs), desc="episodes") as bar:
+    with (
+        mp.get_context("spawn").Pool(args.workers or os.cpu_count() or 1) as pool,
+        tqdm(total=len(jobs), desc="episodes") as bar,
+    ):
         for scenario, seed, n in pool.imap_unordered(_job, jobs):
             total += max(n, 0)
             bar.set_postfix_str(f"{scenario}-{seed} " + (f"{n} logs" if n >= 0 else "exists"))

@@ -24,6 +24,7 @@ from model_core.config import PATH_SETS
 from model_core.decisions import DecisionVocabulary
 
 from .closed_loop import closed_summary
+from .configs import OracleConfig, add_flags, from_flags
 from .log_format import SPLITS, split_seeds
 from .sim.driver import OraclePlans, drive
 from .sim.env import SCENARIOS
@@ -96,15 +97,8 @@ def table(report: dict) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--split", default="val", choices=SPLITS)
-    ap.add_argument("--seeds", type=int, default=20, help="episodes per scenario")
-    ap.add_argument("--vocabulary", default="arcs-15m", help=f"one of {sorted(PATH_SETS)} or a JSON file")
-    ap.add_argument("--by", default="rank", choices=("rank", "pdms"), help="the scorer's ranking")
-    ap.add_argument("--preset", default="tiny", help="the model config whose vocabulary size and camera apply")
-    ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--expert", action="store_true", help="the expert's own drive of the same episodes too")
-    ap.add_argument("--out", default=None, help="JSON report")
-    args = ap.parse_args(argv)
+    add_flags(ap, OracleConfig, {"split": list(SPLITS), "by": ["rank", "pdms"]})
+    args = from_flags(OracleConfig, ap.parse_args(argv))
     report = run(args.preset, args.vocabulary, args.by, args.split, args.seeds, args.workers, args.expert)
     print(f"oracle, {args.vocabulary} by {args.by}, {args.split} split, {args.seeds} seeds per scenario")
     print("(collisions / off-road, mean speed m/s)")

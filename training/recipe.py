@@ -8,14 +8,15 @@ experiment read the same file, so a variant is a file of its own, not a copy of 
     python -m training.recipe recipes/grpo.toml all            # GRPO, its evaluation, its card
     python -m training.recipe recipes/decision-head.toml all   # the default checkpoint
 
-Parts: ``data`` (``[[data]]``: a ``training.<module>`` command each), ``train`` (``[train]``: VQ-VAE,
-dataset over ``[train.sources]``, ``[[train.stages]]``), ``grpo`` (``[grpo]``: the states a model
-drives into, then ``training.grpo`` with ``[grpo.config]``, ``configs.GRPOConfig``'s fields),
-``outcomes`` (``[outcomes]``: ``[[outcomes.steps]]`` in order, each a ``states`` table
-(``configs.StatesConfig``) or a ``fit`` table (``configs.FitConfig``)), ``oracle`` (its validation
-report, beside the model in the card), ``evaluate`` (one table, or several each with its ``out``),
-``card``. In the typed tables ``{run}`` and ``{init}`` stand for the run directory and the
-post-training's initial checkpoint; a key that is not a field of its dataclass is an error.
+Parts, each table typed by its command's settings (``training.configs``): ``data`` (``[[data]]``:
+``module = "collect"`` or ``"offsets"`` and that command's settings), ``train`` (``[train]``: the
+VQ-VAE's settings, the dataset over ``[train.sources]``, ``[[train.stages]]``), ``grpo``
+(``[grpo]``: ``[grpo.drive]`` the states the initial model drives into, ``training.dagger``'s
+settings; ``[grpo.config]`` GRPO's), ``outcomes`` (``[outcomes]``: ``[[outcomes.steps]]`` in order,
+each a ``states`` or a ``fit`` table), ``oracle`` (its validation report, beside the model in the
+card), ``evaluate`` (one table, or several, each with its ``out``), ``card``. In the tables
+``{run}`` and ``{init}`` stand for the run directory and the post-training's initial checkpoint; a
+key that is not a setting of its command is an error naming it.
 """
 
 from __future__ import annotations
@@ -27,7 +28,20 @@ import sys
 import tomllib
 from pathlib import Path
 
-from .configs import FitConfig, GRPOConfig, StatesConfig, recipe_flags
+from .configs import (
+    CollectConfig,
+    DaggerConfig,
+    EvaluateConfig,
+    FitConfig,
+    GRPOConfig,
+    OffsetsConfig,
+    OracleConfig,
+    StatesConfig,
+    VQConfig,
+    recipe_flags,
+)
+
+DATA = {"collect": CollectConfig, "offsets": OffsetsConfig}  # the commands a [[data]] entry may run
 
 PARTS = ("data", "train", "grpo", "outcomes", "oracle", "evaluate", "card")
 # the Makefile's target for each recipe the default checkpoint is made by, in the order they run
@@ -67,7 +81,7 @@ def train_commands(t: dict, run: str) -> list[str]:
     sources = t["sources"]
     steps = [str(s) for s in t["steps"]]
     out = [
-        _module("vq", [*t["vq"][:2], "--run", run, *t["vq"][2:]]),
+        _module("vq", [*_typed(VQConfig, t["vq"], "[train] vq", run, None, fixed=("run",)), "--run", run]),
         _module("dataset", ["--logs", *sources.values(), "--run", run]),
     ]
     for st in t["stages"]:
@@ -100,7 +114,10 @@ def init_of(recipe: dict) -> str | None:
     return None
 
 
-def _typed(cls, table: dict, where: str, run: str, init: str | None) -> list[str]:
+def _typed(cls, table: dict, where: str, run: str, init: str | None, fixed: tuple[str, ...] = ()) -> list[str]:
+    """A typed table's flags, ``{run}`` and ``{init}`` filled in; ``fixed``: keys the recipe sets itself."""
+    if given := [k for k in fixed if k in table]:
+        raise ValueError(f"{where}: {', '.join(given)} is set by the recipe")
     fill = lambda v: v.format(run=run, init=init) if isinstance(v, str) else v  # noqa: E731
     filled = {k: [fill(x) for x in v] if isinstance(v, list) else fill(v) for k, v in table.items()}
     return recipe_flags(cls, filled, where)
@@ -130,19 +147,25 @@ def commands(recipe: dict, parts: list[str], run: str | None = None, path: str |
         if part not in recipe and part != "card":
             raise ValueError(f"the recipe has no [{part}]")
         if part == "data":
-            out += [_module(d["module"], d["args"]) for d in recipe["data"]]
+            for i, d in enumerate(recipe["data"]):
+                settings = {k: v for k, v in d.items() if k != "module"}
+                if d.get("module") not in DATA:
+                    raise ValueError(f"[[data]] {i + 1}: module must be one of {sorted(DATA)}")
+                out.append(_module(d["module"], _typed(DATA[d["module"]], settings, f"[[data]] {i + 1}", run, init)))
         elif part == "train":
             out += train_commands(recipe["train"], run)
         elif part == "outcomes":
             out += outcomes_commands(recipe["outcomes"], run)
         elif part == "oracle":
-            out.append(_module("oracle", [*recipe["oracle"]["args"], "--out", f"{run}/oracle.json"]))
+            flags = _typed(OracleConfig, recipe["oracle"], "[oracle]", run, init, fixed=("out",))
+            out.append(_module("oracle", [*flags, "--out", f"{run}/oracle.json"]))
         elif part == "evaluate":
             evs = recipe["evaluate"]
-            for ev in evs if isinstance(evs, list) else [evs]:
-                own = ["--run", run] if "train" in recipe else []  # the run's scenes and curves
-                dest = f"{run}/{ev.get('out', 'eval')}"
-                out.append(_module("evaluate", ["--checkpoint", f"{run}/checkpoint", *ev["args"], *own, "--out", dest]))
+            for i, ev in enumerate(evs if isinstance(evs, list) else [evs]):
+                ev = {"checkpoint": "{run}/checkpoint", "out": "{run}/eval", **ev}
+                if "train" in recipe:  # the run's loss curves
+                    ev["run"] = "{run}"
+                out.append(_module("evaluate", _typed(EvaluateConfig, ev, f"[evaluate] {i + 1}", run, init)))
         elif part == "card":
             card = recipe.get("card", {})
             dest = card.get("out", "checkpoints/default")
@@ -159,10 +182,11 @@ def commands(recipe: dict, parts: list[str], run: str | None = None, path: str |
             out.append(_module("card", args))
         else:  # grpo
             g = recipe["grpo"]
-            unknown = set(g) - {"init", "states", "states_args", "config"}
+            unknown = set(g) - {"init", "states", "drive", "config"}
             if unknown:
                 raise ValueError(f"[grpo]: unknown keys {sorted(unknown)}")
-            out.append(_module("dagger", ["--checkpoint", g["init"], "--out", g["states"], *g["states_args"]]))
+            drive = _typed(DaggerConfig, g.get("drive", {}), "[grpo.drive]", run, init, fixed=("checkpoint", "out"))
+            out.append(_module("dagger", ["--checkpoint", g["init"], "--out", g["states"], *drive]))
             config = _typed(GRPOConfig, g.get("config", {}), "[grpo.config]", run, init)
             out.append(
                 _module(

@@ -24,6 +24,7 @@ from model_core.model import init_parameters
 from model_core.vision import VQVAE
 
 from .common import RunLog, cosine_lr, load_state, save_state, seed_everything
+from .configs import VQConfig, add_flags, from_flags
 from .log_format import Episode, episodes
 
 FOREGROUND_WEIGHT = 20.0
@@ -112,13 +113,8 @@ def restart_dead_codes(vq: VQVAE, x: torch.Tensor) -> int:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--logs", default="data/logs")
-    ap.add_argument("--run", default="runs/default")
-    ap.add_argument("--preset", default="tiny")
-    ap.add_argument("--steps", type=int, default=1500)
-    ap.add_argument("--batch", type=int, default=24)
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args(argv)
+    add_flags(ap, VQConfig)
+    args = from_flags(VQConfig, ap.parse_args(argv))
     run = Path(args.run)
     run.mkdir(parents=True, exist_ok=True)
     cfg = ModelConfig.from_name(args.preset)

@@ -55,11 +55,13 @@ def test_every_recipe_command_is_one_its_module_takes(capsys):
 def test_a_recipes_typed_table_is_the_commands_own_settings():
     """A table's keys are its dataclass's fields, of their types, else an error naming the key and
     where it is; the flags it makes, parsed by the command's own parser, give back the same values
-    (bools both ways, lists as several values), and the keys not given keep the code's defaults."""
+    (bools both ways, lists as several values), and the keys not given keep the code's defaults;
+    a flag's help is its field's comment."""
     table = {"checkpoint": "ck", "episodes": 3, "scenarios": ["merge", "racetrack"], "beta": 1}
     flags = recipe_flags(StatesConfig, table, "here")
     ap = argparse.ArgumentParser()
     add_flags(ap, StatesConfig)
+    assert "seeds of the split per scenario (default: 10)" in " ".join(ap.format_help().split())  # its comment
     got = from_flags(StatesConfig, ap.parse_args(flags))
     assert got == StatesConfig(checkpoint="ck", episodes=3, scenarios=["merge", "racetrack"], beta=1.0)
     fit = recipe_flags(FitConfig, {"init": "a", "out": "b", "path_head": False, "tower": True}, "here")
@@ -77,6 +79,12 @@ def test_a_recipes_typed_table_is_the_commands_own_settings():
         recipe_flags(GRPOConfig, {"expert": 1}, "here")
     with pytest.raises(ValueError, match="states must be a list"):
         recipe_flags(FitConfig, {"states": "data/outcomes"}, "here")
+    with pytest.raises(ValueError, match=r"\[\[data\]\] 1: unknown setting 'episode'"):
+        recipe.commands({"data": [{"module": "collect", "episode": 3}]}, ["data"])
+    with pytest.raises(ValueError, match="headway must hold 2 values"):
+        recipe.commands({"data": [{"module": "collect", "headway": [0.5]}]}, ["data"])
+    with pytest.raises(ValueError, match="out is set by the recipe"):
+        recipe.commands({"oracle": {"out": "x.json"}}, ["oracle"])
 
 
 def test_the_decision_head_recipe_runs_its_steps_in_order():
