@@ -70,6 +70,7 @@ def post_trained_card(run: Path, base: Path, commands: list[str], made_by: dict)
 # the evaluation's sections that describe the policy's plans (a new decision head changes them);
 # the world model's (imagined frames, surprise) depend on the backbone alone
 POLICY_SECTIONS = ("open_loop", "schedulers", "lane_response", "braking", "curve_speed", "decisions")
+WORLD_SECTIONS = ("world_model", "surprise")
 
 
 def decision_head_card(run: Path, base: Path, commands: list[str], made_by: dict, oracle: list[Path]) -> dict:
@@ -79,15 +80,17 @@ def decision_head_card(run: Path, base: Path, commands: list[str], made_by: dict
     base's other policies on the same episodes, the model's validation closed loop
     (``run/eval-val``) beside the oracle's reports (``training.oracle``). The base's figures of
     the policy's plans, which the new head changes, are left out; the world model's stay (its
-    weights are the base's)."""
+    weights are the base's), or come from ``run/eval-test`` where it measured them."""
     base_card = read_config(base)[1]["card"]
     own = read_config(run / "checkpoint")[1]["card"]
-    test = card_evaluation(json.loads((run / "eval-test" / "report.json").read_text()))["closed_loop"]["model"]
+    test_report = card_evaluation(json.loads((run / "eval-test" / "report.json").read_text()))
+    test = test_report["closed_loop"]["model"]
     val = card_evaluation(json.loads((run / "eval-val" / "report.json").read_text()))["closed_loop"]["model"]
     closed = dict(base_card["evaluation"]["closed_loop"])
     if closed["model"]["seeds"] != test["seeds"]:
         raise SystemExit(f"{run / 'eval-test'}: not the base card's closed-loop seeds {closed['model']['seeds']}")
     evaluation = {k: v for k, v in base_card["evaluation"].items() if k not in POLICY_SECTIONS}
+    evaluation.update({k: test_report[k] for k in WORLD_SECTIONS if k in test_report})
     evaluation["closed_loop"] = {**closed, "model": test}
     beside = {"model": val}
     for path in oracle:

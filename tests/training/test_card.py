@@ -138,3 +138,63 @@ def test_a_post_trained_checkpoint_gets_its_initial_models_card_and_its_own_figu
     assert card["recipes"][-1]["recipe"] == "recipes/grpo.toml" and card["recipes"][-1]["make"] == "make grpo"
     text = (out / "MODEL_CARD.md").read_text()
     assert "Post-training: GRPO" in text and "| `make grpo` | `recipes/grpo.toml` |" in text
+
+
+def test_a_decision_head_card_keeps_the_bases_world_model_unless_the_run_measured_it(tmp_path):
+    """card --decision-head: the base's card (data, commands and recipes first) with the fit's
+    report; the policy's sections the new head changes are dropped, the test closed loop is the
+    run's beside the base's other policies on the same seeds, the validation closed loop beside
+    the oracle; the world model's figures are the run's where its test evaluation has them.
+    Seeds that differ from the base's are refused."""
+    import json
+
+    import pytest
+
+    from model_core import ModelConfig, build_model, load_checkpoint, save_checkpoint
+    from training import card as card_module
+
+    row = {"episodes": 2, "collision_rate": 0.5, "offroad_rate": 0.0, "failure_rate": 0.5, "mean_speed": 10.0}
+    row |= {"seeds": [0], "by_scenario": {"merge": {"collision_rate": 0.5, "offroad_rate": 0.0, "mean_speed": 10.0}}}
+    world = {"token_accuracy": 0.2, "psnr_db": 20.0, "scenes": 4}
+    base_card = {
+        "name": "base",
+        "data": "logs; split by seed",
+        "commands": ["python -m a"],
+        "recipes": [{"recipe": "recipes/default.toml", "make": "make data train evaluate", "description": "d"}],
+        "evaluation": {
+            "open_loop": {"model": {}},
+            "world_model": world,
+            "closed_loop": {"model": row, "expert": {**row, "collision_rate": 0.0}},
+        },
+    }
+    model = build_model(ModelConfig.from_name("test"), seed=0)
+    save_checkpoint(model, tmp_path / "base", card=base_card)
+    run = tmp_path / "run"
+    fit = {"paths": "arcs-8m", "train": {"states": 9}, "val": {"agreement": 0.7, "informative": 5}}
+    save_checkpoint(model, run / "checkpoint", card={"name": "fitted", "decision_head": fit})
+    better = {**row, "collision_rate": 0.0, "failure_rate": 0.0}
+    measured = {**world, "token_accuracy": 0.3, "objects": []}
+    for name, report in (
+        ("eval-test", {"closed_loop": {"model": better}, "world_model": measured}),
+        ("eval-val", {"closed_loop": {"model": {**better, "seeds": [1]}}}),
+    ):
+        (run / name).mkdir()
+        (run / name / "report.json").write_text(json.dumps(report))
+    oracle = tmp_path / "oracle.json"
+    oracle.write_text(json.dumps({"seeds": [1], "vocabulary": "arcs-8m", "oracle": {**better, "seeds": [1]}}))
+    recipe = str(card_module.ROOT / "recipes" / "decision-head.toml")
+    args = ["--decision-head", str(run), "--base", str(tmp_path / "base"), "--oracle", str(oracle), "--recipe", recipe]
+    card_module.main([*args, "--out", str(tmp_path / "default")])
+    card = load_checkpoint(tmp_path / "default").card
+    assert card["name"] == "fitted" and card["decision_head"]["init"] == str(tmp_path / "base")
+    assert "open_loop" not in card["evaluation"] and card["evaluation"]["world_model"] == measured
+    assert card["evaluation"]["closed_loop"] == {
+        "model": better,
+        "expert": base_card["evaluation"]["closed_loop"]["expert"],
+    }
+    assert list(card["validation_closed_loop"]) == ["model", "oracle, arcs-8m"]
+    assert card["commands"][0] == "python -m a" and card["commands"][-1].startswith("python -m training.card")
+    assert [r["make"] for r in card["recipes"]] == ["make data train evaluate", "make default"]
+    (run / "eval-test" / "report.json").write_text(json.dumps({"closed_loop": {"model": {**better, "seeds": [5]}}}))
+    with pytest.raises(SystemExit, match="closed-loop seeds"):
+        card_module.main([*args, "--out", str(tmp_path / "again")])
