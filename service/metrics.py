@@ -1,8 +1,12 @@
-"""Prometheus metrics, labelled by route template (never by raw path)."""
+"""Prometheus metrics, labelled by route template (never by raw path). No ``*_created`` series: the
+same names whichever process serves them (Ray turns them off in its processes when it is
+imported, so a single-process server and the Ray ingress would otherwise differ)."""
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, disable_created_metrics
+
+disable_created_metrics()
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.25, 0.5, 0.75, 1.0, 2.5, 5.0, 10.0, 30.0)
 
