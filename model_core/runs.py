@@ -19,7 +19,7 @@ from .transformer import KVCache
 
 class ModelRuns:
     def __init__(self, spec: ModelSpec, model: DiscreteWAM) -> None:
-        self.spec, self.model = spec, model.eval()
+        self.model = model.eval()
         self.cfg, self.tokenizer, self.decisions = spec.cfg, spec.tokenizer, spec.decisions
         self.policy_layout = policy_layout(self.cfg)
         self.policy_ar_layout = policy_layout(self.cfg, causal_actions=True)
@@ -86,7 +86,7 @@ class ModelRuns:
         to_encode: list[tuple[int, Tensor]] = []
         ego, nav, vel = [], [], []
         for i, s in enumerate(scenes):
-            c = checked_scene(self.spec, f"scenes[{i}]", s)
+            c = checked_scene(self, f"scenes[{i}]", s)
             tokens.append(None if c.frame_tokens is None else c.frame_tokens.reshape(-1))
             if c.frames is not None:
                 to_encode.append((i, c.frames))

@@ -72,13 +72,12 @@ class ModelSpec:
             self, where, actions, torch.tensor(pair(scene.velocity, "scene.velocity"), dtype=torch.float64)
         )
 
-    def check_plan_options(self, o: PlanOptions, where: str = "options") -> CheckedPlanOptions:
-        """Validate planning options for this model; raises InputError naming the field. The
-        checked options carry their scheduler, built once; a call given them checks them no more."""
-        return checked_options(where, o, self.cfg)
-
-    def check_edit_options(self, o: EditOptions, where: str = "options") -> CheckedEditOptions:
-        """Validate ``imagine``'s and ``surprise``'s editing options, as ``check_plan_options``."""
+    def check_options(
+        self, o: PlanOptions | EditOptions, where: str = "options"
+    ) -> CheckedPlanOptions | CheckedEditOptions:
+        """Validate a plan's options or imagine's and surprise's editing options for this model;
+        raises InputError naming the field. The checked options carry their scheduler, built once;
+        a call given them checks them no more."""
         return checked_options(where, o, self.cfg)
 
     def describe(self) -> dict:

@@ -94,10 +94,10 @@ def _rect(rows: list[list[float]]) -> np.ndarray:
 
 
 def checked_edit_options(o: EditIn, field: str, engine: ModelSpec) -> EditOptions:
-    """The editing options of ``imagine`` and ``surprise``, checked as ``checked_plan_options``."""
+    """The editing options of ``imagine`` and ``surprise``, checked as ``plan.checked_plan_options``."""
     opts = EditOptions(scheduler=o.scheduler, scheduler_params=dict(o.scheduler_params), rounds=o.rounds, seed=o.seed)
     try:
-        return engine.check_edit_options(opts)
+        return engine.check_options(opts)
     except InputError as e:
         raise rebase(e, "options", field) from None
 

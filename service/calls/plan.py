@@ -174,7 +174,7 @@ def checked_plan_options(o: PlanOptionsIn, include: PlanInclude, field: str, eng
     """``plan_options`` plus the model's checks (scheduler and its parameters, decision index,
     top-D), errors naming the request's field; the scheduler built once, here."""
     try:
-        return engine.check_plan_options(plan_options(o, include))
+        return engine.check_options(plan_options(o, include))
     except InputError as e:
         raise rebase(e, "options", field) from None
 

@@ -253,4 +253,4 @@ def test_a_checkpoints_spec_reads_no_weights_and_checks_as_the_engine(tmp_path, 
         assert errors[0] == errors[1], errors
     for checker in (spec, engine):
         with pytest.raises(InputError, match="decision index"):
-            checker.check_plan_options(PlanOptions(decision=cfg.n_decisions))
+            checker.check_options(PlanOptions(decision=cfg.n_decisions))
