@@ -204,6 +204,17 @@ def informative(R: np.ndarray) -> np.ndarray:
     return (R.max(1) - R.min(1)) > MIN_SPREAD
 
 
+def scenario_of(state: State) -> str:
+    """The scenario a recorded state was driven in (its name: ``<scenario>-<seed:05d>@<replan>``)."""
+    return state.name.split("@")[0].rsplit("-", 1)[0]
+
+
+def agreement_by_scenario(logits: Tensor, R: np.ndarray, states: list[State]) -> dict[str, float]:
+    """``agreement`` over each scenario's states (rows of ``logits`` and ``R``, in ``states``' order)."""
+    names = np.array([scenario_of(s) for s in states])
+    return {sc: agreement(logits[names == sc], R[names == sc]) for sc in sorted(set(names))}
+
+
 def agreement(logits: Tensor, R: np.ndarray, tol: float = AGREEMENT_TOL) -> float:
     """The share of states whose argmax decision scores within ``tol`` of their best."""
     best = logits.argmax(-1).numpy()
@@ -329,6 +340,9 @@ def fit(args: FitConfig) -> None:
             "states": len(states),
             "informative": int(k.sum()),
             "agreement": agreement(logits[split][k], R[k]),
+            "agreement_by_scenario": agreement_by_scenario(
+                logits[split][k], R[k], [s for s, keep in zip(states, k, strict=True) if keep]
+            ),
             "mean_speed_change_mps2": float(
                 vocab.longitudinal_accels[logits[split].argmax(-1).numpy() % cfg.n_longitudinal].mean()
             ),

@@ -13,6 +13,7 @@ from model_core.decisions import DecisionVocabulary
 pytest.importorskip("highway_env")
 
 from training import outcomes  # noqa: E402
+from training.grpo.states import State  # noqa: E402
 
 
 def test_agreement_and_informative_states():
@@ -22,6 +23,9 @@ def test_agreement_and_informative_states():
     logits = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     assert outcomes.agreement(logits, R) == pytest.approx(2 / 3)  # 0.97 is within 0.05 of 1; 0 is not
     assert outcomes.informative(R).tolist() == [True, False, True]
+    named = [State(n, None, None, None) for n in ("highway-dense-01002@0", "merge-00001@3", "highway-dense-01002@7")]
+    assert [outcomes.scenario_of(s) for s in named] == ["highway-dense", "merge", "highway-dense"]
+    assert outcomes.agreement_by_scenario(logits, R, named) == {"highway-dense": 0.5, "merge": 1.0}
     p = outcomes.soft_targets(R, 0.02)
     assert torch.allclose(p.sum(-1), torch.ones(3)) and p[0].argmax() == 1 and torch.allclose(p[1], p[1].mean())
 
@@ -109,6 +113,7 @@ def test_fit_writes_a_checkpoint_with_the_head_the_paths_and_the_tube(recorded, 
         assert torch.equal(kept, was.to(torch.bfloat16).to(kept.dtype))
     report = fitted.card["decision_head"]
     assert report["train"]["states"] == 4 and 0 <= report["val"]["agreement"] <= 1
+    assert report["val"]["agreement_by_scenario"] == {"merge": report["val"]["agreement"]}
     assert report["train"]["agreement"] >= report["train"]["initial_agreement"]
     if extra != "--no-path-head":
         assert report["fitted"]["history"][0][0] == 0 and len(report["fitted"]["history"]) == 2
