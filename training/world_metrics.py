@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
+from scipy.stats import rankdata
 
 BLUE_OVER_RED = 60  # the other cars' body: blue minus red at least this
 GREEN_OVER = 100  # the ego's body: green minus red and minus blue at least this
@@ -114,8 +115,10 @@ def frame_metrics(pairs: list[tuple[np.ndarray, np.ndarray]], cfg) -> dict:
 def auroc(scores, unsafe) -> float | None:
     """P(score of an unsafe item > score of a safe one), ties half; None without both kinds."""
     s, u = np.asarray(scores, dtype=np.float64), np.asarray(unsafe, dtype=bool)
-    pos, neg = s[u], s[~u]
-    if not len(pos) or not len(neg):
+    n_pos, n_neg = int(u.sum()), int((~u).sum())
+    if not n_pos or not n_neg:
         return None
-    greater = (pos[:, None] > neg[None]).sum() + 0.5 * (pos[:, None] == neg[None]).sum()
-    return float(greater / (len(pos) * len(neg)))
+    # the U statistic from the ranks (ties get their mean rank, so count half): n log n, where the
+    # pairs themselves would take n_pos x n_neg memory
+    greater = rankdata(s)[u].sum() - n_pos * (n_pos + 1) / 2
+    return float(greater / (n_pos * n_neg))
