@@ -14,7 +14,7 @@ import typing
 from dataclasses import dataclass
 from typing import Any
 
-CONFIG_VERSION = 3
+CONFIG_VERSION = 4
 # Named path-primitive sets of the decision vocabulary (``decision_paths``), each the tightest
 # curvature of its quadratically spaced arcs (``decisions.arc_profiles``), 1/m: "arcs-15m" is the
 # first checkpoints'; "arcs-8m" reaches an 8 m radius, which the racetrack's 15 m curves need to
@@ -23,10 +23,11 @@ CONFIG_VERSION = 3
 PATH_SETS: dict[str, float] = {"arcs-15m": 1.0 / 15.0, "arcs-8m": 1.0 / 8.0}
 # the fields each format version added, with the value that reads an older checkpoint as it was
 # served: version 2 added the decision vocabulary's path set and the actions' tube around it,
-# version 3 the decision tower and the decision head's path term
+# version 3 the decision tower and the decision head's path term, version 4 its scene term
 ADDED_FIELDS: dict[int, dict[str, Any]] = {
     2: {"decision_paths": "arcs-15m", "decision_tube_mps2": None},
     3: {"decision_tower": False, "decision_path_head": False},
+    4: {"decision_scene_head": False},
 }
 
 
@@ -81,6 +82,10 @@ class ModelConfig:
     # the decision head's path term (``path_head.PathHead``): each decision scored by what lies on
     # its own path in the context frames, added to the head's logit
     decision_path_head: bool = False
+    # the decision head's scene term (``scene_head.SceneHead``): the other cars and the road read off
+    # the context frames, every decision's coarse trajectory judged against them (contact, time on
+    # the road, TTC), added to the head's logit
+    decision_scene_head: bool = False
     # factorised position heads (ego frame, metres)
     pos_x_range: tuple[float, float] = (-2.0, 65.0)
     pos_y_range: tuple[float, float] = (-25.0, 25.0)

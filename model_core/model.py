@@ -16,6 +16,7 @@ from torch import Tensor, nn
 from .config import ModelConfig
 from .layouts import N_SPECIAL, Kind
 from .path_head import PathHead
+from .scene_head import SceneHead
 from .transformer import ContextKV, DecisionTower, KVCache, Transformer
 from .vision import VQVAE
 
@@ -36,6 +37,7 @@ class DiscreteWAM(nn.Module):
         self.backbone = Transformer(cfg)
         self.decision_tower = DecisionTower(cfg) if cfg.decision_tower else None
         self.path_head = PathHead(cfg) if cfg.decision_path_head else None
+        self.scene_head = SceneHead(cfg) if cfg.decision_scene_head else None
         self.vision_head = nn.Linear(d, cfg.codebook_size, bias=False)
         self.action_head = nn.Linear(d, cfg.action_vocab, bias=False)
         self.decision_head = nn.Linear(d, cfg.n_decisions, bias=False)

@@ -65,12 +65,16 @@ class PathHead(nn.Module):
         return self.mlp(z).squeeze(-1).sum(-1).float()
 
 
-def path_points(decisions, speeds: list[float]) -> Tensor:
-    """(B, N, P, 2) every decision's coarse path (``DecisionVocabulary.trajectories``) at each
-    row's speed, at ``PATH_POINT_STEPS``, fp32."""
-    return torch.from_numpy(
-        np.stack([decisions.trajectories(v)[:, PATH_POINT_STEPS, :2] for v in speeds]).astype(np.float32)
-    )
+def decision_poses(decisions, speeds: list[float]) -> Tensor:
+    """(B, N, 40, 3) every decision's coarse trajectory (``DecisionVocabulary.trajectories``) at
+    each row's speed, fp32."""
+    return torch.from_numpy(np.stack([decisions.trajectories(v) for v in speeds]).astype(np.float32))
+
+
+def path_points(poses: Tensor) -> Tensor:
+    """(B, N, P, 2) every decision's coarse path at ``PATH_POINT_STEPS``, of its trajectory
+    ``poses`` (B, N, 40, 3) (``decision_poses``)."""
+    return poses[:, :, PATH_POINT_STEPS, :2].contiguous()
 
 
 def frame_grid(cfg: ModelConfig, x: Tensor, start: int) -> Tensor:

@@ -15,7 +15,7 @@ from .calls import Cancelled, PlanOptions, PlanResult, PlanSample, Scene, checke
 from .editing import edit, edit_groups
 from .inputs import Context
 from .layouts import Kind, Layout, Special
-from .path_head import frame_grid, path_points
+from .path_head import decision_poses, frame_grid, path_points
 from .runs import ModelRuns
 from .runtime import generator
 from .transformer import ContextKV, KVCache
@@ -27,13 +27,20 @@ def decision_prefix(
     runs: ModelRuns, L: Layout, ctx: Context, use_cache: bool = True
 ) -> tuple[Tensor, KVCache | None, Tensor]:
     """The policy prefix [task, frames, ego, nav, decision query] of layout ``L`` and the decision
-    head on it (with its path term where the model has one, ``path_head``): (prefix embeddings,
+    head on it (with its path and scene terms where the model has them, ``path_head``,
+    ``scene_head``): (prefix embeddings,
     its KV cache or None, p(D | C) (B, n_decisions) fp32)."""
     x_ctx, cache, h = decision_hidden(runs, L, ctx, use_cache)
     logits = runs.model.logits(runs.model.decision_head, h)
-    if runs.model.path_head is not None:
-        points = path_points(runs.decisions, ctx.velocity.double().norm(dim=-1).tolist()).to(runs.device)
-        logits = logits + runs.model.path_head(frame_grid(runs.cfg, x_ctx, L.starts["frames"]), points)
+    m = runs.model
+    if m.path_head is not None or m.scene_head is not None:
+        speeds = ctx.velocity.double().norm(dim=-1)
+        poses = decision_poses(runs.decisions, speeds.tolist())
+        frames = frame_grid(runs.cfg, x_ctx, L.starts["frames"])
+        if m.path_head is not None:
+            logits = logits + m.path_head(frames, path_points(poses).to(runs.device))
+        if m.scene_head is not None:
+            logits = logits + m.scene_head(frames, speeds.float().to(runs.device), poses.to(runs.device))
     return x_ctx, cache, torch.softmax(logits, dim=-1)
 
 

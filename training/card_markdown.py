@@ -92,6 +92,19 @@ def markdown(card: dict, config: dict | None = None, n_parameters: int | None = 
             "validation states"
             + (f"; every plan keeps within {tube:g} m/s^2 of its decision's controls (the tube)." if tube else ".")
         )
+    if sc := card.get("scene_head"):
+        v = sc["val"]
+        lines.append(
+            "- Scene term: the other cars and the road read off the context frames' tokens "
+            f"(`training.scene`, {sc['steps']} steps; validation: cars found at cell AUROC "
+            f"{v['car_cell_auroc']:.2f}, their centres within {v['car_centre_error_median_m']:.2f} m (median), "
+            f"their velocities within {v['car_velocity_error_median_mps']:.1f} m/s where every car at the ego's "
+            f"velocity is {v['car_velocity_error_at_ego_velocity_mps']:.1f} m/s off, the road right at "
+            f"{_pct(v['road_accuracy'])} of 0.5 m cells), every decision's coarse trajectory judged against them "
+            "(contact, time on the road, time to collision) and ruled out where it fails; with it the head agrees "
+            f"with the oracle on {_pct(v['agreement'])} of the validation states ({_pct(v['agreement_without'])} "
+            "without)."
+        )
     lines += ["", "## Intended use", ""] + [f"- {x}" for x in INTENDED_USE]
     lines += ["", "## Out of scope", ""] + [f"- {x}" for x in OUT_OF_SCOPE]
     lines += ["", "## Training data", ""] + _bullets(card["data"])

@@ -1,12 +1,12 @@
 """The settings of the commands a recipe runs, one dataclass each: the data (``training.collect``:
 ``CollectConfig``, ``training.offsets``: ``OffsetsConfig``, ``training.dagger``: ``DaggerConfig``),
 the VQ-VAE (``VQConfig``), GRPO (``GRPOConfig``), the decision head's states and fit
-(``StatesConfig``, ``FitConfig``), the evaluation and the oracle (``EvaluateConfig``,
-``OracleConfig``). A command-line flag per field (``add_flags``, read back by ``from_flags``; the
-help is the field's comment), and a recipe's table checked against the same fields
-(``recipe_flags``): a recipe, the command line and the code's defaults describe a run in one
-vocabulary. Where one run is the default's (GRPO, the decision head's fit) the defaults are its.
-The training stages' settings are the recipe's ``[train]`` (``recipe.train_commands``)."""
+(``StatesConfig``, ``FitConfig``) and its scene term (``SceneConfig``), the evaluation and the
+oracle (``EvaluateConfig``, ``OracleConfig``). A command-line flag per field (``add_flags``, read
+back by ``from_flags``; the help is the field's comment), and a recipe's table checked against the
+same fields (``recipe_flags``): a recipe, the command line and the code's defaults describe a run
+in one vocabulary. Where one run is the default's (GRPO, the decision head's fit) the defaults are
+its. The training stages' settings are the recipe's ``[train]`` (``recipe.train_commands``)."""
 
 from __future__ import annotations
 
@@ -169,6 +169,19 @@ class FitConfig:
     path_head: bool = True  # fit the head's path term (model_core.path_head)
     batch: int = 128  # states per step of a tower's or path term's fit
     workers: int = 0  # processes that score; 0: one per core
+
+
+@dataclass
+class SceneConfig:
+    """``training.scene``: the decision head's scene term (the default's fit)."""
+
+    init: str  # the checkpoint the scene head is added to (every other weight kept)
+    out: str  # the checkpoint with the head (its run directory: the parent, with the outcome caches)
+    states: list[str] = field(default_factory=lambda: ["data/outcomes"])  # roots of recorded states
+    steps: int = 2500  # Adam steps (one-cycle schedule)
+    lr: float = 1e-3  # the schedule's peak learning rate
+    batch: int = 64  # states per step
+    workers: int = 0  # processes that score the outcomes; 0: one per core
 
 
 def _flag(name: str) -> str:

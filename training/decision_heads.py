@@ -27,8 +27,9 @@ from torch import Tensor, nn
 from model_core import WorldActionModel
 from model_core.decisions import DecisionVocabulary
 from model_core.layouts import Special
-from model_core.path_head import PathHead, frame_grid, path_points
+from model_core.path_head import PathHead, decision_poses, frame_grid, path_points
 from model_core.policy import decision_hidden
+from model_core.scene_head import SceneHead
 from model_core.transformer import ContextKV, DecisionTower, KVCache
 
 from .grpo.states import State
@@ -153,7 +154,7 @@ def path_features(
                 frame_grid(engine.cfg, x_ctx, engine.runs.policy_layout.starts["frames"]).to(torch.bfloat16).cpu()
             )
     speeds = [float(np.hypot(*s.scene.velocity)) for s in states]
-    return torch.cat(H), torch.cat(frames), path_points(vocab, speeds)
+    return torch.cat(H), torch.cat(frames), path_points(decision_poses(vocab, speeds))
 
 
 def initial_path_head(engine: WorldActionModel) -> PathHead:
@@ -163,10 +164,24 @@ def initial_path_head(engine: WorldActionModel) -> PathHead:
     return PathHead(engine.cfg).reset_output()
 
 
-def path_logits(features: tuple[Tensor, Tensor, Tensor]) -> Logits:
-    """The decisions' logits of the states ``rows`` of ``path_features``."""
+def path_logits(features: tuple[Tensor, Tensor, Tensor], prior: Tensor | None = None) -> Logits:
+    """The decisions' logits of the states ``rows`` of ``path_features``, plus ``prior`` (states,
+    decisions) where given (a scene term, ``scene_terms``: fixed while the head is fitted)."""
     H, frames, points = features
-    return lambda term, head, rows: H[rows] @ head.T + term(frames[rows], points[rows])
+    if prior is None:
+        return lambda term, head, rows: H[rows] @ head.T + term(frames[rows], points[rows])
+    return lambda term, head, rows: H[rows] @ head.T + term(frames[rows], points[rows]) + prior[rows]
+
+
+def scene_terms(head: SceneHead, vocab: DecisionVocabulary, frames: Tensor, speeds: Tensor, batch: int = 64) -> Tensor:
+    """(N, decisions) the scene head's term (``model_core.scene_head``) of every state, fp32: the
+    context frames' grids ``frames`` (``path_features``) at the states' speeds (N,)."""
+    out = []
+    with torch.no_grad():
+        for k in range(0, len(frames), batch):
+            v = speeds[k : k + batch]
+            out.append(head(frames[k : k + batch], v, decision_poses(vocab, v.tolist())).cpu())
+    return torch.cat(out)
 
 
 def all_logits(module: nn.Module, head: Tensor, logits: Logits, rows: np.ndarray) -> Tensor:

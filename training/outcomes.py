@@ -70,6 +70,7 @@ from .decision_heads import (
     initial_tower,
     path_features,
     path_logits,
+    scene_terms,
     tower_logits,
 )
 from .grpo.states import State
@@ -106,7 +107,7 @@ class StateRecorder(ModelDriver):
         scoring = privileged_scene(self.env, self.route, self.target_speed)
         self.states.append(State(f"{len(self.states)}", scene, scoring, np.asarray(scene.velocity)))
         if self.rng.random() < self.beta:  # the oracle's pick, its ties broken toward the expert
-            speed = _speed(self.states[-1])
+            speed = state_speed(self.states[-1])
             return self.vocab.trajectories(speed)[label_decision(self.vocab, scoring, speed, by="rank")[0]]
         return self.engine.plan([scene], self.options)[0].samples[0].poses
 
@@ -170,10 +171,10 @@ def outcomes(vocab: DecisionVocabulary, states: list[State], workers: int = 1) -
 
 def _outcome(job: tuple[DecisionVocabulary, State]) -> np.ndarray:
     vocab, s = job
-    return rank(vocab.trajectories(_speed(s)), s.scoring)
+    return rank(vocab.trajectories(state_speed(s)), s.scoring)
 
 
-def _speed(s: State) -> float:
+def state_speed(s: State) -> float:
     """The speed every decision's coarse trajectory starts from: the scene's, as the model is served."""
     return float(np.hypot(*s.scene.velocity))
 
@@ -191,7 +192,7 @@ def hidden_states(engine: WorldActionModel, states: list[State], batch: int = 32
 def expert_distances(vocab: DecisionVocabulary, states: list[State]) -> np.ndarray:
     """(states, decisions) the mean distance (m) of each decision's coarse trajectory from the
     expert's own path over the 4 s (``ScoringScene.reference``)."""
-    return np.stack([reference_distance(vocab.trajectories(_speed(s)), s.scoring) for s in states])
+    return np.stack([reference_distance(vocab.trajectories(state_speed(s)), s.scoring) for s in states])
 
 
 def targets(vocab: DecisionVocabulary, states: list[State], R: np.ndarray) -> np.ndarray:
@@ -302,7 +303,12 @@ def fit(args: FitConfig) -> None:
         if args.tower:
             feats = tower_logits(engine, contexts(engine, states))
         elif args.path_head:
-            feats = path_logits(path_features(engine, vocab, states))
+            feats = path_features(engine, vocab, states)
+            scene = engine.model.scene_head
+            speeds = torch.tensor([state_speed(s) for s in states])
+            # a model's scene term is fixed while the head is fitted: the head learns what it leaves
+            prior = None if scene is None else scene_terms(copy.deepcopy(scene).float().cpu(), vocab, feats[1], speeds)
+            feats = path_logits(feats, prior)
         else:
             feats = hidden_states(engine, states)
         print(f"{split}: {len(states)} states encoded in {time.perf_counter() - t0:.0f} s", flush=True)

@@ -28,9 +28,16 @@ import numpy as np
 from scipy.ndimage import binary_dilation
 from scipy.signal import savgol_filter
 
-EGO_LENGTH, EGO_WIDTH = 5.0, 2.0
-DT = 0.1
-TTC_HORIZONS_S = (0.2, 0.4, 0.6, 0.8, 1.0)
+from model_core.geometry import (
+    COLLISION_MARGIN_M,
+    DT,
+    EGO_LENGTH,
+    EGO_WIDTH,
+    PDMS_WEIGHTS,
+    ROAD_MARGIN_M,
+    TTC_HORIZONS_S,
+)
+
 MIN_PROGRESS_M = 5.0
 DAC_TOLERANCE_M = 0.5
 COMFORT = {
@@ -42,7 +49,6 @@ COMFORT = {
     "max_yaw_rate": 0.95,
     "max_yaw_accel": 1.93,
 }
-WEIGHTS = {"ep": 5.0, "ttc": 5.0, "c": 2.0}
 
 
 @dataclass
@@ -246,9 +252,7 @@ def _on_raster(xy: np.ndarray, scene: ScoringScene) -> np.ndarray:
 
 
 # The ranking of candidates for a policy that replans every 0.5 s (the oracle's): what the closed
-# loop punishes, graded where PDMS is all-or-nothing.
-ROAD_MARGIN_M = 1.5  # the car's centre and the points this far to either side of it on the road
-COLLISION_MARGIN_M = (0.5, 0.3)  # the ego box grown by this much ahead and behind, to either side
+# loop punishes, graded where PDMS is all-or-nothing; its margins: ``model_core.geometry``.
 
 
 def time_on_road(poses: np.ndarray, scene: ScoringScene) -> np.ndarray:
@@ -293,7 +297,8 @@ def score(trajectories: np.ndarray, scene: ScoringScene) -> dict[str, np.ndarray
 
 def pdms(nc, dac, ttc, ep, c):
     """PDMS = NC * DAC * (5 EP + 5 TTC + 2 C) / 12 of the sub-scores (arrays alike)."""
-    return nc * dac * (WEIGHTS["ep"] * ep + WEIGHTS["ttc"] * ttc + WEIGHTS["c"] * c) / sum(WEIGHTS.values())
+    w = PDMS_WEIGHTS
+    return nc * dac * (w["ep"] * ep + w["ttc"] * ttc + w["c"] * c) / sum(w.values())
 
 
 def reference_distance(trajectories: np.ndarray, scene: ScoringScene) -> np.ndarray:

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from model_core import PlanOptions, WorldActionModel, build_model
-from model_core.path_head import PATH_POINT_STEPS, PathHead, frame_grid, path_points
+from model_core.path_head import PATH_POINT_STEPS, PathHead, decision_poses, frame_grid, path_points
 from tests.conftest import make_scene
 
 
@@ -80,7 +80,7 @@ def test_a_model_with_a_term_at_zero_serves_the_same_decisions(test_cfg):
 def test_path_points_and_the_frame_grid(test_cfg, engine):
     """Every decision's path at each row's speed, at 0.5 s steps; the frame grid holds each
     cell's token embeddings of the context frames side by side, oldest first."""
-    pts = path_points(engine.decisions, [0.0, 10.0])
+    pts = path_points(decision_poses(engine.decisions, [0.0, 10.0]))
     assert pts.shape == (2, test_cfg.n_decisions, len(PATH_POINT_STEPS), 2)
     for k, v in enumerate([0.0, 10.0]):
         want = engine.decisions.trajectories(v)[:, [int(round(t / test_cfg.action_dt)) - 1 for t in (0.5, 4.0)], :2]
