@@ -11,7 +11,7 @@ TORCH_FLAGS ?= --extra-index-url $(TORCH_INDEX)
 SETUP_EXTRAS ?= [dev]
 CHECKPOINT ?= checkpoints/default
 
-.PHONY: setup setup-train test serve checkpoint bench bench-paper bench-service data train dagger grpo default evaluate lint clean
+.PHONY: setup setup-train test serve checkpoint bench bench-paper bench-service data train dagger grpo decision-head default evaluate lint clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -72,10 +72,16 @@ dagger: setup-train
 GRPO_RECIPE ?= recipes/grpo.toml
 grpo: setup-train
 	$(PY) -m training.recipe $(GRPO_RECIPE) all
-# the default checkpoint: that model's decision head fitted to every decision's outcome over three
-# rounds of driving, the validation oracle, both closed loops and the card into checkpoints/default
+# that model's decision head fitted to every decision's outcome over three rounds of driving, the
+# validation oracle, both closed loops and the card into runs/decision-head/card
 # (recipes/decision-head.toml; training/outcomes.py)
-DEFAULT_RECIPE ?= recipes/decision-head.toml
+HEAD_RECIPE ?= recipes/decision-head.toml
+decision-head: setup-train
+	$(PY) -m training.recipe $(HEAD_RECIPE) all
+# the default checkpoint: that model with the decision head's scene term, fitted on the states it
+# drives into, both closed loops and the card into checkpoints/default (recipes/scene.toml;
+# training/scene.py)
+DEFAULT_RECIPE ?= recipes/scene.toml
 default: setup-train
 	$(PY) -m training.recipe $(DEFAULT_RECIPE) all
 evaluate: setup-train

@@ -129,18 +129,46 @@ def bench_preset(name: str, dtype: torch.dtype, repeats: int, batches=(1, 8, 32)
     return out
 
 
+SCENE_CARS = (2, 8)  # cars in view for the scene term's rows (a validation state holds 1.8 on average)
+
+
+def with_cars(head, k: int, seed: int = 0):
+    """The scene head's reading with exactly ``k`` cells above the car threshold (random cells, each
+    car near the ego's lane at the ego's speed plus up to 3 m/s): the term's cost depends on how
+    many cars it judges, and random weights would find a car in half of the cells."""
+    read = head.read
+
+    def reading(frame, speed):
+        r = read(frame, speed)
+        g = torch.Generator().manual_seed(seed)
+        B, gh, gw = r.car_logit.shape
+        logit = torch.full_like(r.car_logit, -10.0)
+        for b in range(B):
+            cells = torch.randperm(gh * gw, generator=g)[:k]
+            logit[b].view(-1)[cells] = 10.0
+        r.car_logit = logit
+        r.car_velocity = r.car_velocity.clamp(-3.0, 3.0)
+        r.car_velocity[..., 0] += speed[:, None, None].to(r.car_velocity.dtype)
+        r.road_logit = r.road_logit.abs()  # road everywhere: every decision judged to the end
+        return r
+
+    head.read = reading
+    return head
+
+
 def bench_decision_heads(dtype: torch.dtype, repeats: int, tube: float = 0.3) -> dict:
     """A 3-round plan at batch 1 and 8: the paper's (no tube), with a decision tube
-    (``decision_tube_mps2``), and with the tube and the decision head's path term
-    (``decision_path_head``), the same weights otherwise, timed in turn (ABC ABC ...) so that
-    drift falls on all."""
+    (``decision_tube_mps2``), with the tube and the decision head's path term
+    (``decision_path_head``), and with both terms and the scene term (``decision_scene_head``)
+    judging ``SCENE_CARS`` cars in view (``with_cars``), the same weights otherwise, timed in turn
+    (ABC ABC ...) so that drift falls on all."""
     cfg = ModelConfig.from_name("tiny")
-    variants = {
-        "no_tube_ms": cfg,
-        "tube_ms": dataclasses.replace(cfg, decision_tube_mps2=tube),
-        "tube_path_ms": dataclasses.replace(cfg, decision_tube_mps2=tube, decision_path_head=True),
-    }
+    path = dataclasses.replace(cfg, decision_tube_mps2=tube, decision_path_head=True)
+    variants = {"no_tube_ms": cfg, "tube_ms": dataclasses.replace(cfg, decision_tube_mps2=tube), "tube_path_ms": path}
+    variants |= {f"scene_{k}_cars_ms": dataclasses.replace(path, decision_scene_head=True) for k in SCENE_CARS}
     engines = {k: WorldActionModel(build_model(c, dtype=dtype)) for k, c in variants.items()}
+    for k in SCENE_CARS:
+        with_cars(engines[f"scene_{k}_cars_ms"].model.scene_head, k)
     opt = PlanOptions(rounds=3, scheduler="full_replace")
     out: dict = {"tube_mps2": tube}
     for b in (1, 8):
@@ -152,6 +180,7 @@ def bench_decision_heads(dtype: torch.dtype, repeats: int, tube: float = 0.3) ->
         row = {k: float(np.median(v)) for k, v in times.items()}
         base = row["no_tube_ms"]
         out[b] = {**row, "ratio": row["tube_ms"] / base, "path_ratio": row["tube_path_ms"] / base}
+        out[b] |= {f"scene_{k}_cars_ratio": row[f"scene_{k}_cars_ms"] / row["tube_path_ms"] for k in SCENE_CARS}
     return out
 
 
@@ -286,13 +315,16 @@ def main() -> None:
     tiny = bench_preset("tiny", dtype, args.repeats)
     result["tiny"] = tiny
     result["tiny_decision_heads"] = heads = bench_decision_heads(dtype, args.repeats)
+    scene_keys = [f"scene_{k}_cars" for k in SCENE_CARS]
     print_table(
-        f"tiny: 3-round plan without and with the decision tube ({heads['tube_mps2']} m/s^2), and with the tube"
-        " and the head's path term, ms",
-        ["batch", "no tube", "tube", "tube + path term", "ratios"],
+        f"tiny: 3-round plan without and with the decision tube ({heads['tube_mps2']} m/s^2), with the tube"
+        " and the head's path term, and with the scene term as well (cars in view), ms",
+        ["batch", "no tube", "tube", "tube + path term", *(f"+ scene, {k} cars" for k in SCENE_CARS), "ratios"],
         [
             [b, *(f"{heads[b][k]:.1f}" for k in ("no_tube_ms", "tube_ms", "tube_path_ms")),
-             f"{heads[b]['ratio']:.2f}, {heads[b]['path_ratio']:.2f}"]
+             *(f"{heads[b][k + '_ms']:.1f}" for k in scene_keys),
+             f"{heads[b]['ratio']:.2f}, {heads[b]['path_ratio']:.2f}; scene / path "
+             + ", ".join(f"{heads[b][k + '_ratio']:.2f}" for k in scene_keys)]
             for b in (1, 8)
         ],
     )  # fmt: skip

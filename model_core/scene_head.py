@@ -4,27 +4,30 @@ them by the ranking's own rules (``geometry``): no contact within the margin, th
 road, the time to collision.
 
 Why geometry and not another learned term: a sum of learned per-point scores agrees with the
-oracle on at most 0.74 of the validation states whatever it reads, and on 0.88 even when given
-each point's true contact and off-road; the head with the scorer's own contact, road and TTC
-checks on the cars' present positions and velocities (the road privileged) agrees on 0.86
+oracle on at most 0.75 of the validation states whatever it reads, and on 0.88 even when given
+each point's true contact and off-road; the default's logits with the scorer's own contact, road
+and TTC checks on the cars' present positions and velocities (the road privileged) agree on 0.86
 (``docs/experiments.md``). What has to be learned is what a frame shows, not what a decision
 does: that is the perception here, trained on the simulator's positions and drivable area
 (``training.scene``); what a decision does is computed.
 
 The perception: a small convolutional net over the token grid (the three context frames of a
 cell side by side, and the ego's speed) gives per cell the logit of a car's centre lying in it,
-that centre (an offset from the cell's), its velocity against the ego's, and a 4 x 4 map of the
-road inside the cell (1 m at 4 m tokens). Cars: the cells above ``CAR_THRESHOLD``, each moving at
-its velocity for the 4 s (constant velocity), as boxes of the ego's size along their motion.
+that centre (an offset from the cell's), its velocity against the ego's, and a ``ROAD_SUBCELLS``
+x ``ROAD_SUBCELLS`` map of the road inside the cell (0.5 m at 4 m tokens). Cars: the cells above
+``CAR_THRESHOLD``, each moving at its velocity for the 4 s (constant velocity), as boxes of the
+ego's size along their motion.
 
 The judgement of every decision's 40 poses: ``no_contact`` (the ego box grown by
 ``COLLISION_MARGIN_M`` against every car at the same time), ``time_on_road`` (the share of the
 4 s before the car's centre or a point ``ROAD_MARGIN_M`` to its side first leaves the road,
-squared; what lies outside the frame counts as road), ``no_ttc`` (keeping its speed and heading
-from any pose for the TTC horizons, the ego hits no car ahead of it). The term added to the
-decision logits is ``SCENE_WEIGHT`` * log(G + ``SCENE_EPS``), G = no contact x time on road x
-(1 - ``TTC_SHARE`` (1 - no TTC)): a mask that the head's own logits break the ties of (progress,
-comfort and what else is not geometry).
+squared; beyond the frame the road is its edge's, extended), ``no_ttc`` (keeping its speed and
+heading from any pose for the TTC horizons, the ego hits no car ahead of it); cars every
+``CAR_CHECK_EVERY`` poses. The term added to the decision logits is ``SCENE_WEIGHT`` * log(G +
+``SCENE_EPS``), G = no contact x time on road x (1 - ``TTC_SHARE`` (1 - no TTC)): nearly a mask,
+whose survivors the head's own logits choose among (progress, comfort and what else is not
+geometry). The cost: about 1.5 ms a scene without a car in view, more with each car
+(``benchmarks/engine.py``).
 """
 
 from __future__ import annotations

@@ -75,10 +75,12 @@ WORLD_SECTIONS = ("world_model", "surprise")
 
 def decision_head_card(run: Path, base: Path, commands: list[str], made_by: dict, oracle: list[Path]) -> dict:
     """The card of ``run``'s checkpoint, its initial model ``base`` with a decision head fitted to
-    every decision's outcome (``training.outcomes fit``): the base's card (data, training, post-
-    training, commands first), the fit's report, the closed loop of ``run/eval-test`` beside the
+    every decision's outcome (``training.outcomes fit``) or with the head's scene term
+    (``training.scene``): the base's card (data, training, post-training, commands first), the
+    fit's report, the closed loop of ``run/eval-test`` beside the
     base's other policies on the same episodes, the model's validation closed loop
-    (``run/eval-val``) beside the oracle's reports (``training.oracle``). The base's figures of
+    (``run/eval-val``) beside the oracle's reports (``training.oracle``; without, the base's
+    oracle and expert rows on the same seeds). The base's figures of
     the policy's plans, which the new head changes, are left out; the world model's stay (its
     weights are the base's), or come from ``run/eval-test`` where it measured them."""
     base_card = read_config(base)[1]["card"]
@@ -92,17 +94,23 @@ def decision_head_card(run: Path, base: Path, commands: list[str], made_by: dict
     evaluation = {k: v for k, v in base_card["evaluation"].items() if k not in POLICY_SECTIONS}
     evaluation.update({k: test_report[k] for k in WORLD_SECTIONS if k in test_report})
     evaluation["closed_loop"] = {**closed, "model": test}
-    beside = {"model": val}
+    # the base's oracle and expert rows, on the same validation seeds, where no oracle is given
+    kept = base_card.get("validation_closed_loop", {}) if not oracle else {}
+    same = kept.get("model", {}).get("seeds") == val["seeds"]
+    beside = {"model": val, **{k: v for k, v in kept.items() if k != "model" and same}}
     for path in oracle:
         r = json.loads(path.read_text())
         if r["seeds"] != val["seeds"]:
             raise SystemExit(f"{path}: not the validation closed loop's seeds {val['seeds']}")
         beside[f"oracle, {r['vocabulary']}"] = r["oracle"]
         beside.setdefault("expert", r.get("expert"))
+    heads = {"decision_head": {**own["decision_head"], "init": str(base)}}
+    if "scene_head" in own:  # a scene term added to the base's head (``training.scene``): the head is the base's
+        heads = {"decision_head": base_card["decision_head"], "scene_head": {**own["scene_head"], "init": str(base)}}
     return {
         **base_card,
         "name": own.get("name", base_card.get("name")),
-        "decision_head": {**own["decision_head"], "init": str(base)},
+        **heads,
         "evaluation": evaluation,
         "validation_closed_loop": {k: v for k, v in beside.items() if v},
         "commands": [*base_card.get("commands", []), *commands],

@@ -6,15 +6,16 @@ experiment read the same file, so a variant is a file of its own, not a copy of 
     python -m training.recipe recipes/default.toml data train evaluate [--run runs/default]
     python -m training.recipe recipes/default.toml all --print      # the commands, not run
     python -m training.recipe recipes/grpo.toml all            # GRPO, its evaluation, its card
-    python -m training.recipe recipes/decision-head.toml all   # the default checkpoint
+    python -m training.recipe recipes/decision-head.toml all   # its decision head on every outcome
+    python -m training.recipe recipes/scene.toml all           # the default checkpoint: its scene term
 
 Parts, each table typed by its command's settings (``training.configs``): ``data`` (``[[data]]``:
 ``module = "collect"`` or ``"offsets"`` and that command's settings), ``train`` (``[train]``: the
 VQ-VAE's settings, the dataset over ``[train.sources]``, ``[[train.stages]]``), ``grpo``
 (``[grpo]``: ``[grpo.drive]`` the states the initial model drives into, ``training.dagger``'s
 settings; ``[grpo.config]`` GRPO's), ``outcomes`` (``[outcomes]``: ``[[outcomes.steps]]`` in order,
-each a ``states`` or a ``fit`` table), ``oracle`` (its validation report, beside the model in the
-card), ``evaluate`` (one table, or several, each with its ``out``), ``card``. In the tables
+each a ``states``, a ``fit`` or a ``scene`` table), ``oracle`` (its validation report, beside the
+model in the card), ``evaluate`` (one table, or several, each with its ``out``), ``card``. In the tables
 ``{run}`` and ``{init}`` stand for the run directory and the post-training's initial checkpoint; a
 key that is not a setting of its command is an error naming it.
 """
@@ -36,19 +37,23 @@ from .configs import (
     GRPOConfig,
     OffsetsConfig,
     OracleConfig,
+    SceneConfig,
     StatesConfig,
     VQConfig,
     recipe_flags,
 )
 
 DATA = {"collect": CollectConfig, "offsets": OffsetsConfig}  # the commands a [[data]] entry may run
+# the tables an [[outcomes.steps]] entry may be: ``training.outcomes states`` / ``fit``, ``training.scene``
+OUTCOMES_STEPS = {"states": StatesConfig, "fit": FitConfig, "scene": SceneConfig}
 
 PARTS = ("data", "train", "grpo", "outcomes", "oracle", "evaluate", "card")
 # the Makefile's target for each recipe the default checkpoint is made by, in the order they run
 MAKE_TARGETS = {
     "recipes/default.toml": "make data train evaluate",
     "recipes/grpo.toml": "make grpo",
-    "recipes/decision-head.toml": "make default",
+    "recipes/decision-head.toml": "make decision-head",
+    "recipes/scene.toml": "make default",
 }
 
 
@@ -129,11 +134,11 @@ def outcomes_commands(o: dict, run: str) -> list[str]:
         raise ValueError(f"[outcomes]: unknown keys {sorted(unknown)}")
     out = []
     for i, step in enumerate(o["steps"]):
-        if len(step) != 1 or next(iter(step)) not in ("states", "fit"):
-            raise ValueError(f"[[outcomes.steps]] {i + 1}: one table, states or fit, not {sorted(step)}")
+        if len(step) != 1 or next(iter(step)) not in OUTCOMES_STEPS:
+            raise ValueError(f"[[outcomes.steps]] {i + 1}: one table, {', '.join(OUTCOMES_STEPS)}, not {sorted(step)}")
         kind, table = next(iter(step.items()))
-        cls = StatesConfig if kind == "states" else FitConfig
-        out.append(_module("outcomes", [kind, *_typed(cls, table, f"outcomes step {i + 1}", run, o["init"])]))
+        flags = _typed(OUTCOMES_STEPS[kind], table, f"outcomes step {i + 1}", run, o["init"])
+        out.append(_module("scene", flags) if kind == "scene" else _module("outcomes", [kind, *flags]))
     return out
 
 

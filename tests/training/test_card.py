@@ -194,7 +194,51 @@ def test_a_decision_head_card_keeps_the_bases_world_model_unless_the_run_measure
     }
     assert list(card["validation_closed_loop"]) == ["model", "oracle, arcs-8m"]
     assert card["commands"][0] == "python -m a" and card["commands"][-1].startswith("python -m training.card")
-    assert [r["make"] for r in card["recipes"]] == ["make data train evaluate", "make default"]
+    assert [r["make"] for r in card["recipes"]] == ["make data train evaluate", "make decision-head"]
     (run / "eval-test" / "report.json").write_text(json.dumps({"closed_loop": {"model": {**better, "seeds": [5]}}}))
     with pytest.raises(SystemExit, match="closed-loop seeds"):
         card_module.main([*args, "--out", str(tmp_path / "again")])
+
+
+def test_a_scene_term_card_keeps_the_bases_head_and_its_oracle_rows(tmp_path):
+    """card --decision-head on a run that added the scene term (``training.scene``): the head is
+    the base's, the scene head's report is the run's (its init the base), the validation closed
+    loop keeps the base's oracle and expert rows on the same seeds, and the card says what the
+    term found."""
+    import json
+
+    from model_core import ModelConfig, build_model, load_checkpoint, save_checkpoint
+    from training import card as card_module
+
+    row = {"episodes": 2, "collision_rate": 0.5, "offroad_rate": 0.0, "failure_rate": 0.5, "mean_speed": 10.0}
+    row |= {"seeds": [1], "by_scenario": {"merge": {"collision_rate": 0.5, "offroad_rate": 0.0, "mean_speed": 10.0}}}
+    head = {"paths": "arcs-8m", "train": {"states": 9}, "val": {"agreement": 0.7, "informative": 5}}
+    base_card = {
+        "name": "head",
+        "data": "logs",
+        "commands": ["python -m a"],
+        "recipes": [{"recipe": "recipes/decision-head.toml", "make": "make decision-head", "description": "d"}],
+        "evaluation": {"closed_loop": {"model": row, "expert": {**row, "collision_rate": 0.0}}},
+        "decision_head": head,
+        "validation_closed_loop": {"model": row, "oracle, arcs-8m": {**row, "collision_rate": 0.0}},
+    }
+    model = build_model(ModelConfig.from_name("test"), seed=0)
+    save_checkpoint(model, tmp_path / "base", card=base_card)
+    run = tmp_path / "run"
+    perception = {"car_cell_auroc": 0.99, "car_centre_error_median_m": 0.5, "car_velocity_error_median_mps": 1.4}
+    perception |= {"car_velocity_error_at_ego_velocity_mps": 1.9, "road_accuracy": 0.97}
+    scene = {"steps": 10, "val": {**perception, "agreement": 0.73, "agreement_without": 0.71}}
+    save_checkpoint(model, run / "checkpoint", card={**base_card, "scene_head": scene})
+    better = {**row, "collision_rate": 0.1, "failure_rate": 0.1}
+    for name in ("eval-test", "eval-val"):
+        (run / name).mkdir()
+        (run / name / "report.json").write_text(json.dumps({"closed_loop": {"model": better}}))
+    recipe = str(card_module.ROOT / "recipes" / "scene.toml")
+    card_module.main(["--decision-head", str(run), "--base", str(tmp_path / "base"), "--recipe", recipe,
+                      "--out", str(tmp_path / "default")])  # fmt: skip
+    card = load_checkpoint(tmp_path / "default").card
+    assert card["decision_head"] == head and card["scene_head"] == {**scene, "init": str(tmp_path / "base")}
+    assert card["validation_closed_loop"] == {"model": better, "oracle, arcs-8m": {**row, "collision_rate": 0.0}}
+    assert [r["make"] for r in card["recipes"]] == ["make decision-head", "make default"]
+    text = (tmp_path / "default" / "MODEL_CARD.md").read_text()
+    assert "Scene term:" in text and "on 73% of the validation states (71% without)" in text

@@ -100,7 +100,7 @@ def test_the_decision_head_recipe_runs_its_steps_in_order():
     assert cmds[-1].startswith(f"python -m training.card --decision-head runs/x --base {r['outcomes']['init']}")
     assert "--oracle runs/x/oracle.json" in cmds[-1] and "--out runs/x/eval-test" in cmds[-2]
     bad = {"outcomes": {"init": "a", "steps": [{"states": {"checkpoint": "a"}, "fit": {}}]}}
-    with pytest.raises(ValueError, match="one table, states or fit"):
+    with pytest.raises(ValueError, match="one table, states, fit, scene"):
         recipe.commands(bad, ["outcomes"])
 
 
