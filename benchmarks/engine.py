@@ -290,31 +290,7 @@ def print_table(title: str, header: list[str], rows: list[list]) -> None:
         print("  ".join(str(x).ljust(w) for x, w in zip(r, widths, strict=True)))
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--paper", action="store_true", help="also benchmark paper-1b (minutes, ~8 GB of RAM)")
-    ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--dtype", default="auto")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "engine.json"))
-    args = ap.parse_args()
-    dtype = resolve_dtype(args.dtype, torch.device("cpu"))
-    result: dict = {
-        "hardware": {
-            "cpu": platform.processor() or platform.machine(),
-            "threads": torch.get_num_threads(),
-            "torch": torch.__version__,
-            "python": platform.python_version(),
-        },
-        "dtype": str(dtype).replace("torch.", ""),
-    }
-    result["matmul_peak_tflops"] = {"bf16": matmul_peak(torch.bfloat16), "fp32": matmul_peak(torch.float32)}
-    print(
-        f"matmul peak (4096^3): bf16 {result['matmul_peak_tflops']['bf16']:.2f} TFLOP/s, "
-        f"fp32 {result['matmul_peak_tflops']['fp32']:.2f} TFLOP/s; {result['hardware']}"
-    )
-    tiny = bench_preset("tiny", dtype, args.repeats)
-    result["tiny"] = tiny
-    result["tiny_decision_heads"] = heads = bench_decision_heads(dtype, args.repeats)
+def print_heads(heads: dict) -> None:
     scene_keys = [f"scene_{k}_cars" for k in SCENE_CARS]
     print_table(
         f"tiny: 3-round plan without and with the decision tube ({heads['tube_mps2']} m/s^2), with the tube"
@@ -328,6 +304,52 @@ def main() -> None:
             for b in (1, 8)
         ],
     )  # fmt: skip
+
+
+def _cpu_name() -> str:
+    """The CPU's model name (/proc/cpuinfo), or the machine's architecture."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--paper", action="store_true", help="also benchmark paper-1b (minutes, ~8 GB of RAM)")
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--dtype", default="auto")
+    ap.add_argument("--out", default=None, help="default: benchmarks/results/engine.json (--heads: engine-heads.json)")
+    ap.add_argument("--heads", action="store_true", help="only the decision heads' table (minutes where bf16 is slow)")
+    args = ap.parse_args()
+    dtype = resolve_dtype(args.dtype, torch.device("cpu"))
+    out = args.out or str(ROOT / "benchmarks" / "results" / ("engine-heads.json" if args.heads else "engine.json"))
+    result: dict = {
+        "hardware": {
+            "cpu": _cpu_name(),
+            "threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+        },
+        "dtype": str(dtype).replace("torch.", ""),
+    }
+    if args.heads:
+        result["tiny_decision_heads"] = heads = bench_decision_heads(dtype, args.repeats)
+        print_heads(heads)
+        write_results(out, result)
+        return
+    result["matmul_peak_tflops"] = {"bf16": matmul_peak(torch.bfloat16), "fp32": matmul_peak(torch.float32)}
+    print(
+        f"matmul peak (4096^3): bf16 {result['matmul_peak_tflops']['bf16']:.2f} TFLOP/s, "
+        f"fp32 {result['matmul_peak_tflops']['fp32']:.2f} TFLOP/s; {result['hardware']}"
+    )
+    tiny = bench_preset("tiny", dtype, args.repeats)
+    result["tiny"] = tiny
+    result["tiny_decision_heads"] = heads = bench_decision_heads(dtype, args.repeats)
+    print_heads(heads)
     with tempfile.TemporaryDirectory() as tmp:
         result["tiny"]["memory"] = bench_memory("tiny", Path(tmp), plan=True)
         if args.paper:
@@ -415,7 +437,7 @@ def main() -> None:
                 ],
             ],
         )
-    write_results(args.out, result)
+    write_results(out, result)
 
 
 if __name__ == "__main__":

@@ -174,10 +174,10 @@ def boxes_overlap(a: Tensor, b: Tensor) -> Tensor:
     return ~apart
 
 
-def _hits(poses: Tensor, cars: Cars, t_car: Tensor, margin: tuple[float, float]) -> tuple[Tensor, Tensor]:
+def _hits(poses: Tensor, cars: Cars, t_car: Tensor, margin: tuple[float, float], ahead: bool = False) -> Tensor:
     """Ego boxes at poses (B, N, T, 3) grown by ``margin`` against the cars at steps ``t_car``
-    (T,): (contact (B, N, T, K), the car's centre ahead of the ego at that pose (B, N, T, K)).
-    Only the pairs whose bounding circles meet are tested box against box."""
+    (T,): contact (B, N, T, K); with ``ahead``, only with cars whose centre is ahead of the ego at
+    that pose. Only the pairs whose bounding circles meet are tested box against box."""
     length, width = EGO_LENGTH + 2 * margin[0], EGO_WIDTH + 2 * margin[1]
     box = cars.boxes[:, t_car]  # (B, T, K, 5)
     d = box[:, None, ..., :2] - poses[..., None, :2]  # (B, N, T, K, 2)
@@ -185,19 +185,22 @@ def _hits(poses: Tensor, cars: Cars, t_car: Tensor, margin: tuple[float, float])
     near = (d.square().sum(-1) < reach[:, None].square()) & cars.valid[:, None, None, :]
     hit = torch.zeros_like(near)
     b, n, t, k = near.nonzero(as_tuple=True)
+    p, o = poses[b, n, t], box[b, t, k]
+    if ahead and len(b):
+        dd = d[b, n, t, k]
+        front = dd[:, 0] * torch.cos(p[:, 2]) + dd[:, 1] * torch.sin(p[:, 2]) > 0
+        b, n, t, k, p, o = b[front], n[front], t[front], k[front], p[front], o[front]
     if len(b):
-        p, o = poses[b, n, t], box[b, t, k]
         ego = box_corners(p[:, 0], p[:, 1], p[:, 2], length, width)
         hit[b, n, t, k] = boxes_overlap(ego, box_corners(o[:, 0], o[:, 1], o[:, 2], o[:, 3], o[:, 4]))
-    ahead = d[..., 0] * torch.cos(poses[..., 2])[..., None] + d[..., 1] * torch.sin(poses[..., 2])[..., None] > 0
-    return hit, ahead
+    return hit
 
 
 def no_contact(poses: Tensor, cars: Cars, every: int = CAR_CHECK_EVERY) -> Tensor:
     """(B, N) 1 where no pose's box (every ``every``-th pose), grown by ``COLLISION_MARGIN_M``,
     touches a car at the same time."""
     steps = torch.arange(every, poses.shape[2] + 1, every, device=poses.device)
-    hit, _ = _hits(poses[:, :, steps - 1], cars, steps, COLLISION_MARGIN_M)
+    hit = _hits(poses[:, :, steps - 1], cars, steps, COLLISION_MARGIN_M)
     return (~hit.flatten(2).any(-1)).float()
 
 
@@ -212,8 +215,8 @@ def no_ttc(poses: Tensor, cars: Cars, every: int = CAR_CHECK_EVERY) -> Tensor:
     at = poses[:, :, steps - 1]
     moved = torch.cat([torch.cat([at[..., :2] + velocity * h, at[..., 2:]], -1) for h in TTC_HORIZONS_S], 2)
     t_car = torch.cat([torch.clamp(steps + round(h / DT), max=T) for h in TTC_HORIZONS_S])
-    hit, ahead = _hits(moved, cars, t_car, (0.0, 0.0))
-    return (~(hit & ahead).flatten(2).any(-1)).float()
+    hit = _hits(moved, cars, t_car, (0.0, 0.0), ahead=True)
+    return (~hit.flatten(2).any(-1)).float()
 
 
 def time_on_road(cfg: ModelConfig, poses: Tensor, road_logit: Tensor) -> Tensor:

@@ -42,6 +42,14 @@ def recipe_entry(path: Path) -> dict:
     return {**entry, "make": recipe.MAKE_TARGETS.get(name, f"python -m training.recipe {name} all")}
 
 
+def recipes_after(base_card: dict, made_by: dict) -> list[dict]:
+    """The recipes a checkpoint was made by: its base's, each read again from its file where it
+    still lies (its make target and card as they are now: a later recipe may have taken over the
+    base's), then ``made_by``."""
+    entries = base_card.get("recipes", [])
+    return [recipe_entry(ROOT / e["recipe"]) if (ROOT / e["recipe"]).is_file() else e for e in entries] + [made_by]
+
+
 def card_evaluation(report: dict | None) -> dict | None:
     """An evaluation report as a card holds it: every figure, without the closed loop's episode by
     episode outcomes (they stay in the report; the card travels in config.json and /v1/model)."""
@@ -63,7 +71,7 @@ def post_trained_card(run: Path, base: Path, commands: list[str], made_by: dict)
         "post_training": {**own["post_training"], "init": str(base)},  # the same model, where it now lies
         "evaluation": card_evaluation(json.loads((run / "eval" / "report.json").read_text())),
         "commands": [*base_card.get("commands", []), *commands],
-        "recipes": [*base_card.get("recipes", []), made_by],
+        "recipes": recipes_after(base_card, made_by),
     }
 
 
@@ -114,7 +122,7 @@ def decision_head_card(run: Path, base: Path, commands: list[str], made_by: dict
         "evaluation": evaluation,
         "validation_closed_loop": {k: v for k, v in beside.items() if v},
         "commands": [*base_card.get("commands", []), *commands],
-        "recipes": [*base_card.get("recipes", []), made_by],
+        "recipes": recipes_after(base_card, made_by),
     }
 
 
