@@ -137,6 +137,14 @@ def load_states(root: str | Path, split: str) -> list[State]:
     return out
 
 
+def split_states(roots: list[str], split: str) -> list[State]:
+    """The states of a split under every root (``load_states``); none is an error naming where."""
+    states = [s for root in roots for s in load_states(root, split)]
+    if not states:
+        raise SystemExit(f"no states under {', '.join(str(Path(r) / split) for r in roots)}")
+    return states
+
+
 def record(args: StatesConfig) -> None:
     torch.set_num_threads(args.threads or max(1, os.cpu_count() or 1))
     engine = load_checkpoint(args.checkpoint)
@@ -264,7 +272,7 @@ def fit_head(
     return make(param).detach()
 
 
-def _scored(engine, vocab: DecisionVocabulary, states: list[State], cache: Path, workers: int) -> tuple:
+def cached_outcomes(engine, vocab: DecisionVocabulary, states: list[State], cache: Path, workers: int) -> tuple:
     """(R under ``vocab``, R under the engine's own vocabulary), kept in ``cache`` for the same
     states and vocabularies (a fit again with other settings or from another model reuses them)."""
     key = {"states": [s.name for s in states], "paths": vocab.profiles.tolist()}
@@ -293,12 +301,10 @@ def fit(args: FitConfig) -> None:
     run.mkdir(parents=True, exist_ok=True)
     data = {}
     for split in ("train", "val"):
-        states: list[State] = []
-        for root in args.states:
-            states += load_states(root, split)
-        if not states:
-            raise SystemExit(f"no states under {', '.join(str(Path(r) / split) for r in args.states)}")
-        R, R_old = _scored(engine, vocab, states, run / f"outcomes-{split}.pt", args.workers or os.cpu_count() or 1)
+        states = split_states(args.states, split)
+        R, R_old = cached_outcomes(
+            engine, vocab, states, run / f"outcomes-{split}.pt", args.workers or os.cpu_count() or 1
+        )
         t0 = time.perf_counter()
         if args.tower:
             feats = tower_logits(engine, contexts(engine, states))

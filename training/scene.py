@@ -49,7 +49,7 @@ from model_core.scene_head import (
 from .configs import SceneConfig, add_flags, from_flags
 from .decision_heads import all_logits, initial_path_head, path_features, path_logits, scene_terms
 from .grpo.states import State
-from .outcomes import _scored, agreement, agreement_by_scenario, informative, load_states, state_speed
+from .outcomes import agreement, agreement_by_scenario, cached_outcomes, informative, split_states, state_speed
 from .scoring import _on_raster
 from .world_metrics import auroc
 
@@ -152,11 +152,7 @@ def fit(args: SceneConfig) -> None:
     run.mkdir(parents=True, exist_ok=True)
     data = {}
     for split in ("train", "val"):
-        states: list[State] = []
-        for root in args.states:
-            states += load_states(root, split)
-        if not states:
-            raise SystemExit(f"no states under {', '.join(str(Path(r) / split) for r in args.states)}")
+        states = split_states(args.states, split)
         t0 = time.perf_counter()
         H, frames, _ = path_features(engine, engine.decisions, states)
         speeds = torch.tensor([state_speed(s) for s in states])
@@ -206,7 +202,9 @@ def served_agreement(
 ) -> dict:
     """The served decision's agreement with the oracle (``outcomes.agreement``) without the scene
     term and with it, over the states that carry a preference, and by scenario with it."""
-    R, _ = _scored(engine, engine.decisions, states, run / f"outcomes-{split}.pt", workers or os.cpu_count() or 1)
+    R, _ = cached_outcomes(
+        engine, engine.decisions, states, run / f"outcomes-{split}.pt", workers or os.cpu_count() or 1
+    )
     keep = np.flatnonzero(informative(R))
     features = (H, frames, path_points(decision_poses(engine.decisions, speeds.tolist())))
     weight = engine.model.decision_head.weight.float().cpu()
