@@ -32,6 +32,7 @@ geometry). The cost: about 1.5 ms a scene without a car in view, more with each 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -46,6 +47,7 @@ ROAD_SUBCELLS = 8  # the road's map: each token's cell split into this many by t
 SPEED_SCALE = 20.0  # m/s: the ego's speed as the net's input
 VELOCITY_SCALE = 5.0  # m/s per unit of the net's velocity output
 CAR_THRESHOLD = 0.5  # a cell holds a car above this probability
+CAR_LOGIT = math.log(CAR_THRESHOLD / (1 - CAR_THRESHOLD))
 MAX_CARS = 16  # the most probable cells kept per scene
 CAR_MIN_SPEED = 1.0  # m/s: slower cars keep the ego frame's heading
 # cars are checked at every this many poses (0.2 s: 2 m at 10 m/s closing, less than a box's
@@ -132,7 +134,7 @@ def detected_cars(reading: SceneReading, steps: int) -> Cars:
     constant velocity for ``steps`` steps of ``DT``."""
     B = reading.car_logit.shape[0]
     logit = reading.car_logit.reshape(B, -1)
-    k = max(1, min(MAX_CARS, int((logit > _logit(CAR_THRESHOLD)).sum(-1).max())))
+    k = max(1, min(MAX_CARS, int((logit > CAR_LOGIT).sum(-1).max())))
     top, idx = logit.topk(k, dim=-1)
     xy = reading.car_xy.reshape(B, -1, 2).gather(1, idx[..., None].expand(-1, -1, 2))
     v = reading.car_velocity.reshape(B, -1, 2).gather(1, idx[..., None].expand(-1, -1, 2))
@@ -144,11 +146,7 @@ def detected_cars(reading: SceneReading, steps: int) -> Cars:
     boxes = torch.cat(
         [pos, heading[:, None, :, None].expand(-1, steps + 1, -1, 1), size.expand(B, steps + 1, k, 2)], -1
     )
-    return Cars(boxes, top > _logit(CAR_THRESHOLD))
-
-
-def _logit(p: float) -> float:
-    return float(torch.logit(torch.tensor(p)))
+    return Cars(boxes, top > CAR_LOGIT)
 
 
 def box_corners(x: Tensor, y: Tensor, heading: Tensor, length, width) -> Tensor:
@@ -221,8 +219,8 @@ def no_ttc(poses: Tensor, cars: Cars, every: int = CAR_CHECK_EVERY) -> Tensor:
 
 def time_on_road(cfg: ModelConfig, poses: Tensor, road_logit: Tensor) -> Tensor:
     """(B, N) the share of the 4 s before the car's centre or a point ``ROAD_MARGIN_M`` to either
-    side of it first leaves the road map (``SceneReading.road_logit``), squared; points outside
-    the frame count as on the road."""
+    side of it first leaves the road map (``SceneReading.road_logit``), squared; a point outside
+    the frame reads the map at the frame's nearest edge (the road extended)."""
     h = poses[..., 2]
     side = ROAD_MARGIN_M * torch.stack([-torch.sin(h), torch.cos(h)], -1)
     pts = torch.stack([poses[..., :2], poses[..., :2] + side, poses[..., :2] - side], -2)  # (B, N, T, 3, 2)
