@@ -26,8 +26,9 @@ heading from any pose for the TTC horizons, the ego hits no car ahead of it); ca
 ``CAR_CHECK_EVERY`` poses. The term added to the decision logits is ``SCENE_WEIGHT`` * log(G +
 ``SCENE_EPS``), G = no contact x time on road x (1 - ``TTC_SHARE`` (1 - no TTC)): nearly a mask,
 whose survivors the head's own logits choose among (progress, comfort and what else is not
-geometry). The cost: about 1.5 ms a scene without a car in view, more with each car
-(``benchmarks/engine.py``).
+geometry). Boxes are tested only where their bounding circles meet, by projections on their four
+axes, and TTC only for the decisions that contact and the road leave standing. The cost: about
+1.5 ms a scene without a car in view, a little more with each car (``benchmarks/engine.py``).
 """
 
 from __future__ import annotations
@@ -118,8 +119,9 @@ def scene_term(cfg: ModelConfig, reading: SceneReading, poses: Tensor) -> Tensor
     poses = poses.float()
     cars = detected_cars(reading, poses.shape[2])
     g = time_on_road(cfg, poses, reading.road_logit)
-    if cars.valid.any():
-        g = g * no_contact(poses, cars) * (1 - TTC_SHARE * (1 - no_ttc(poses, cars)))
+    if cars.valid.any():  # TTC only where G is not 0 already
+        g = g * no_contact(poses, cars)
+        g = g * (1 - TTC_SHARE * (1 - no_ttc(poses, cars, among=g > 0)))
     return SCENE_WEIGHT * torch.log(g + SCENE_EPS)
 
 
@@ -149,48 +151,45 @@ def detected_cars(reading: SceneReading, steps: int) -> Cars:
     return Cars(boxes, top > CAR_LOGIT)
 
 
-def box_corners(x: Tensor, y: Tensor, heading: Tensor, length, width) -> Tensor:
-    """(...,) box parameters -> (..., 4, 2) corners."""
-    c, s = torch.cos(heading)[..., None], torch.sin(heading)[..., None]
-    dx = torch.tensor([0.5, 0.5, -0.5, -0.5], device=x.device, dtype=x.dtype)
-    dy = torch.tensor([0.5, -0.5, -0.5, 0.5], device=x.device, dtype=x.dtype)
-    lx = torch.as_tensor(length, dtype=x.dtype, device=x.device)[..., None] * dx
-    ly = torch.as_tensor(width, dtype=x.dtype, device=x.device)[..., None] * dy
-    return torch.stack([x[..., None] + c * lx - s * ly, y[..., None] + s * lx + c * ly], -1)
+def boxes_touch(dx: Tensor, dy: Tensor, heading: Tensor, box: Tensor, half: tuple[float, float]) -> tuple[Tensor, Tensor]:
+    """The separating-axis test of the ego's rectangle (half length and width ``half``, at the origin
+    with ``heading``) against a car's (``box`` (..., 5), its centre ``dx``, ``dy`` from the ego's) by
+    projections on the four axes of the two: (touch, the car's centre ahead along the ego's axis)."""
+    hl, hw = half
+    c, s = torch.cos(heading), torch.sin(heading)
+    cc, sc = torch.cos(box[..., 2]), torch.sin(box[..., 2])
+    lc, wc = 0.5 * box[..., 3], 0.5 * box[..., 4]
+    along = dx * c + dy * s
+    cos_d, sin_d = (c * cc + s * sc).abs(), (s * cc - c * sc).abs()
+    touch = along.abs() <= hl + lc * cos_d + wc * sin_d
+    touch &= (dy * c - dx * s).abs() <= hw + lc * sin_d + wc * cos_d
+    touch &= (dx * cc + dy * sc).abs() <= lc + hl * cos_d + hw * sin_d
+    touch &= (dy * cc - dx * sc).abs() <= wc + hl * sin_d + hw * cos_d
+    return touch, along
 
 
-def boxes_overlap(a: Tensor, b: Tensor) -> Tensor:
-    """Separating-axis test of rectangles given as corners (..., 4, 2), broadcasting."""
-    apart = None
-    for box in (a, b):
-        for e in range(2):
-            edge = box[..., e + 1, :] - box[..., e, :]
-            axis = torch.stack([-edge[..., 1], edge[..., 0]], -1)[..., None, :]
-            pa, pb = (a * axis).sum(-1), (b * axis).sum(-1)
-            sep = (pa.amax(-1) < pb.amin(-1)) | (pb.amax(-1) < pa.amin(-1))
-            apart = sep if apart is None else apart | sep
-    return ~apart
-
-
-def _hits(poses: Tensor, cars: Cars, t_car: Tensor, margin: tuple[float, float], ahead: bool = False) -> Tensor:
-    """Ego boxes at poses (B, N, T, 3) grown by ``margin`` against the cars at steps ``t_car``
-    (T,): contact (B, N, T, K); with ``ahead``, only with cars whose centre is ahead of the ego at
-    that pose. Only the pairs whose bounding circles meet are tested box against box."""
-    length, width = EGO_LENGTH + 2 * margin[0], EGO_WIDTH + 2 * margin[1]
+def _hits(
+    poses: Tensor, cars: Cars, t_car: Tensor, margin: tuple[float, float], ahead: bool = False, among: Tensor | None = None
+) -> Tensor:
+    """(B, N) whether the ego box at any of the poses (B, N, T, 3), grown by ``margin``, touches a
+    car at steps ``t_car`` (T,); with ``ahead``, only a car whose centre is ahead of the ego at that
+    pose; with ``among`` (B, N), only those decisions are tested (the others: False). Only the
+    pairs whose bounding circles meet are tested box against box (``boxes_touch``)."""
+    half = (0.5 * EGO_LENGTH + margin[0], 0.5 * EGO_WIDTH + margin[1])
     box = cars.boxes[:, t_car]  # (B, T, K, 5)
-    d = box[:, None, ..., :2] - poses[..., None, :2]  # (B, N, T, K, 2)
-    reach = 0.5 * (torch.hypot(box[..., 3], box[..., 4]) + (length**2 + width**2) ** 0.5)  # (B, T, K)
-    near = (d.square().sum(-1) < reach[:, None].square()) & cars.valid[:, None, None, :]
-    hit = torch.zeros_like(near)
+    dx = box[:, None, ..., 0] - poses[..., 0, None]  # (B, N, T, K)
+    dy = box[:, None, ..., 1] - poses[..., 1, None]
+    reach = 0.5 * torch.hypot(box[..., 3], box[..., 4]) + math.hypot(*half)  # (B, T, K)
+    near = (dx.square() + dy.square() <= reach[:, None].square()) & cars.valid[:, None, None, :]
+    if among is not None:
+        near &= among[:, :, None, None]
+    hit = torch.zeros(poses.shape[:2], dtype=torch.bool, device=poses.device)
     b, n, t, k = near.nonzero(as_tuple=True)
-    p, o = poses[b, n, t], box[b, t, k]
-    if ahead and len(b):
-        dd = d[b, n, t, k]
-        front = dd[:, 0] * torch.cos(p[:, 2]) + dd[:, 1] * torch.sin(p[:, 2]) > 0
-        b, n, t, k, p, o = b[front], n[front], t[front], k[front], p[front], o[front]
     if len(b):
-        ego = box_corners(p[:, 0], p[:, 1], p[:, 2], length, width)
-        hit[b, n, t, k] = boxes_overlap(ego, box_corners(o[:, 0], o[:, 1], o[:, 2], o[:, 3], o[:, 4]))
+        touch, along = boxes_touch(dx[b, n, t, k], dy[b, n, t, k], poses[b, n, t, 2], box[b, t, k], half)
+        if ahead:
+            touch &= along > 0
+        hit[b[touch], n[touch]] = True
     return hit
 
 
@@ -198,14 +197,13 @@ def no_contact(poses: Tensor, cars: Cars, every: int = CAR_CHECK_EVERY) -> Tenso
     """(B, N) 1 where no pose's box (every ``every``-th pose), grown by ``COLLISION_MARGIN_M``,
     touches a car at the same time."""
     steps = torch.arange(every, poses.shape[2] + 1, every, device=poses.device)
-    hit = _hits(poses[:, :, steps - 1], cars, steps, COLLISION_MARGIN_M)
-    return (~hit.flatten(2).any(-1)).float()
+    return (~_hits(poses[:, :, steps - 1], cars, steps, COLLISION_MARGIN_M)).float()
 
 
-def no_ttc(poses: Tensor, cars: Cars, every: int = CAR_CHECK_EVERY) -> Tensor:
+def no_ttc(poses: Tensor, cars: Cars, every: int = CAR_CHECK_EVERY, among: Tensor | None = None) -> Tensor:
     """(B, N) 1 where, keeping its speed and heading from any pose (every ``every``-th) for each
     of ``TTC_HORIZONS_S``, the ego would not hit a car ahead of it (the car at that later time,
-    4 s at most)."""
+    4 s at most); with ``among`` (B, N), only those decisions are checked (the others: 1)."""
     T = poses.shape[2]
     xy = torch.cat([torch.zeros_like(poses[:, :, :1, :2]), poses[..., :2]], 2)
     steps = torch.arange(every, T + 1, every, device=poses.device)
@@ -213,8 +211,7 @@ def no_ttc(poses: Tensor, cars: Cars, every: int = CAR_CHECK_EVERY) -> Tensor:
     at = poses[:, :, steps - 1]
     moved = torch.cat([torch.cat([at[..., :2] + velocity * h, at[..., 2:]], -1) for h in TTC_HORIZONS_S], 2)
     t_car = torch.cat([torch.clamp(steps + round(h / DT), max=T) for h in TTC_HORIZONS_S])
-    hit = _hits(moved, cars, t_car, (0.0, 0.0), ahead=True)
-    return (~hit.flatten(2).any(-1)).float()
+    return (~_hits(moved, cars, t_car, (0.0, 0.0), ahead=True, among=among)).float()
 
 
 def time_on_road(cfg: ModelConfig, poses: Tensor, road_logit: Tensor) -> Tensor:
