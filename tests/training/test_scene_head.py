@@ -16,13 +16,14 @@ from model_core.scene_head import (
     ROAD_SUBCELLS,
     SceneHead,
     SceneReading,
+    boxes_touch,
     cell_centres,
     detected_cars,
     no_contact,
     no_ttc,
 )
 from model_core.scene_head import time_on_road as served_time_on_road
-from training.scoring import ScoringScene, no_collision, time_on_road, time_to_collision
+from training.scoring import ScoringScene, box_corners, boxes_overlap, no_collision, time_on_road, time_to_collision
 
 
 def _scene(cfg: ModelConfig, cars: list[tuple[float, float, float, float]]):
@@ -161,3 +162,21 @@ def test_the_fit_writes_a_checkpoint_with_the_scene_head_and_a_head_fit_keeps_it
     assert refit.cfg.decision_scene_head and refit.cfg.decision_path_head
     for name, p in refit.model.scene_head.state_dict().items():
         assert torch.equal(p, fitted.model.scene_head.state_dict()[name])
+
+
+def test_the_projection_test_of_two_boxes_is_the_scorers_corner_test():
+    """``boxes_touch`` (projections on the four axes, no corners) against ``scoring.boxes_overlap``
+    on 20 000 random pairs, half of them touching, many nearly."""
+    rng = np.random.default_rng(0)
+    n = 20000
+    ego = rng.uniform(-np.pi, np.pi, n)
+    car = np.stack([rng.uniform(-6, 6, n), rng.uniform(-4, 4, n), rng.uniform(-np.pi, np.pi, n),
+                    rng.uniform(3, 6, n), rng.uniform(1.5, 2.5, n)], -1)  # fmt: skip
+    half = (2.5 + 0.5, 1.0 + 0.3)
+    touch, along = boxes_touch(*(torch.from_numpy(a) for a in (car[:, 0], car[:, 1], ego, car)), half)
+    a = box_corners(np.zeros(n), np.zeros(n), ego, 2 * half[0], 2 * half[1])
+    b = box_corners(car[:, 0], car[:, 1], car[:, 2], car[:, 3], car[:, 4])
+    expected = boxes_overlap(a, b)
+    assert 0.3 < expected.mean() < 0.7
+    assert (touch.numpy() == expected).all()
+    np.testing.assert_allclose(along.numpy(), car[:, 0] * np.cos(ego) + car[:, 1] * np.sin(ego), atol=1e-9)
