@@ -151,7 +151,9 @@ def detected_cars(reading: SceneReading, steps: int) -> Cars:
     return Cars(boxes, top > CAR_LOGIT)
 
 
-def boxes_touch(dx: Tensor, dy: Tensor, heading: Tensor, box: Tensor, half: tuple[float, float]) -> tuple[Tensor, Tensor]:
+def boxes_touch(
+    dx: Tensor, dy: Tensor, heading: Tensor, box: Tensor, half: tuple[float, float]
+) -> tuple[Tensor, Tensor]:
     """The separating-axis test of the ego's rectangle (half length and width ``half``, at the origin
     with ``heading``) against a car's (``box`` (..., 5), its centre ``dx``, ``dy`` from the ego's) by
     projections on the four axes of the two: (touch, the car's centre ahead along the ego's axis)."""
@@ -169,7 +171,12 @@ def boxes_touch(dx: Tensor, dy: Tensor, heading: Tensor, box: Tensor, half: tupl
 
 
 def _hits(
-    poses: Tensor, cars: Cars, t_car: Tensor, margin: tuple[float, float], ahead: bool = False, among: Tensor | None = None
+    poses: Tensor,
+    cars: Cars,
+    t_car: Tensor,
+    margin: tuple[float, float],
+    ahead: bool = False,
+    among: Tensor | None = None,
 ) -> Tensor:
     """(B, N) whether the ego box at any of the poses (B, N, T, 3), grown by ``margin``, touches a
     car at steps ``t_car`` (T,); with ``ahead``, only a car whose centre is ahead of the ego at that
