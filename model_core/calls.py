@@ -170,6 +170,10 @@ class SurpriseResult:
     per_frame: np.ndarray  # (n_counterfactuals, n_future_frames) KL in nats, mean over the frame's tokens
     overall: np.ndarray  # (n_counterfactuals,) mean over frames
     pixel_l1: np.ndarray | None  # (n_counterfactuals,) mean |decoded factual - decoded counterfactual| / 255
+    # with a scene head (``scene_head.judge``): each counterfactual's no_contact, time_on_road,
+    # no_ttc and road_margin (n_counterfactuals,) against the cars and road it reads off the frames
+    scene: dict[str, np.ndarray] | None = None
+    risk: np.ndarray | None = None  # (n_counterfactuals,) P(unsafe) where calibrated (``risk``)
 
 
 def per_request(options, n: int, cls):

@@ -14,7 +14,7 @@ import typing
 from dataclasses import dataclass
 from typing import Any
 
-CONFIG_VERSION = 4
+CONFIG_VERSION = 5
 # Named path-primitive sets of the decision vocabulary (``decision_paths``), each the tightest
 # curvature of its quadratically spaced arcs (``decisions.arc_profiles``), 1/m: "arcs-15m" is the
 # first checkpoints'; "arcs-8m" reaches an 8 m radius, which the racetrack's 15 m curves need to
@@ -24,10 +24,13 @@ PATH_SETS: dict[str, float] = {"arcs-15m": 1.0 / 15.0, "arcs-8m": 1.0 / 8.0}
 # the fields each format version added, with the value that reads an older checkpoint as it was
 # served: version 2 added the decision vocabulary's path set and the actions' tube around it,
 # version 3 the decision tower and the decision head's path term, version 4 its scene term
+# the features of a counterfactual's risk (``risk.risk_features``), in the order of ``risk_weights``
+RISK_FEATURES = ("contact", "off_road", "ttc", "road_margin", "log_surprise")
 ADDED_FIELDS: dict[int, dict[str, Any]] = {
     2: {"decision_paths": "arcs-15m", "decision_tube_mps2": None},
     3: {"decision_tower": False, "decision_path_head": False},
     4: {"decision_scene_head": False},
+    5: {"risk_weights": (), "scene_head_layers": 2},
 }
 
 
@@ -86,6 +89,10 @@ class ModelConfig:
     # the context frames, every decision's coarse trajectory judged against them (contact, time on
     # the road, TTC), added to the head's logit
     decision_scene_head: bool = False
+    scene_head_layers: int = 2  # its 3 x 3 convolutions over the token grid
+    # the weights of a counterfactual's risk (``risk.risk``: one per ``RISK_FEATURES``, then the
+    # bias), fitted on the validation split (``training.risk``); empty: no risk reported
+    risk_weights: tuple[float, ...] = ()
     # factorised position heads (ego frame, metres)
     pos_x_range: tuple[float, float] = (-2.0, 65.0)
     pos_y_range: tuple[float, float] = (-25.0, 25.0)
@@ -99,6 +106,7 @@ class ModelConfig:
         self.camera_ego_px = tuple(float(v) for v in self.camera_ego_px)  # type: ignore[assignment]
         self.pos_x_range = tuple(float(v) for v in self.pos_x_range)  # type: ignore[assignment]
         self.pos_y_range = tuple(float(v) for v in self.pos_y_range)  # type: ignore[assignment]
+        self.risk_weights = tuple(float(v) for v in self.risk_weights)
         if self.head_dim is None:
             if self.d_model % self.n_heads:
                 raise ValueError(f"d_model={self.d_model} is not divisible by n_heads={self.n_heads}")
@@ -123,6 +131,12 @@ class ModelConfig:
         if self.image_height % self.patch_size or self.image_width % self.patch_size:
             raise ValueError(
                 f"image {self.image_height}x{self.image_width} is not divisible by patch_size={self.patch_size}"
+            )
+        if self.scene_head_layers < 1:
+            raise ValueError(f"scene_head_layers={self.scene_head_layers} must be at least 1")
+        if self.risk_weights and len(self.risk_weights) != len(RISK_FEATURES) + 1:
+            raise ValueError(
+                f"risk_weights has {len(self.risk_weights)} entries: one per feature {RISK_FEATURES}, then the bias"
             )
         if self.decision_paths not in PATH_SETS:
             raise ValueError(f"decision_paths={self.decision_paths!r} is not a known path set: {sorted(PATH_SETS)}")

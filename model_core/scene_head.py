@@ -12,7 +12,8 @@ does: that is the perception here, trained on the simulator's positions and driv
 (``training.scene``); what a decision does is computed.
 
 The perception: a small convolutional net over the token grid (the three context frames of a
-cell side by side, and the ego's speed) gives per cell the logit of a car's centre lying in it,
+cell side by side, and the ego's speed; ``ModelConfig.scene_head_layers`` 3 x 3 convolutions)
+gives per cell the logit of a car's centre lying in it,
 that centre (an offset from the cell's), its velocity against the ego's, and a ``ROAD_SUBCELLS``
 x ``ROAD_SUBCELLS`` map of the road inside the cell (0.5 m at 4 m tokens). Cars: the cells above
 ``CAR_THRESHOLD``, each moving at its velocity for the 4 s (constant velocity), as boxes of the
@@ -34,7 +35,7 @@ axes, and TTC only for the decisions that contact and the road leave standing. T
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 import torch.nn.functional as F
@@ -69,19 +70,18 @@ class SceneReading:
     car_velocity: Tensor  # (B, gh, gw, 2) its velocity, ego frame, m/s
     road_logit: Tensor  # (B, gh * ROAD_SUBCELLS, gw * ROAD_SUBCELLS) the drivable area, row 0 the frame's top
 
+    def rows(self, index) -> SceneReading:
+        """The reading of the scenes ``index`` (of the batch dimension)."""
+        return SceneReading(self.car_logit[index], self.car_xy[index], self.car_velocity[index], self.road_logit[index])
+
 
 class SceneHead(nn.Module):
     def __init__(self, cfg: ModelConfig, width: int = SCENE_HEAD_WIDTH) -> None:
         super().__init__()
         self.cfg = cfg
         self.inp = nn.Conv2d(cfg.n_context_frames * cfg.d_model + 1, width, 1)
-        self.body = nn.Sequential(
-            nn.SiLU(),
-            nn.Conv2d(width, width, 3, padding=1),
-            nn.SiLU(),
-            nn.Conv2d(width, width, 3, padding=1),
-            nn.SiLU(),
-        )
+        convs = [(nn.Conv2d(width, width, 3, padding=1), nn.SiLU()) for _ in range(cfg.scene_head_layers)]
+        self.body = nn.Sequential(nn.SiLU(), *(m for pair in convs for m in pair))
         self.out = nn.Conv2d(width, OUTPUTS, 1)
 
     def read(self, frame: Tensor, speed: Tensor) -> SceneReading:
@@ -221,10 +221,10 @@ def no_ttc(poses: Tensor, cars: Cars, every: int = CAR_CHECK_EVERY, among: Tenso
     return (~_hits(moved, cars, t_car, (0.0, 0.0), ahead=True, among=among)).float()
 
 
-def time_on_road(cfg: ModelConfig, poses: Tensor, road_logit: Tensor) -> Tensor:
-    """(B, N) the share of the 4 s before the car's centre or a point ``ROAD_MARGIN_M`` to either
-    side of it first leaves the road map (``SceneReading.road_logit``), squared; a point outside
-    the frame reads the map at the frame's nearest edge (the road extended)."""
+def road_logits(cfg: ModelConfig, poses: Tensor, road_logit: Tensor) -> Tensor:
+    """(B, N, T, 3) the road map (``SceneReading.road_logit``) read at every pose's centre and at
+    a point ``ROAD_MARGIN_M`` to either side of it; a point outside the frame reads the map at the
+    frame's nearest edge (the road extended)."""
     h = poses[..., 2]
     side = ROAD_MARGIN_M * torch.stack([-torch.sin(h), torch.cos(h)], -1)
     pts = torch.stack([poses[..., :2], poses[..., :2] + side, poses[..., :2] - side], -2)  # (B, N, T, 3, 2)
@@ -235,6 +235,42 @@ def time_on_road(cfg: ModelConfig, poses: Tensor, road_logit: Tensor) -> Tensor:
     z = F.grid_sample(
         road_logit[:, None].float(), g.reshape(B, 1, -1, 2), mode="bilinear", padding_mode="border", align_corners=False
     )
-    on = (z.reshape(B, N, T, 3) > 0).all(-1)
+    return z.reshape(B, N, T, 3)
+
+
+def time_on_road(cfg: ModelConfig, poses: Tensor, road_logit: Tensor) -> Tensor:
+    """(B, N) the share of the 4 s before the car's centre or a point ``ROAD_MARGIN_M`` to either
+    side of it first leaves the road map (``road_logits``), squared."""
+    return _time_on_road(road_logits(cfg, poses, road_logit))
+
+
+def _time_on_road(z: Tensor) -> Tensor:
+    T = z.shape[2]
+    on = (z > 0).all(-1)
     first_off = torch.where(on.all(-1), T, torch.argmin(on.to(torch.uint8), dim=-1))
     return (first_off.float() / T) ** 2
+
+
+@dataclass
+class Judgement:
+    """What the scene term finds of each trajectory, each check made in full (B, N), fp32."""
+
+    no_contact: Tensor  # 1: no pose's box touches a car (``no_contact``)
+    time_on_road: Tensor  # the share of the 4 s on the road, squared (``time_on_road``)
+    no_ttc: Tensor  # 1: keeping speed and heading it hits no car ahead (``no_ttc``)
+    road_margin: Tensor  # the least road logit along it (``road_logits``): below 0 it leaves the road
+
+    def columns(self, index) -> Judgement:
+        """The judgement of the trajectories ``index`` (of the second dimension)."""
+        return Judgement(*(getattr(self, f.name)[:, index] for f in fields(self)))
+
+
+def judge(cfg: ModelConfig, reading: SceneReading, poses: Tensor) -> Judgement:
+    """Every trajectory (poses (B, N, 40, 3)) judged against a reading in full: the scene term's
+    checks (``scene_term`` skips TTC where G is 0 already) and the road's margin."""
+    poses = poses.float()
+    cars = detected_cars(reading, poses.shape[2])
+    z = road_logits(cfg, poses, reading.road_logit)
+    ones = torch.ones(poses.shape[:2], device=poses.device)
+    contact, ttc = (no_contact(poses, cars), no_ttc(poses, cars)) if cars.valid.any() else (ones, ones)
+    return Judgement(contact, _time_on_road(z), ttc, z.flatten(2).amin(-1))

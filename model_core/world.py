@@ -6,6 +6,8 @@ plan is ``policy.plan``'s."""
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -28,8 +30,11 @@ from .calls import (
 )
 from .editing import edit, edit_groups
 from .layouts import Kind
+from .path_head import frame_grid
+from .risk import risk, risk_features
 from .runs import ModelRuns
 from .runtime import generator
+from .scene_head import judge
 
 
 def action_payload(
@@ -43,15 +48,38 @@ def action_payload(
     return ids.to(runs.device), w.to(runs.device)
 
 
+def token_poses(runs: ModelRuns, tokens: tuple[Tensor, Tensor], velocity: Tensor) -> Tensor:
+    """(40, 3) the trajectory of soft action tokens (ids, weights): their expected accelerations
+    integrated from ``velocity``, float64 on the CPU."""
+    ids, w = tokens
+    dense = torch.zeros(ids.shape[0], runs.cfg.action_vocab, dtype=torch.float64)
+    dense.scatter_add_(-1, ids.cpu(), w.cpu().double())
+    return runs.tokenizer.integrate(runs.tokenizer.expectation(dense)[None], velocity.cpu()[None])[0]
+
+
 def shifted(runs: ModelRuns, where: str, factual: tuple[Tensor, Tensor], offset_m: float, velocity: Tensor):
     """Soft tokens of the factual trajectory shifted sideways by ``offset_m``."""
     offset = finite(offset_m, f"{where}.offset_m")
-    ids, w = factual
-    dense = torch.zeros(ids.shape[0], runs.cfg.action_vocab, dtype=torch.float64)
-    dense.scatter_add_(-1, ids.cpu(), w.cpu().double())
-    poses = runs.tokenizer.integrate(runs.tokenizer.expectation(dense)[None], velocity[None])[0].numpy()
+    poses = token_poses(runs, factual, velocity).numpy()
     si, sw = runs.tokenizer.encode(runs.tokenizer.shift_laterally(poses, offset), velocity.numpy())
     return si.to(runs.device), sw.to(runs.device)
+
+
+def judged(runs: ModelRuns, ctx, rows: list[list[tuple[Tensor, Tensor]]]):
+    """Per scene, the scene term's judgement (``scene_head.judge``) of its rows' trajectories
+    (``rows[i]``: soft action tokens), or None without a scene head."""
+    head = runs.model.scene_head
+    if head is None:
+        return [None] * len(rows)
+    L = runs.policy_layout
+    frames = frame_grid(runs.cfg, runs.segment_embeds(L, ctx), L.starts["frames"])
+    speeds = ctx.velocity.double().norm(dim=-1).float()
+    reading = head.read(frames, speeds.to(runs.device))
+    out = []
+    for i, seqs in enumerate(rows):
+        poses = torch.stack([token_poses(runs, t, ctx.velocity[i]) for t in seqs])[None].to(runs.device)
+        out.append(judge(runs.cfg, reading.rows(slice(i, i + 1)), poses))
+    return out
 
 
 def own_plans(runs: ModelRuns, scenes: list[Scene], need: list[int], seed_of, cancelled=None) -> dict[int, Tensor]:
@@ -187,8 +215,10 @@ def surprise(
         row_req: list[int] = []
         ids_rows, ws_rows = [], []
         alias: list[list[int]] = []  # per request, per counterfactual: its row
+        unique: list[list[tuple[Tensor, Tensor]]] = []  # per request, its rows' soft tokens
         for i in range(len(scenes)):
             seqs = [action_payload(runs, f"factual[{i}]", factual[i], i, ctx, plans)]
+            unique.append(seqs)
             alias.append([])
             for k, a in enumerate(counterfactuals[i]):
                 if isinstance(a, LateralShift):
@@ -223,6 +253,7 @@ def surprise(
         images = None
         if pixel_l1:
             images = runs.model.vq.decode(tokens.reshape(-1, N)).reshape(len(row_req), F, -1).float()
+        judgements = judged(runs, ctx, unique)
         results = []
         for i in range(len(scenes)):
             f = first_row[i]
@@ -237,7 +268,12 @@ def surprise(
                 if images is not None:
                     l1.append(float((images[f] - images[j]).abs().mean() / 255.0))
             pf = torch.stack(per_frame).double().numpy()
-            results.append(
-                SurpriseResult(per_frame=pf, overall=pf.mean(-1), pixel_l1=np.array(l1) if images is not None else None)
-            )
+            result = SurpriseResult(pf, pf.mean(-1), np.array(l1) if images is not None else None)
+            if (j := judgements[i]) is not None:
+                j = j.columns(alias[i])
+                result.scene = {f.name: getattr(j, f.name)[0].double().cpu().numpy() for f in fields(j)}
+                if runs.cfg.risk_weights:
+                    features = risk_features(j, torch.from_numpy(result.overall))
+                    result.risk = risk(runs.cfg.risk_weights, features).numpy()
+            results.append(result)
     return results

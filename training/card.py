@@ -84,11 +84,11 @@ WORLD_SECTIONS = ("world_model", "surprise")
 def decision_head_card(run: Path, base: Path, commands: list[str], made_by: dict, oracle: list[Path]) -> dict:
     """The card of ``run``'s checkpoint, its initial model ``base`` with a decision head fitted to
     every decision's outcome (``training.outcomes fit``) or with the head's scene term
-    (``training.scene``): the base's card (data, training, post-training, commands first), the
-    fit's report, the closed loop of ``run/eval-test`` beside the
-    base's other policies on the same episodes, the model's validation closed loop
-    (``run/eval-val``) beside the oracle's reports (``training.oracle``; without, the base's
-    oracle and expert rows on the same seeds). The base's figures of
+    (``training.scene``), and the risk's calibration where made (``training.risk``): the base's
+    card (data, training, post-training, commands first), the fit's report, the closed loop of
+    ``run/eval-test`` beside the base's other policies on the same episodes, the model's
+    validation closed loop (``run/eval-val``) beside the oracle's reports (``training.oracle``;
+    without, the base's oracle and expert rows on the same seeds). The base's figures of
     the policy's plans, which the new head changes, are left out; the world model's stay (its
     weights are the base's), or come from ``run/eval-test`` where it measured them."""
     base_card = read_config(base)[1]["card"]
@@ -115,6 +115,8 @@ def decision_head_card(run: Path, base: Path, commands: list[str], made_by: dict
     heads = {"decision_head": {**own["decision_head"], "init": str(base)}}
     if "scene_head" in own:  # a scene term added to the base's head (``training.scene``): the head is the base's
         heads = {"decision_head": base_card["decision_head"], "scene_head": {**own["scene_head"], "init": str(base)}}
+    if "risk" in own:  # the counterfactuals' risk calibrated on it (``training.risk``)
+        heads["risk"] = own["risk"]
     return {
         **base_card,
         "name": own.get("name", base_card.get("name")),

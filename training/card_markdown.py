@@ -105,6 +105,15 @@ def markdown(card: dict, config: dict | None = None, n_parameters: int | None = 
             f"with the oracle on {_pct(v['agreement'])} of the validation states ({_pct(v['agreement_without'])} "
             "without)."
         )
+    if rk := card.get("risk"):
+        v = rk["val"]
+        lines.append(
+            "- Risk of a counterfactual (`/v1/surprise`'s `risk`): a logistic of the scene term's check of its "
+            f"trajectory and its surprise ({', '.join(rk['features'])}), calibrated on {v['counterfactuals']} "
+            f"counterfactuals of {rk['scenes']} validation scenes (`training.risk`): there AUROC {_num(v.get('risk'))} "
+            f"unsafe against safe (surprise {_num(v['surprise'])}, the distance from the factual path "
+            f"{_num(v['distance_m'])}), expected calibration error {v['calibration']['ece']:.3f}."
+        )
     lines += ["", "## Intended use", ""] + [f"- {x}" for x in INTENDED_USE]
     lines += ["", "## Out of scope", ""] + [f"- {x}" for x in OUT_OF_SCOPE]
     lines += ["", "## Training data", ""] + _bullets(card["data"])
@@ -197,8 +206,14 @@ def markdown(card: dict, config: dict | None = None, n_parameters: int | None = 
         )
         if uv := su.get("unsafe_vs_safe"):
             probes.append(
-                f"| surprise as a score of unsafe ({uv['unsafe']}) against safe ({uv['safe']}) counterfactuals | "
-                f"AUROC {_num(uv['surprise'])} (the distance from the factual path: {_num(uv['distance'])}) |"
+                f"| unsafe ({uv['unsafe']}) against safe ({uv['safe']}) counterfactuals | AUROC of the surprise "
+                f"{_num(uv['surprise'])}, of the distance from the factual path {_num(uv['distance_m'])}"
+                + (
+                    f", of the risk {_num(uv['risk'])} (expected calibration error {uv['calibration']['ece']:.3f})"
+                    if "risk" in uv
+                    else ""
+                )
+                + " |"
             )
     if la := ev.get("lane_response"):
         probes.append(
@@ -228,6 +243,20 @@ def markdown(card: dict, config: dict | None = None, n_parameters: int | None = 
         )
     if probes:
         lines += ["", "World model, surprise and response probes:", "", "| probe | result |", "|---|---|", *probes]
+    if (su := ev.get("surprise")) and (cal := su["unsafe_vs_safe"].get("calibration")):
+        lines += [
+            "",
+            f"The risk's reliability on the {ev.get('split', 'test')} split's "
+            f"{su['unsafe_vs_safe']['counterfactuals']} counterfactuals (per bin of the risk: how many, their "
+            "mean risk, the share that is unsafe):",
+            "",
+            "| risk | counterfactuals | mean risk | unsafe |",
+            "|---|---|---|---|",
+            *(
+                f"| {b['bin'][0]:.1f}-{b['bin'][1]:.1f} | {b['count']} | {b['risk']:.2f} | {b['unsafe']:.2f} |"
+                for b in cal["reliability"]
+            ),
+        ]
     if objects := (ev.get("world_model") or {}).get("objects"):
         lines += [
             "",

@@ -99,6 +99,18 @@ class EvaluateConfig:
 
 
 @dataclass
+class RiskConfig:
+    """``training.risk``: a counterfactual's risk calibrated on the validation split's logs."""
+
+    checkpoint: str  # a checkpoint with a scene head (ModelConfig.decision_scene_head)
+    out: str  # the calibrated checkpoint (its run directory: the parent, with the report)
+    logs: str = "data/logs"  # the logs whose val scenes give the counterfactuals
+    every: int = 4  # every k-th frame of each episode as a scene
+    scenes: int = 160  # scenes at most, spread over the split's episodes
+    decisions: int = 8  # the decision vocabulary's trajectories drawn per scene, beside the lateral offsets
+
+
+@dataclass
 class OracleConfig:
     """``training.oracle``: the best decision by the scorer, followed, closed loop."""
 
@@ -181,6 +193,7 @@ class SceneConfig:
     steps: int = 2500  # Adam steps (one-cycle schedule)
     lr: float = 1e-3  # the schedule's peak learning rate
     batch: int = 64  # states per step
+    layers: int = 2  # the head's 3 x 3 convolutions (ModelConfig.scene_head_layers)
     workers: int = 0  # processes that score the outcomes; 0: one per core
 
 

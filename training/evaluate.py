@@ -41,16 +41,17 @@ import numpy as np
 import torch
 from scipy.stats import spearmanr
 
-from model_core import Actions, EditOptions, LateralShift, PlanOptions, load_checkpoint
+from model_core import Actions, EditOptions, PlanOptions, load_checkpoint
 
 from .closed_loop import closed_loop
-from .configs import EvaluateConfig, add_flags, from_flags
+from .configs import EvaluateConfig, RiskConfig, add_flags, from_flags
 from .eval_scenes import plan_all, test_scenes, to_scene
 from .log_format import split_seeds
 from .probes import braking_response, curve_speed_response, decision_following, lane_response
+from .risk import OFFSETS, counterfactual_rows, risk_report
 from .scoring import ScoringScene, score
 from .sim.driver import POLICIES, resized
-from .world_metrics import auroc, frame_metrics
+from .world_metrics import frame_metrics
 
 SCHEDULER_TABLE = [
     ("full_replace", 1),
@@ -64,6 +65,7 @@ SCHEDULER_TABLE = [
     ("replace_js_freeze", 6),
 ]
 HORIZONS = (1, 2, 3, 4)
+SURPRISE_SCENES = 160  # the surprise section's scenes, spread over the split's episodes (``risk.spread``)
 SECTIONS = (
     "open_loop",
     "closed_loop",
@@ -77,8 +79,6 @@ SECTIONS = (
 )
 # the sections that read the logs' scenes of the split
 LOGGED_SECTIONS = ("open_loop", "schedulers", "world", "surprise", "braking", "curve_speed", "decisions")
-OFFSETS = (-6.0, -4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0, 6.0)
-SAFE_PDMS = 0.8  # a counterfactual at least this good by the scorer is safe (unsafe: NC or DAC 0)
 WORLD_ROWS = ("model", "copy_last", "vq_round_trip")  # the imagined frames and their two yardsticks
 
 
@@ -189,54 +189,31 @@ def world_model(engine, data, out_dir: Path, n_strip: int = 3) -> dict:
 
 
 def surprise_sweep(engine, data) -> dict:
-    """Lateral counterfactual sweeps of the scenes: surprise against PDMS (Spearman), and as a
-    score of unsafe (no collision or drivable area 0) against safe (PDMS at least ``SAFE_PDMS``)
-    counterfactuals by the scorer against the true future: AUROC pooled and per scenario, beside
-    the plain distance of the counterfactual from the factual path."""
-    s_all, p_all, per_scene = [], [], []
-    judged: list[tuple[str, float, float, bool]] = []  # scenario, surprise, distance, unsafe
-    tok = engine.tokenizer
-    for ep, rec in data:
-        (r,) = engine.surprise(
-            [to_scene(ep, rec)],
-            [Actions(trajectory=rec.future)],
-            [[LateralShift(o) for o in OFFSETS]],
-            EditOptions(rounds=1),
-        )
-        scene = ScoringScene.from_record(rec)
-        shifted = np.stack([tok.shift_laterally(rec.future, o) for o in OFFSETS])
-        shifted[..., 2] = rec.future[None, :, 2]
-        sub = score(shifted, scene)
-        pdms = sub["pdms"]
-        s_all += list(r.overall)
-        p_all += list(pdms)
-        unsafe = (sub["nc"] == 0) | (sub["dac"] == 0)
-        distance = np.linalg.norm(shifted[..., :2] - rec.future[None, :, :2], axis=-1).mean(-1)
-        for k in np.flatnonzero(unsafe | (pdms >= SAFE_PDMS)):
-            judged.append((ep.meta["scenario"], float(r.overall[k]), float(distance[k]), bool(unsafe[k])))
-        if np.ptp(pdms) > 0 and np.ptp(r.overall) > 0:
-            per_scene.append(spearmanr(r.overall, pdms).statistic)
-    pooled = spearmanr(s_all, p_all).statistic
+    """Counterfactuals of the scenes (``risk.counterfactual_rows``: the log's future shifted
+    sideways, and trajectories of the decision vocabulary): surprise against PDMS over each scene's
+    lateral sweep (Spearman), and unsafe against safe by the scorer against the true future
+    (``risk.risk_report``: the AUROC of the risk where the checkpoint gives one, of surprise and of
+    the plain distance from the factual path, pooled and per scenario; the risk's calibration),
+    over every counterfactual and over the lateral sweeps alone."""
+    rows = counterfactual_rows(engine, data, RiskConfig.decisions)
+    lateral = [r for r in rows if r["kind"] == "lateral_offset"]
+    per_scene = []
+    for n in sorted({r["scene"] for r in lateral}):
+        s, p = zip(*((r["surprise"], r["pdms"]) for r in lateral if r["scene"] == n), strict=True)
+        if np.ptp(p) > 0 and np.ptp(s) > 0:
+            per_scene.append(spearmanr(s, p).statistic)
+    s_all, p_all = [r["surprise"] for r in lateral], [r["pdms"] for r in lateral]
     return {
-        "spearman_pooled": float(pooled),
+        "spearman_pooled": float(spearmanr(s_all, p_all).statistic),
         "spearman_per_scene_mean": float(np.mean(per_scene)) if per_scene else None,
         "scenes": len(data),
         "offsets_m": list(OFFSETS),
+        "decisions_per_scene": RiskConfig.decisions,
         "surprise_when_pdms0": float(np.mean([s for s, p in zip(s_all, p_all, strict=True) if p == 0] or [np.nan])),
         "surprise_when_pdms1": float(np.mean([s for s, p in zip(s_all, p_all, strict=True) if p == 1] or [np.nan])),
-        "unsafe_vs_safe": unsafe_vs_safe(judged),
+        "unsafe_vs_safe": risk_report(rows),
+        "unsafe_vs_safe_lateral": risk_report(lateral),
     }
-
-
-def unsafe_vs_safe(judged: list[tuple[str, float, float, bool]]) -> dict:
-    """AUROC of surprise and of the distance baseline, unsafe against safe: pooled and per scenario."""
-
-    def rows(items) -> dict:
-        _, s, d, u = zip(*items, strict=True) if items else ((), (), (), ())
-        return {"unsafe": int(sum(u)), "safe": len(u) - int(sum(u)), "surprise": auroc(s, u), "distance": auroc(d, u)}
-
-    by = sorted({j[0] for j in judged})
-    return {**rows(judged), "by_scenario": {sc: rows([j for j in judged if j[0] == sc]) for sc in by}}
 
 
 def loss_plot(run: Path, out_dir: Path) -> None:
@@ -287,7 +264,7 @@ def main(argv=None) -> None:
         report["world_model"] = world_model(engine, small, out_dir)
         print("world model:", report["world_model"])
     if "surprise" not in args.skip:
-        report["surprise"] = surprise_sweep(engine, small)
+        report["surprise"] = surprise_sweep(engine, spread(data, SURPRISE_SCENES))
         print("surprise:", report["surprise"])
     if "lane_response" not in args.skip:
         report["lane_response"] = lane_response(engine, split_seeds(args.split, args.closed_loop_seeds))

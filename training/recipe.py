@@ -14,7 +14,7 @@ Parts, each table typed by its command's settings (``training.configs``): ``data
 VQ-VAE's settings, the dataset over ``[train.sources]``, ``[[train.stages]]``), ``grpo``
 (``[grpo]``: ``[grpo.drive]`` the states the initial model drives into, ``training.dagger``'s
 settings; ``[grpo.config]`` GRPO's), ``outcomes`` (``[outcomes]``: ``[[outcomes.steps]]`` in order,
-each a ``states``, a ``fit`` or a ``scene`` table), ``oracle`` (its validation report, beside the
+each a ``states``, a ``fit``, a ``scene`` or a ``risk`` table), ``oracle`` (its validation report, beside the
 model in the card), ``evaluate`` (one table, or several, each with its ``out``), ``card``. In the tables
 ``{run}`` and ``{init}`` stand for the run directory and the post-training's initial checkpoint; a
 key that is not a setting of its command is an error naming it.
@@ -37,6 +37,7 @@ from .configs import (
     GRPOConfig,
     OffsetsConfig,
     OracleConfig,
+    RiskConfig,
     SceneConfig,
     StatesConfig,
     VQConfig,
@@ -44,8 +45,9 @@ from .configs import (
 )
 
 DATA = {"collect": CollectConfig, "offsets": OffsetsConfig}  # the commands a [[data]] entry may run
-# the tables an [[outcomes.steps]] entry may be: ``training.outcomes states`` / ``fit``, ``training.scene``
-OUTCOMES_STEPS = {"states": StatesConfig, "fit": FitConfig, "scene": SceneConfig}
+# the tables an [[outcomes.steps]] entry may be: ``training.outcomes states`` / ``fit``, ``training.scene``,
+# ``training.risk``
+OUTCOMES_STEPS = {"states": StatesConfig, "fit": FitConfig, "scene": SceneConfig, "risk": RiskConfig}
 
 PARTS = ("data", "train", "grpo", "outcomes", "oracle", "evaluate", "card")
 # the Makefile's target for each recipe the default checkpoint is made by, in the order they run
@@ -138,7 +140,7 @@ def outcomes_commands(o: dict, run: str) -> list[str]:
             raise ValueError(f"[[outcomes.steps]] {i + 1}: one table, {', '.join(OUTCOMES_STEPS)}, not {sorted(step)}")
         kind, table = next(iter(step.items()))
         flags = _typed(OUTCOMES_STEPS[kind], table, f"outcomes step {i + 1}", run, o["init"])
-        out.append(_module("scene", flags) if kind == "scene" else _module("outcomes", [kind, *flags]))
+        out.append(_module(kind, flags) if kind in ("scene", "risk") else _module("outcomes", [kind, *flags]))
     return out
 
 

@@ -147,7 +147,7 @@ def report(head: SceneHead, frames: Tensor, speeds: Tensor, y: SceneLabels) -> d
 def fit(args: SceneConfig) -> None:
     torch.manual_seed(0)
     engine = load_checkpoint(args.init)
-    cfg = dataclasses.replace(engine.cfg, decision_scene_head=True)
+    cfg = dataclasses.replace(engine.cfg, decision_scene_head=True, scene_head_layers=args.layers)
     run = Path(args.out).parent
     run.mkdir(parents=True, exist_ok=True)
     data = {}
@@ -176,7 +176,7 @@ def fit(args: SceneConfig) -> None:
     head.eval()
     dtype = engine.model.decision_head.weight.dtype
     head = head.to(dtype).float()  # as the checkpoint will hold it
-    result = {"steps": args.steps, "lr": args.lr, "batch": args.batch}
+    result = {"steps": args.steps, "lr": args.lr, "batch": args.batch, "layers": args.layers}
     for split, (states, H, frames, speeds, y) in data.items():
         result[split] = report(head, frames, speeds, y)
         result[split] |= served_agreement(engine, head, states, H, frames, speeds, run, split, args.workers)

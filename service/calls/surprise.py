@@ -9,6 +9,7 @@ from pydantic import BaseModel, Field, model_validator
 
 from model_core import Actions, EditOptions, LateralShift, ModelSpec, WorldActionModel
 from model_core.calls import Cancelled
+from model_core.geometry import TTC_HORIZONS_S
 from model_core.inputs import CheckedScene
 
 from ..responses import ModelId, Timings
@@ -56,8 +57,21 @@ class SurpriseRequest(BaseModel):
 # ----------------------------------------------------------------------------- answer
 
 
+class SceneCheck(BaseModel):
+    """The model's own check of a counterfactual's trajectory against the other cars and the road it
+    reads off the frames (the decision head's scene term): present where the checkpoint has one."""
+
+    model_config = CLOSED
+    no_contact: bool = Field(description="no pose's box (grown by the collision margin) touches a car in the 4 s")
+    time_on_road: float = Field(description="the share of the 4 s before it first leaves the road, squared, 0..1")
+    no_ttc: bool = Field(
+        description=f"keeping speed and heading from any pose, it hits no car ahead within {max(TTC_HORIZONS_S):g} s"
+    )
+    road_margin: float = Field(description="the least road logit along it: below 0 it leaves the road")
+
+
 class SurpriseItem(BaseModel):
-    """One counterfactual's surprise."""
+    """One counterfactual's surprise, and its risk where the checkpoint is calibrated."""
 
     model_config = CLOSED
     index: int = Field(description="position in the request: counterfactuals first, then lateral_offsets")
@@ -66,14 +80,21 @@ class SurpriseItem(BaseModel):
     surprise: float = Field(description="mean over future frames of the per-token KL, nats")
     per_frame: list[float] = Field(description="per future frame, nats")
     pixel_l1: float | None = Field(None, description="mean absolute pixel difference (pixel_l1)")
+    risk: float | None = Field(
+        None,
+        description="the probability that this trajectory is unsafe within 4 s (a collision, or off the drivable "
+        "area), calibrated on the validation split (the model card gives its reliability); null where the checkpoint "
+        "has no calibration",
+    )
+    scene: SceneCheck | None = Field(None, description="the model's check against the cars and road it sees")
 
 
 class SurpriseResponse(BaseModel):
-    """Counterfactuals, riskiest first."""
+    """Counterfactuals, riskiest first (by risk where the checkpoint gives one, else by surprise)."""
 
     model_config = CLOSED
     model: ModelId = Field(description="which model answered")
-    items: list[SurpriseItem] = Field(description="riskiest (highest surprise) first")
+    items: list[SurpriseItem] = Field(description="riskiest first: highest risk, or highest surprise without one")
     frame_times_s: list[float] = Field(description="each future frame's time, s from now")
     timings: Timings = Field(description="where the time went")
 
@@ -105,6 +126,15 @@ def counterfactual_list(
     return out + [LateralShift(float(x)) for x in offsets]
 
 
+def scene_check(scene: dict, k: int) -> dict:
+    return {
+        "no_contact": bool(scene["no_contact"][k] > 0.5),
+        "time_on_road": round(float(scene["time_on_road"][k]), 6),
+        "no_ttc": bool(scene["no_ttc"][k] > 0.5),
+        "road_margin": round(float(scene["road_margin"][k]), 4),
+    }
+
+
 def surprise_out(engine: ModelSpec, r, n_counterfactuals: int, offsets: list[float]) -> dict:
     items = []
     for k in range(len(r.overall)):
@@ -117,9 +147,11 @@ def surprise_out(engine: ModelSpec, r, n_counterfactuals: int, offsets: list[flo
                 "surprise": round(float(r.overall[k]), 8),
                 "per_frame": rounded(r.per_frame[k], 8),
                 "pixel_l1": None if r.pixel_l1 is None else round(float(r.pixel_l1[k]), 6),
+                "risk": None if r.risk is None else round(float(r.risk[k]), 6),
+                "scene": None if r.scene is None else scene_check(r.scene, k),
             }
         )
-    items.sort(key=lambda it: -it["surprise"])
+    items.sort(key=lambda it: (-(it["risk"] or 0.0), -it["surprise"]))
     return {"items": items, "frame_times_s": future_frame_times(engine)}
 
 

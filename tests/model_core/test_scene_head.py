@@ -74,3 +74,61 @@ def test_a_scene_off_the_road_moves_the_decisions_and_not_the_actions(models, mo
     (alone,) = eng.plan(scenes[2:], forced)
     assert [k for k, _ in alone.decision_topk] == [k for k, _ in a[2].decision_topk]
     assert np.allclose([p for _, p in alone.decision_topk], [p for _, p in a[2].decision_topk], rtol=1e-5)
+
+
+def test_surprise_gives_each_counterfactual_the_scene_check_and_a_calibrated_risk(models, monkeypatch):
+    """What the head reads replaced by a road 8 m wide and one car 12 m ahead at the ego's speed:
+    a counterfactual 6 m to the side leaves the road, one that keeps to the lane does not, a hard
+    acceleration runs into the car; each check is ``judge``'s of the trajectory the engine
+    conditions on. Risk needs the weights and rises with what they weigh; a model without the
+    head gives neither."""
+    from model_core import Actions, EditOptions, LateralShift
+    from model_core.config import RISK_FEATURES
+    from model_core.scene_head import cell_centres
+
+    cfg, model, base = models
+    head = model.scene_head
+    read = head.read
+
+    def scene(frame, speed):
+        r = read(frame, speed)
+        rows = r.road_logit.shape[1]
+        y = (cfg.camera_ego_px[1] - (torch.arange(rows) + 0.5) * cfg.image_height / rows) / cfg.camera_px_per_m
+        r.road_logit = torch.where(y.abs() < 4.0, 10.0, -10.0)[None, :, None].expand_as(r.road_logit).clone()
+        c = cell_centres(cfg)
+        near = ((c - torch.tensor([12.0, 0.0])).norm(dim=-1)).argmin()
+        r.car_logit = torch.full_like(r.car_logit, -10.0)
+        r.car_logit.view(r.car_logit.shape[0], -1)[:, near] = 10.0
+        r.car_xy = c.expand_as(r.car_xy).clone()
+        r.car_xy.view(r.car_xy.shape[0], -1, 2)[:, near] = torch.tensor([12.0, 0.0])
+        r.car_velocity = torch.zeros_like(r.car_velocity)
+        r.car_velocity[..., 0] = speed[:, None, None]
+        return r
+
+    monkeypatch.setattr(head, "read", scene)
+    s = make_scene(cfg, 3, speed=8.0)
+    t = np.arange(1, 41) * 0.1
+    fact = Actions(trajectory=np.stack([8.0 * t, 0 * t], 1))
+    cfs = [LateralShift(0.0), LateralShift(6.0), Actions(accelerations=np.tile([3.0, 0.0], (40, 1)))]
+    (r,) = WorldActionModel(model).surprise([s], [fact], [cfs], EditOptions(seed=2))
+    assert r.risk is None and set(r.scene) == {"no_contact", "time_on_road", "no_ttc", "road_margin"}
+    assert r.scene["time_on_road"][0] == 1.0 and r.scene["road_margin"][0] > 0 and r.scene["no_contact"][0] == 1.0
+    assert r.scene["time_on_road"][1] < 0.5 and r.scene["road_margin"][1] < 0
+    assert r.scene["no_contact"][2] == 0.0 and r.scene["no_ttc"][2] == 0.0
+    weights = [0.0] * (len(RISK_FEATURES) + 1)
+    weights[RISK_FEATURES.index("contact")] = weights[RISK_FEATURES.index("off_road")] = 6.0
+    weights[-1] = -3.0
+    calibrated = dataclasses.replace(cfg, risk_weights=tuple(weights))
+    monkeypatch.setattr(model, "cfg", calibrated)
+    eng = WorldActionModel(model)
+    (c,) = eng.surprise([s], [fact], [cfs], EditOptions(seed=2))
+    assert np.array_equal(c.overall, r.overall) and c.risk.shape == (3,)
+    off_road = 1 - np.sqrt(r.scene["time_on_road"][1])
+    assert c.risk[0] == pytest.approx(1 / (1 + np.exp(3.0))) and c.risk[2] > 0.9
+    assert c.risk[1] == pytest.approx(1 / (1 + np.exp(3.0 - 6.0 * off_road)), rel=1e-5)
+    (batched, _) = eng.surprise([s, make_scene(cfg, 4)], [fact, None], [cfs, cfs[:1]], EditOptions(seed=2))
+    assert np.allclose(batched.risk, c.risk, atol=1e-6)
+    (plain,) = WorldActionModel(base).surprise([s], [fact], [cfs], EditOptions(seed=2))
+    assert plain.scene is None and plain.risk is None
+    with pytest.raises(ValueError, match="risk_weights"):
+        dataclasses.replace(cfg, risk_weights=(1.0, 2.0))
