@@ -173,6 +173,9 @@ class SurpriseResult:
     # with a scene head (``scene_head.judge``): each counterfactual's no_contact, time_on_road,
     # no_ttc and road_margin (n_counterfactuals,) against the cars and road it reads off the frames
     scene: dict[str, np.ndarray] | None = None
+    # (n_counterfactuals,) the mean distance of each trajectory from the factual one over the 4 s, m,
+    # as conditioned (the action tokens' trajectories)
+    distance_m: np.ndarray | None = None
     risk: np.ndarray | None = None  # (n_counterfactuals,) P(unsafe) where calibrated (``risk``)
 
 

@@ -25,7 +25,7 @@ PATH_SETS: dict[str, float] = {"arcs-15m": 1.0 / 15.0, "arcs-8m": 1.0 / 8.0}
 # served: version 2 added the decision vocabulary's path set and the actions' tube around it,
 # version 3 the decision tower and the decision head's path term, version 4 its scene term
 # the features of a counterfactual's risk (``risk.risk_features``), in the order of ``risk_weights``
-RISK_FEATURES = ("contact", "off_road", "ttc", "road_margin", "log_surprise")
+RISK_FEATURES = ("contact", "off_road", "ttc", "road_margin", "log_surprise", "distance")
 ADDED_FIELDS: dict[int, dict[str, Any]] = {
     2: {"decision_paths": "arcs-15m", "decision_tube_mps2": None},
     3: {"decision_tower": False, "decision_path_head": False},

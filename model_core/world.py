@@ -34,7 +34,7 @@ from .path_head import frame_grid
 from .risk import risk, risk_features
 from .runs import ModelRuns
 from .runtime import generator
-from .scene_head import judge
+from .scene_head import Judgement, judge
 
 
 def action_payload(
@@ -65,21 +65,23 @@ def shifted(runs: ModelRuns, where: str, factual: tuple[Tensor, Tensor], offset_
     return si.to(runs.device), sw.to(runs.device)
 
 
-def judged(runs: ModelRuns, ctx, rows: list[list[tuple[Tensor, Tensor]]]):
+def judged(runs: ModelRuns, ctx, rows: list[list[tuple[Tensor, Tensor]]]) -> list[tuple[Judgement | None, Tensor]]:
     """Per scene, the scene term's judgement (``scene_head.judge``) of its rows' trajectories
-    (``rows[i]``: soft action tokens), or None without a scene head."""
+    (``rows[i]``: soft action tokens; None without a scene head) and each row's mean distance from
+    row 0's (the factual) over the 4 s, m."""
+    poses = [torch.stack([token_poses(runs, t, ctx.velocity[i]) for t in seqs]) for i, seqs in enumerate(rows)]
+    distance = [(p[:, :, :2] - p[:1, :, :2]).norm(dim=-1).mean(-1) for p in poses]
     head = runs.model.scene_head
     if head is None:
-        return [None] * len(rows)
+        return [(None, d) for d in distance]
     L = runs.policy_layout
     frames = frame_grid(runs.cfg, runs.segment_embeds(L, ctx), L.starts["frames"])
     speeds = ctx.velocity.double().norm(dim=-1).float()
     reading = head.read(frames, speeds.to(runs.device))
-    out = []
-    for i, seqs in enumerate(rows):
-        poses = torch.stack([token_poses(runs, t, ctx.velocity[i]) for t in seqs])[None].to(runs.device)
-        out.append(judge(runs.cfg, reading.rows(slice(i, i + 1)), poses))
-    return out
+    return [
+        (judge(runs.cfg, reading.rows(slice(i, i + 1)), p[None].to(runs.device)), d)
+        for i, (p, d) in enumerate(zip(poses, distance, strict=True))
+    ]
 
 
 def own_plans(runs: ModelRuns, scenes: list[Scene], need: list[int], seed_of, cancelled=None) -> dict[int, Tensor]:
@@ -269,11 +271,14 @@ def surprise(
                     l1.append(float((images[f] - images[j]).abs().mean() / 255.0))
             pf = torch.stack(per_frame).double().numpy()
             result = SurpriseResult(pf, pf.mean(-1), np.array(l1) if images is not None else None)
-            if (j := judgements[i]) is not None:
+            j, distance = judgements[i]
+            distance = distance[alias[i]]
+            result.distance_m = distance.numpy()
+            if j is not None:
                 j = j.columns(alias[i])
                 result.scene = {f.name: getattr(j, f.name)[0].double().cpu().numpy() for f in fields(j)}
                 if runs.cfg.risk_weights:
-                    features = risk_features(j, torch.from_numpy(result.overall))
+                    features = risk_features(j, torch.from_numpy(result.overall), distance)
                     result.risk = risk(runs.cfg.risk_weights, features).numpy()
             results.append(result)
     return results

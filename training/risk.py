@@ -81,6 +81,7 @@ def counterfactual_rows(engine, data: list, decisions: int, seed: int = 0) -> li
             }
             if r.scene is not None:
                 row["scene_check"] = {key: float(v[k]) for key, v in r.scene.items()}
+                row["conditioned_distance_m"] = float(r.distance_m[k])  # of the trajectory conditioned on
             if r.risk is not None:
                 row["risk"] = float(r.risk[k])
             out.append(row)
@@ -90,7 +91,8 @@ def counterfactual_rows(engine, data: list, decisions: int, seed: int = 0) -> li
 def features(rows: list[dict]) -> torch.Tensor:
     """(rows, len(RISK_FEATURES)) of rows with a scene check (``risk.risk_features``)."""
     j = Judgement(*(torch.tensor([[r["scene_check"][f.name] for r in rows]]) for f in dataclasses.fields(Judgement)))
-    return risk_features(j, torch.tensor([r["surprise"] for r in rows]))
+    distance = torch.tensor([r["conditioned_distance_m"] for r in rows])
+    return risk_features(j, torch.tensor([r["surprise"] for r in rows]), distance)
 
 
 def fit_weights(x: torch.Tensor, unsafe: torch.Tensor) -> tuple[float, ...]:

@@ -80,6 +80,10 @@ class SurpriseItem(BaseModel):
     surprise: float = Field(description="mean over future frames of the per-token KL, nats")
     per_frame: list[float] = Field(description="per future frame, nats")
     pixel_l1: float | None = Field(None, description="mean absolute pixel difference (pixel_l1)")
+    distance_m: float = Field(
+        description="the mean distance of its trajectory from the factual one over the 4 s, m (as the model "
+        "conditions on them: their action tokens' trajectories)"
+    )
     risk: float | None = Field(
         None,
         description="the probability that this trajectory is unsafe within 4 s (a collision, or off the drivable "
@@ -147,6 +151,7 @@ def surprise_out(engine: ModelSpec, r, n_counterfactuals: int, offsets: list[flo
                 "surprise": round(float(r.overall[k]), 8),
                 "per_frame": rounded(r.per_frame[k], 8),
                 "pixel_l1": None if r.pixel_l1 is None else round(float(r.pixel_l1[k]), 6),
+                "distance_m": round(float(r.distance_m[k]), 4),
                 "risk": None if r.risk is None else round(float(r.risk[k]), 6),
                 "scene": None if r.scene is None else scene_check(r.scene, k),
             }

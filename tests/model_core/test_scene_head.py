@@ -112,6 +112,7 @@ def test_surprise_gives_each_counterfactual_the_scene_check_and_a_calibrated_ris
     cfs = [LateralShift(0.0), LateralShift(6.0), Actions(accelerations=np.tile([3.0, 0.0], (40, 1)))]
     (r,) = WorldActionModel(model).surprise([s], [fact], [cfs], EditOptions(seed=2))
     assert r.risk is None and set(r.scene) == {"no_contact", "time_on_road", "no_ttc", "road_margin"}
+    assert r.distance_m[0] < 0.05 and 3.0 < r.distance_m[1] < 6.0  # the shift builds up over the 4 s
     assert r.scene["time_on_road"][0] == 1.0 and r.scene["road_margin"][0] > 0 and r.scene["no_contact"][0] == 1.0
     assert r.scene["time_on_road"][1] < 0.5 and r.scene["road_margin"][1] < 0
     assert r.scene["no_contact"][2] == 0.0 and r.scene["no_ttc"][2] == 0.0

@@ -14,7 +14,9 @@ from prometheus_client.parser import text_string_to_metric_families
 import model_core.calls
 import model_core.editing
 import model_core.inputs
-from model_core import ModelConfig, load_checkpoint
+from model_core import ModelConfig, ModelSpec, load_checkpoint
+from model_core.calls import SurpriseResult
+from service.calls.surprise import SurpriseItem, surprise_out
 from service.client import AsyncClient
 
 from .conftest import scene_body
@@ -161,6 +163,9 @@ def test_surprise_sorted_riskiest_first(client):
     assert same["surprise"] == 0.0 and same["pixel_l1"] == 0.0
     assert {it["lateral_offset_m"] for it in items if it["kind"] == "lateral_offset"} == {-3.0, 3.0}
     assert len(items[0]["per_frame"]) == CFG.n_future_frames
+    assert all(it["risk"] is None and it["scene"] is None for it in items)  # no scene head, no calibration
+    assert same["distance_m"] == 0.0
+    assert all(1.0 < it["distance_m"] <= 3.0 for it in items if it["kind"] == "lateral_offset")  # built up over 4 s
 
 
 def test_model_description(client):
@@ -214,3 +219,21 @@ def test_concurrent_load_is_all_answered(server):
             )
         )
     assert codes == [200] * 40
+
+
+def test_surprise_items_come_riskiest_first_by_risk_where_given():
+    """With a calibrated checkpoint the items are ordered by risk, not by surprise, and carry the
+    model's scene check of each counterfactual."""
+    scene = {
+        "no_contact": np.array([1.0, 0.0, 1.0]),
+        "time_on_road": np.array([1.0, 1.0, 0.25]),
+        "no_ttc": np.array([1.0, 0.0, 1.0]),
+        "road_margin": np.array([4.0, 3.0, -2.0]),
+    }
+    r = SurpriseResult(np.ones((3, CFG.n_future_frames)) * [[0.9], [0.1], [0.5]], np.array([0.9, 0.1, 0.5]), None)
+    r.scene, r.risk, r.distance_m = scene, np.array([0.05, 0.97, 0.6]), np.array([0.0, 2.0, 6.0])
+    body = surprise_out(ModelSpec(CFG), r, 1, [2.0, 6.0])
+    assert [it["index"] for it in body["items"]] == [1, 2, 0]
+    first = SurpriseItem.model_validate(body["items"][0])
+    assert first.risk == 0.97 and first.scene.no_contact is False and first.scene.no_ttc is False
+    assert body["items"][1]["scene"]["time_on_road"] == 0.25 and body["items"][1]["lateral_offset_m"] == 6.0

@@ -35,7 +35,7 @@ def test_the_report_judges_unsafe_against_safe_and_leaves_the_middle_out():
     def row(sc, unsafe, pdms, surprise, distance, risk):
         check = {"no_contact": 1.0, "time_on_road": 1.0, "no_ttc": 1.0, "road_margin": 3.0}
         return {"scenario": sc, "unsafe": unsafe, "pdms": pdms, "surprise": surprise, "distance_m": distance,
-                "risk": risk, "scene_check": check}  # fmt: skip
+                "risk": risk, "scene_check": check, "conditioned_distance_m": distance}  # fmt: skip
 
     rows = [
         row("merge", True, 0.0, 0.1, 5.0, 0.9),
