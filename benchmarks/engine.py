@@ -41,6 +41,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks import write_results  # noqa: E402
 from model_core import ModelConfig, PlanOptions, Scene, WorldActionModel, build_model  # noqa: E402
 from model_core.autoregressive import plan_autoregressive  # noqa: E402
+from model_core.checkpoint import read_config  # noqa: E402
 from model_core.layouts import policy_layout  # noqa: E402
 from model_core.runtime import resolve_dtype  # noqa: E402
 
@@ -129,6 +130,7 @@ def bench_preset(name: str, dtype: torch.dtype, repeats: int, batches=(1, 8, 32)
     return out
 
 
+DEFAULT_CHECKPOINT = ROOT / "checkpoints" / "default"
 SCENE_CARS = (2, 8)  # cars in view for the scene term's rows (a validation state holds 1.8 on average)
 
 
@@ -165,12 +167,14 @@ def bench_decision_heads(dtype: torch.dtype, repeats: int, tube: float = 0.3) ->
     cfg = ModelConfig.from_name("tiny")
     path = dataclasses.replace(cfg, decision_tube_mps2=tube, decision_path_head=True)
     variants = {"no_tube_ms": cfg, "tube_ms": dataclasses.replace(cfg, decision_tube_mps2=tube), "tube_path_ms": path}
-    variants |= {f"scene_{k}_cars_ms": dataclasses.replace(path, decision_scene_head=True) for k in SCENE_CARS}
+    layers = read_config(DEFAULT_CHECKPOINT)[0].scene_head_layers  # the default's scene head
+    scene = dataclasses.replace(path, decision_scene_head=True, scene_head_layers=layers)
+    variants |= {f"scene_{k}_cars_ms": scene for k in SCENE_CARS}
     engines = {k: WorldActionModel(build_model(c, dtype=dtype)) for k, c in variants.items()}
     for k in SCENE_CARS:
         with_cars(engines[f"scene_{k}_cars_ms"].model.scene_head, k)
     opt = PlanOptions(rounds=3, scheduler="full_replace")
-    out: dict = {"tube_mps2": tube}
+    out: dict = {"tube_mps2": tube, "scene_head_layers": layers}
     for b in (1, 8):
         batch = scenes(cfg, b, seed=b)
         times: dict[str, list[float]] = {k: [] for k in engines}

@@ -193,7 +193,7 @@ class SceneConfig:
     steps: int = 2500  # Adam steps (one-cycle schedule)
     lr: float = 1e-3  # the schedule's peak learning rate
     batch: int = 64  # states per step
-    layers: int = 2  # the head's 3 x 3 convolutions (ModelConfig.scene_head_layers)
+    layers: int = 4  # the head's 3 x 3 convolutions (ModelConfig.scene_head_layers)
     workers: int = 0  # processes that score the outcomes; 0: one per core
 
 

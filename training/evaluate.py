@@ -48,7 +48,7 @@ from .configs import EvaluateConfig, RiskConfig, add_flags, from_flags
 from .eval_scenes import plan_all, test_scenes, to_scene
 from .log_format import split_seeds
 from .probes import braking_response, curve_speed_response, decision_following, lane_response
-from .risk import OFFSETS, counterfactual_rows, risk_report
+from .risk import OFFSETS, counterfactual_rows, risk_report, spread
 from .scoring import ScoringScene, score
 from .sim.driver import POLICIES, resized
 from .world_metrics import frame_metrics
@@ -256,8 +256,7 @@ def main(argv=None) -> None:
         report["open_loop"] = open_loop(engine, data)
         _print_open_loop(report["open_loop"], args.split)
     if "schedulers" not in args.skip:
-        spread = np.unique(np.linspace(0, len(data) - 1, min(len(data), 200)).round().astype(int))
-        report["schedulers"] = scheduler_table(engine, [data[i] for i in spread])  # every scenario
+        report["schedulers"] = scheduler_table(engine, spread(data, 200))  # every scenario
         _print_rows("scheduler table", report["schedulers"], ["scheduler", "rounds", "mean_l2", "pdms", "rounds_used"])
     small = data[:: max(1, len(data) // 40)][:40]
     if "world" not in args.skip:

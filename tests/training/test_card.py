@@ -228,11 +228,18 @@ def test_a_scene_term_card_keeps_the_bases_head_and_its_oracle_rows(tmp_path):
     perception = {"car_cell_auroc": 0.99, "car_centre_error_median_m": 0.5, "car_velocity_error_median_mps": 1.4}
     perception |= {"car_velocity_error_at_ego_velocity_mps": 1.9, "road_accuracy": 0.97}
     scene = {"steps": 10, "val": {**perception, "agreement": 0.73, "agreement_without": 0.71}}
-    save_checkpoint(model, run / "checkpoint", card={**base_card, "scene_head": scene})
+    calibration = {"ece": 0.021, "reliability": [{"bin": [0.0, 0.1], "count": 7, "risk": 0.04, "unsafe": 0.0}]}
+    judged = {"counterfactuals": 7, "unsafe": 2, "safe": 5, "surprise": 0.7, "distance_m": 0.9, "risk": 0.96}
+    risk = {"features": ["contact", "distance"], "scenes": 3, "val": {**judged, "calibration": calibration}}
+    save_checkpoint(model, run / "checkpoint", card={**base_card, "scene_head": scene, "risk": risk})
     better = {**row, "collision_rate": 0.1, "failure_rate": 0.1}
+    surprise = {"spearman_per_scene_mean": -0.3, "spearman_pooled": -0.2}
+    surprise |= {"unsafe_vs_safe": {**judged, "risk": 0.93, "calibration": {**calibration, "ece": 0.033}}}
     for name in ("eval-test", "eval-val"):
         (run / name).mkdir()
-        (run / name / "report.json").write_text(json.dumps({"closed_loop": {"model": better}}))
+        report = {"split": name[5:], "closed_loop": {"model": better}}
+        report |= {"surprise": surprise} if name == "eval-test" else {}
+        (run / name / "report.json").write_text(json.dumps(report))
     recipe = str(card_module.ROOT / "recipes" / "scene.toml")
     card_module.main(["--decision-head", str(run), "--base", str(tmp_path / "base"), "--recipe", recipe,
                       "--out", str(tmp_path / "default")])  # fmt: skip
@@ -242,3 +249,6 @@ def test_a_scene_term_card_keeps_the_bases_head_and_its_oracle_rows(tmp_path):
     assert [r["make"] for r in card["recipes"]] == ["make decision-head", "make default"]
     text = (tmp_path / "default" / "MODEL_CARD.md").read_text()
     assert "Scene term:" in text and "on 73% of the validation states (71% without)" in text
+    assert card["risk"] == risk and card["evaluation"]["surprise"] == surprise
+    assert "calibrated on 7 counterfactuals of 3 validation scenes" in text and "AUROC 0.96" in text
+    assert "of the risk 0.93 (expected calibration error 0.033)" in text and "| 0.0-0.1 | 7 | 0.04 | 0.00 |" in text
