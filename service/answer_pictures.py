@@ -85,8 +85,8 @@ def imagine_strip(context: list[np.ndarray | None], answer_frames: list[np.ndarr
 
 
 def surprise_chart(answer: dict) -> Image.Image:
-    """A row per counterfactual, riskiest first: its overall surprise as a bar, and a cell per
-    future frame shaded by that frame's surprise (nats)."""
+    """A row per counterfactual, riskiest first (named with its risk where the answer gives one):
+    its overall surprise as a bar, and a cell per future frame shaded by that frame's surprise (nats)."""
     items, times = answer["items"], answer["frame_times_s"]
     top = max([it["surprise"] for it in items] + [max(it["per_frame"]) for it in items] + [1e-9])
     row_h, name_w, bar_w, cell_w = 20, 150, 160, 56
@@ -100,6 +100,8 @@ def surprise_chart(answer: dict) -> Image.Image:
     for i, it in enumerate(items):
         y = row_h * (i + 1) + 2
         name = f"offset {it['lateral_offset_m']:+g} m" if it["kind"] == "lateral_offset" else f"#{it['index']}"
+        if it.get("risk") is not None:
+            name += f", risk {it['risk']:.2f}"
         draw.text((4, y + 4), name, fill=(0, 0, 0))
         length = int((bar_w - 50) * it["surprise"] / top)
         draw.rectangle([name_w, y + 3, name_w + max(length, 1), y + row_h - 3], fill=(220, 80, 60))

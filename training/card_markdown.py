@@ -96,7 +96,8 @@ def markdown(card: dict, config: dict | None = None, n_parameters: int | None = 
         v = sc["val"]
         lines.append(
             "- Scene term: the other cars and the road read off the context frames' tokens "
-            f"(`training.scene`, {sc['steps']} steps; validation: cars found at cell AUROC "
+            f"(`training.scene`, {sc.get('layers', 2)} convolutions, {sc['steps']} steps; validation: cars found at "
+            "cell AUROC "
             f"{v['car_cell_auroc']:.2f}, their centres within {v['car_centre_error_median_m']:.2f} m (median), "
             f"their velocities within {v['car_velocity_error_median_mps']:.1f} m/s where every car at the ego's "
             f"velocity is {v['car_velocity_error_at_ego_velocity_mps']:.1f} m/s off, the road right at "
