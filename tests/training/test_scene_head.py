@@ -23,6 +23,7 @@ from model_core.scene_head import (
     no_ttc,
 )
 from model_core.scene_head import time_on_road as served_time_on_road
+from training.configs import SceneConfig
 from training.scoring import ScoringScene, box_corners, boxes_overlap, no_collision, time_on_road, time_to_collision
 
 
@@ -146,7 +147,9 @@ def test_the_fit_writes_a_checkpoint_with_the_scene_head_and_a_head_fit_keeps_it
     scene.main(["--init", str(tmp_path / "init"), "--states", str(tmp_path / "states"), "--steps", "30",
                 "--batch", "4", "--out", str(out)])  # fmt: skip
     fitted = load_checkpoint(out)
-    assert fitted.cfg == dataclasses.replace(engine.cfg, decision_scene_head=True)
+    layers = SceneConfig.layers
+    assert fitted.cfg == dataclasses.replace(engine.cfg, decision_scene_head=True, scene_head_layers=layers)
+    assert len(fitted.model.scene_head.body) == 1 + 2 * layers and fitted.card["scene_head"]["layers"] == layers
     assert torch.equal(fitted.model.decision_head.weight, engine.model.decision_head.weight.to(torch.bfloat16).float())
     report = fitted.card["scene_head"]
     for split in ("train", "val"):
