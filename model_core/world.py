@@ -200,7 +200,9 @@ def surprise(
     one computation), S >= 0, and it is deterministic for a seed and independent of batch.
     ``pixel_l1`` adds the mean absolute difference of the decoded futures, in [0, 1].
     ``factual[i]`` None means the model's own plan; a ``LateralShift`` counterfactual is the
-    factual trajectory moved sideways.
+    factual trajectory moved sideways. Each counterfactual also gets its trajectory's mean distance
+    from the factual one (as conditioned on), with a scene head the scene term's check of it
+    (``scene_head.judge``), and where the checkpoint is calibrated its risk (``risk``).
     """
     if len(factual) != len(scenes) or len(counterfactuals) != len(scenes):
         raise InputError("factual", "one factual sequence and one list of counterfactuals per scene")
