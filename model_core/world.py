@@ -278,7 +278,7 @@ def surprise(
             result.distance_m = distance.numpy()
             if j is not None:
                 j = j.columns(alias[i])
-                result.scene = {f.name: getattr(j, f.name)[0].double().cpu().numpy() for f in fields(j)}
+                result.scene = {c.name: getattr(j, c.name)[0].double().cpu().numpy() for c in fields(j)}
                 if runs.cfg.risk_weights:
                     features = risk_features(j, torch.from_numpy(result.overall), distance)
                     result.risk = risk(runs.cfg.risk_weights, features).numpy()
