@@ -10,11 +10,14 @@ cell's centre, its velocity against the ego's, from the simulator's positions 0.
 drivable area (the scorer's raster, grown as it judges, at the centres of each cell's
 ``ROAD_SUBCELLS`` x ``ROAD_SUBCELLS`` sub-cells). The net reads the context frames' token
 embeddings (``path_head.frame_grid``, computed once per state) and is fitted by Adam on the binary
-cross-entropy of cars and road, with the smooth L1 of a car's centre and velocity in the cells
-that hold one; the backbone and every other head stay as they are.
+cross-entropy of cars and road (a car's cell weighted ``car_weight``: a car's centre lies in
+about 1 of 128 cells, and unweighted the head finds half of them), with the smooth L1 of a car's
+centre and velocity in the cells that hold one; the backbone and every other head stay as they
+are. The states' encodings are kept (``cached_features``, in ``cache``) for a fit again with other
+settings.
 
 Reported on the validation states (``report``): the cars' cell AUROC, precision and recall at
-``CAR_THRESHOLD``, their centre and velocity errors (beside every car taken at the ego's
+``CAR_THRESHOLD`` (recall also by scenario), their centre and velocity errors (beside every car taken at the ego's
 velocity), the road's AUROC and accuracy; and the served decision's agreement with the oracle
 (``outcomes.agreement``) with the term and without it. The checkpoint: the initial model with the
 scene head (``ModelConfig.decision_scene_head``).
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import os
 import time
@@ -49,7 +53,15 @@ from model_core.scene_head import (
 from .configs import SceneConfig, add_flags, from_flags
 from .decision_heads import all_logits, initial_path_head, path_features, path_logits, scene_terms
 from .grpo.states import State
-from .outcomes import agreement, agreement_by_scenario, cached_outcomes, informative, split_states, state_speed
+from .outcomes import (
+    agreement,
+    agreement_by_scenario,
+    cached_outcomes,
+    informative,
+    scenario_of,
+    split_states,
+    state_speed,
+)
 from .scoring import _on_raster
 from .world_metrics import auroc
 
@@ -102,9 +114,9 @@ def scene_labels(cfg, states: list[State]) -> SceneLabels:
     return out
 
 
-def loss(head: SceneHead, frames: Tensor, speeds: Tensor, y: SceneLabels) -> Tensor:
+def loss(head: SceneHead, frames: Tensor, speeds: Tensor, y: SceneLabels, car_weight: float = 1.0) -> Tensor:
     r = head.read(frames, speeds)
-    total = F.binary_cross_entropy_with_logits(r.car_logit, y.car)
+    total = F.binary_cross_entropy_with_logits(r.car_logit, y.car, pos_weight=torch.tensor(car_weight))
     total = total + F.binary_cross_entropy_with_logits(r.road_logit, y.road)
     m = y.car > 0
     if m.any():
@@ -123,12 +135,14 @@ def read_all(head: SceneHead, frames: Tensor, speeds: Tensor, batch: int = 128) 
     return SceneReading(*(torch.cat([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(SceneReading)))
 
 
-def report(head: SceneHead, frames: Tensor, speeds: Tensor, y: SceneLabels) -> dict:
-    """Perception on states with labels ``y`` (the module's docstring)."""
+def report(head: SceneHead, frames: Tensor, speeds: Tensor, y: SceneLabels, states: list[State]) -> dict:
+    """Perception on ``states`` with labels ``y`` (the module's docstring)."""
     r = read_all(head, frames, speeds)
     m = y.car > 0
     mv = m & y.velocity.isfinite().all(-1)
     found = torch.sigmoid(r.car_logit) > CAR_THRESHOLD
+    names = np.array([scenario_of(s) for s in states])
+    hits, cars = (found & m).sum((1, 2)).numpy(), m.sum((1, 2)).numpy()
     centres = cell_centres(head.cfg)
     ego = torch.stack([speeds, torch.zeros_like(speeds)], -1)[:, None, None].expand_as(r.car_velocity)
     return {
@@ -136,6 +150,9 @@ def report(head: SceneHead, frames: Tensor, speeds: Tensor, y: SceneLabels) -> d
         "car_cell_auroc": auroc(r.car_logit.flatten().numpy(), m.flatten().numpy()),
         "car_precision": float((found & m).sum() / max(1, int(found.sum()))),
         "car_recall": float((found & m).sum() / max(1, int(m.sum()))),
+        "car_recall_by_scenario": {
+            sc: float(hits[names == sc].sum() / max(1, cars[names == sc].sum())) for sc in sorted(set(names))
+        },
         "car_centre_error_median_m": float((r.car_xy - centres)[m].sub(y.offset[m]).norm(dim=-1).median()),
         "car_velocity_error_median_mps": float((r.car_velocity - ego)[mv].sub(y.velocity[mv]).norm(dim=-1).median()),
         "car_velocity_error_at_ego_velocity_mps": float(y.velocity[mv].norm(dim=-1).median()),
@@ -153,10 +170,8 @@ def fit(args: SceneConfig) -> None:
     data = {}
     for split in ("train", "val"):
         states = split_states(args.states, split)
-        t0 = time.perf_counter()
-        H, frames, _ = path_features(engine, engine.decisions, states)
+        H, frames = cached_features(engine, states, Path(args.cache or run) / f"features-{split}.pt")
         speeds = torch.tensor([state_speed(s) for s in states])
-        print(f"{split}: {len(states)} states encoded in {time.perf_counter() - t0:.0f} s", flush=True)
         data[split] = (states, H, frames, speeds, scene_labels(cfg, states))
     _, _, frames, speeds, y = data["train"]
     head = SceneHead(cfg)
@@ -166,7 +181,7 @@ def fit(args: SceneConfig) -> None:
     t0 = time.perf_counter()
     for step in range(1, args.steps + 1):
         j = torch.randint(0, len(frames), (args.batch,), generator=g)
-        value = loss(head, frames[j], speeds[j], y.rows(j))
+        value = loss(head, frames[j], speeds[j], y.rows(j), args.car_weight)
         opt.zero_grad()
         value.backward()
         opt.step()
@@ -177,8 +192,9 @@ def fit(args: SceneConfig) -> None:
     dtype = engine.model.decision_head.weight.dtype
     head = head.to(dtype).float()  # as the checkpoint will hold it
     result = {"steps": args.steps, "lr": args.lr, "batch": args.batch, "layers": args.layers}
+    result["car_weight"] = args.car_weight
     for split, (states, H, frames, speeds, y) in data.items():
-        result[split] = report(head, frames, speeds, y)
+        result[split] = report(head, frames, speeds, y, states)
         result[split] |= served_agreement(engine, head, states, H, frames, speeds, run, split, args.workers)
         print(split, json.dumps(result[split]), flush=True)
     model = engine.model
@@ -187,6 +203,30 @@ def fit(args: SceneConfig) -> None:
     save_checkpoint(model, args.out, dtype=torch.bfloat16, card={**engine.card, "scene_head": result})
     (run / "scene.json").write_text(json.dumps(result, indent=1))
     print(f"wrote {args.out}")
+
+
+def backbone_digest(engine: WorldActionModel) -> str:
+    """A digest of the engine's weights but the scene head's: what the frames' features depend on."""
+    h = hashlib.sha1()
+    for name, p in sorted(engine.model.state_dict().items()):
+        if not name.startswith("scene_head."):
+            h.update(name.encode())
+            h.update(p.detach().float().cpu().numpy().tobytes())
+    return h.hexdigest()
+
+
+def cached_features(engine: WorldActionModel, states: list[State], cache: Path) -> tuple[Tensor, Tensor]:
+    """The states' decision-query states and context-frame grids (``path_features``), kept in
+    ``cache`` for the same states and the same weights (a fit again with other settings reuses them)."""
+    key = {"states": [s.name for s in states], "weights": backbone_digest(engine)}
+    if cache.exists() and (kept := torch.load(cache, weights_only=False))["key"] == key:
+        return kept["H"], kept["frames"]
+    t0 = time.perf_counter()
+    H, frames, _ = path_features(engine, engine.decisions, states)
+    print(f"{len(states)} states encoded in {time.perf_counter() - t0:.0f} s", flush=True)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"key": key, "H": H, "frames": frames}, cache)
+    return H, frames
 
 
 def served_agreement(

@@ -156,8 +156,18 @@ def test_the_fit_writes_a_checkpoint_with_the_scene_head_and_a_head_fit_keeps_it
         r = report[split]
         assert r["states_with_a_preference"] == len(states)
         assert 0 <= r["agreement"] <= 1 and 0 <= r["agreement_without"] <= 1 and 0 <= r["road_accuracy"] <= 1
+        assert set(r["car_recall_by_scenario"]) == {"merge"}
+    assert report["car_weight"] == SceneConfig.car_weight
     (plan,) = fitted.plan([states[0].scene], PlanOptions(rounds=2))
     assert plan.samples[0].poses.shape == (40, 3)
+    # a fit again from the same weights and states reads their encodings from the cache
+    assert (out.parent / "features-train.pt").exists() and (out.parent / "features-val.pt").exists()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(scene, "path_features", lambda *a, **k: pytest.fail("encoded again"))
+        again = tmp_path / "run" / "weighted"
+        scene.main(["--init", str(tmp_path / "init"), "--states", str(tmp_path / "states"), "--steps", "5",
+                    "--batch", "4", "--car-weight", "3", "--cache", str(out.parent), "--out", str(again)])  # fmt: skip
+    assert load_checkpoint(again).card["scene_head"]["car_weight"] == 3
     head_out = tmp_path / "head" / "checkpoint"
     outcomes.main(["fit", "--init", str(out), "--states", str(tmp_path / "states"), "--steps", "20", "--lr", "0.01",
                    "--batch", "4", "--out", str(head_out)])  # fmt: skip
