@@ -194,7 +194,7 @@ class SceneConfig:
     lr: float = 1e-3  # the schedule's peak learning rate
     batch: int = 64  # states per step
     layers: int = 4  # the head's 3 x 3 convolutions (ModelConfig.scene_head_layers)
-    car_weight: float = 1.0  # the weight of a car's cell in the cars' cross-entropy (its pos_weight)
+    car_weight: float = 4.0  # the weight of a car's cell in the cars' cross-entropy (its pos_weight)
     cache: str = ""  # where the states' encodings are kept (a fit again reuses them); "": the run's directory
     workers: int = 0  # processes that score the outcomes; 0: one per core
 

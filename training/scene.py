@@ -10,8 +10,8 @@ cell's centre, its velocity against the ego's, from the simulator's positions 0.
 drivable area (the scorer's raster, grown as it judges, at the centres of each cell's
 ``ROAD_SUBCELLS`` x ``ROAD_SUBCELLS`` sub-cells). The net reads the context frames' token
 embeddings (``path_head.frame_grid``, computed once per state) and is fitted by Adam on the binary
-cross-entropy of cars and road (a car's cell weighted ``car_weight``: a car's centre lies in
-about 1 of 128 cells, and unweighted the head finds half of them), with the smooth L1 of a car's
+cross-entropy of cars and road (a car's cell weighted ``car_weight``: cars' centres lie in
+about 1.6 of 128 cells a state, and unweighted the head finds half of them), with the smooth L1 of a car's
 centre and velocity in the cells that hold one; the backbone and every other head stay as they
 are. The states' encodings are kept (``cached_features``, in ``cache``) for a fit again with other
 settings.
