@@ -96,9 +96,10 @@ def markdown(card: dict, config: dict | None = None, n_parameters: int | None = 
         v = sc["val"]
         lines.append(
             "- Scene term: the other cars and the road read off the context frames' tokens "
-            f"(`training.scene`, {sc.get('layers', 2)} convolutions, {sc['steps']} steps; validation: cars found at "
-            "cell AUROC "
-            f"{v['car_cell_auroc']:.2f}, their centres within {v['car_centre_error_median_m']:.2f} m (median), "
+            f"(`training.scene`, {sc.get('layers', 2)} convolutions, {sc['steps']} steps, a car's cell weighted "
+            f"{sc.get('car_weight', 1):g}; validation: cars found at cell AUROC {v['car_cell_auroc']:.3f}, "
+            f"{_pct(v['car_recall'])} of them at a precision of {_pct(v['car_precision'])}, "
+            f"their centres within {v['car_centre_error_median_m']:.2f} m (median), "
             f"their velocities within {v['car_velocity_error_median_mps']:.1f} m/s where every car at the ego's "
             f"velocity is {v['car_velocity_error_at_ego_velocity_mps']:.1f} m/s off, the road right at "
             f"{_pct(v['road_accuracy'])} of 0.5 m cells), every decision's coarse trajectory judged against them "

@@ -227,7 +227,8 @@ def test_a_scene_term_card_keeps_the_bases_head_and_its_oracle_rows(tmp_path):
     run = tmp_path / "run"
     perception = {"car_cell_auroc": 0.99, "car_centre_error_median_m": 0.5, "car_velocity_error_median_mps": 1.4}
     perception |= {"car_velocity_error_at_ego_velocity_mps": 1.9, "road_accuracy": 0.97}
-    scene = {"steps": 10, "val": {**perception, "agreement": 0.73, "agreement_without": 0.71}}
+    perception |= {"car_recall": 0.85, "car_precision": 0.71}
+    scene = {"steps": 10, "car_weight": 4.0, "val": {**perception, "agreement": 0.73, "agreement_without": 0.71}}
     calibration = {"ece": 0.021, "reliability": [{"bin": [0.0, 0.1], "count": 7, "risk": 0.04, "unsafe": 0.0}]}
     judged = {"counterfactuals": 7, "unsafe": 2, "safe": 5, "surprise": 0.7, "distance_m": 0.9, "risk": 0.96}
     risk = {"features": ["contact", "distance"], "scenes": 3, "val": {**judged, "calibration": calibration}}
@@ -249,6 +250,7 @@ def test_a_scene_term_card_keeps_the_bases_head_and_its_oracle_rows(tmp_path):
     assert [r["make"] for r in card["recipes"]] == ["make decision-head", "make default"]
     text = (tmp_path / "default" / "MODEL_CARD.md").read_text()
     assert "Scene term:" in text and "on 73% of the validation states (71% without)" in text
+    assert "a car's cell weighted 4;" in text and "85% of them at a precision of 71%" in text
     assert card["risk"] == risk and card["evaluation"]["surprise"] == surprise
     assert "calibrated on 7 counterfactuals of 3 validation scenes" in text and "AUROC 0.96" in text
     assert "of the risk 0.93 (expected calibration error 0.033)" in text and "| 0.0-0.1 | 7 | 0.04 | 0.00 |" in text
