@@ -11,14 +11,14 @@ drivable area (the scorer's raster, grown as it judges, at the centres of each c
 ``ROAD_SUBCELLS`` x ``ROAD_SUBCELLS`` sub-cells). The net reads the context frames' token
 embeddings (``path_head.frame_grid``, computed once per state) and is fitted by Adam on the binary
 cross-entropy of cars and road (a car's cell weighted ``car_weight``: cars' centres lie in
-about 1.6 of 128 cells a state, and unweighted the head finds half of them), with the smooth L1 of a car's
-centre and velocity in the cells that hold one; the backbone and every other head stay as they
-are. The states' encodings are kept (``cached_features``, in ``cache``) for a fit again with other
-settings.
+about 1.6 of 128 cells a state, and unweighted the head finds half of them), with the smooth L1
+of a car's centre and velocity in the cells that hold one; the backbone and every other head stay
+as they are. The states' encodings are kept (``cached_features``, in ``cache``) for a fit again
+with other settings.
 
 Reported on the validation states (``report``): the cars' cell AUROC, precision and recall at
-``CAR_THRESHOLD`` (recall also by scenario), their centre and velocity errors (beside every car taken at the ego's
-velocity), the road's AUROC and accuracy; and the served decision's agreement with the oracle
+``CAR_THRESHOLD`` (recall also by scenario), their centre and velocity errors (beside every car
+taken at the ego's velocity), the road's AUROC and accuracy; and the served decision's agreement with the oracle
 (``outcomes.agreement``) with the term and without it. The checkpoint: the initial model with the
 scene head (``ModelConfig.decision_scene_head``).
 """
@@ -114,7 +114,7 @@ def scene_labels(cfg, states: list[State]) -> SceneLabels:
     return out
 
 
-def loss(head: SceneHead, frames: Tensor, speeds: Tensor, y: SceneLabels, car_weight: float = 1.0) -> Tensor:
+def loss(head: SceneHead, frames: Tensor, speeds: Tensor, y: SceneLabels, car_weight: float) -> Tensor:
     r = head.read(frames, speeds)
     total = F.binary_cross_entropy_with_logits(r.car_logit, y.car, pos_weight=torch.tensor(car_weight))
     total = total + F.binary_cross_entropy_with_logits(r.road_logit, y.road)
@@ -167,10 +167,10 @@ def fit(args: SceneConfig) -> None:
     cfg = dataclasses.replace(engine.cfg, decision_scene_head=True, scene_head_layers=args.layers)
     run = Path(args.out).parent
     run.mkdir(parents=True, exist_ok=True)
-    data = {}
+    data, weights = {}, backbone_digest(engine)
     for split in ("train", "val"):
         states = split_states(args.states, split)
-        H, frames = cached_features(engine, states, Path(args.cache or run) / f"features-{split}.pt")
+        H, frames = cached_features(engine, states, weights, Path(args.cache or run) / f"features-{split}.pt")
         speeds = torch.tensor([state_speed(s) for s in states])
         data[split] = (states, H, frames, speeds, scene_labels(cfg, states))
     _, _, frames, speeds, y = data["train"]
@@ -215,10 +215,11 @@ def backbone_digest(engine: WorldActionModel) -> str:
     return h.hexdigest()
 
 
-def cached_features(engine: WorldActionModel, states: list[State], cache: Path) -> tuple[Tensor, Tensor]:
+def cached_features(engine: WorldActionModel, states: list[State], weights: str, cache: Path) -> tuple[Tensor, Tensor]:
     """The states' decision-query states and context-frame grids (``path_features``), kept in
-    ``cache`` for the same states and the same weights (a fit again with other settings reuses them)."""
-    key = {"states": [s.name for s in states], "weights": backbone_digest(engine)}
+    ``cache`` for the same states and the same weights (``weights``: the engine's
+    ``backbone_digest``; a fit again with other settings reuses them)."""
+    key = {"states": [s.name for s in states], "weights": weights}
     if cache.exists() and (kept := torch.load(cache, weights_only=False))["key"] == key:
         return kept["H"], kept["frames"]
     t0 = time.perf_counter()
