@@ -180,6 +180,7 @@ class FitConfig:
     tower: bool = False  # fit a decision tower with the head (training.decision_heads)
     path_head: bool = True  # fit the head's path term (model_core.path_head)
     batch: int = 128  # states per step of a tower's or path term's fit
+    cache: str = ""  # where the states' encodings are kept (outcomes.cached_encodings); "": the run's directory
     workers: int = 0  # processes that score; 0: one per core
 
 
@@ -195,7 +196,7 @@ class SceneConfig:
     batch: int = 64  # states per step
     layers: int = 4  # the head's 3 x 3 convolutions (ModelConfig.scene_head_layers)
     car_weight: float = 4.0  # the weight of a car's cell in the cars' cross-entropy (its pos_weight)
-    cache: str = ""  # where the states' encodings are kept (a fit again reuses them); "": the run's directory
+    cache: str = ""  # where the states' encodings are kept (outcomes.cached_encodings); "": the run's directory
     workers: int = 0  # processes that score the outcomes; 0: one per core
 
 

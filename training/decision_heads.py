@@ -8,7 +8,8 @@ the states as well (``docs/experiments.md``).
   every block, reading the context's keys and values as the backbone computes them (computed
   once per state, ``contexts``); a step runs one token through it per state.
 - The path term (``model_core.path_head.PathHead``) reads the context frames' token embeddings at
-  the points of each decision's own path (computed once per state, ``path_features``).
+  the points of each decision's own path (``encodings``, computed once per state, and
+  ``state_points``).
 The backbone, its action tokens and the world model stay as they are. Both start where the
 initial model is (the tower as the backbone's copy, the path term at zero) and are fitted with
 the head's rows by Adam in batches of states; the validation states' agreement chooses the step
@@ -138,12 +139,10 @@ def tower_logits(engine: WorldActionModel, kv: Tensor) -> Logits:
 
 
 # ----------------------------------------------------------------------------- the path term
-def path_features(
-    engine: WorldActionModel, vocab: DecisionVocabulary, states: list[State], batch: int = 32
-) -> tuple[Tensor, Tensor, Tensor]:
-    """(the decision query's states (N, d), the context frames' token embeddings on their grid
-    (N, gh, gw, F * d, ``path_head.frame_grid``), bf16, every decision's path points under
-    ``vocab`` (N, decisions, P, 2)), fp32 but where said."""
+def encodings(engine: WorldActionModel, states: list[State], batch: int = 32) -> tuple[Tensor, Tensor]:
+    """(the decision query's states (N, d), fp32, the context frames' token embeddings on their
+    grid (N, gh, gw, F * d, ``path_head.frame_grid``), bf16): what the path and scene terms read
+    of each state, whatever the decisions."""
     H, frames = [], []
     with torch.inference_mode():
         for k in range(0, len(states), batch):
@@ -153,8 +152,13 @@ def path_features(
             frames.append(
                 frame_grid(engine.cfg, x_ctx, engine.runs.policy_layout.starts["frames"]).to(torch.bfloat16).cpu()
             )
-    speeds = [float(np.hypot(*s.scene.velocity)) for s in states]
-    return torch.cat(H), torch.cat(frames), path_points(decision_poses(vocab, speeds))
+    return torch.cat(H), torch.cat(frames)
+
+
+def state_points(vocab: DecisionVocabulary, speeds: Tensor) -> Tensor:
+    """(N, decisions, P, 2) the points of every decision's own path under ``vocab`` at the states'
+    speeds (N,), fp32."""
+    return path_points(decision_poses(vocab, speeds.tolist()))
 
 
 def initial_path_head(engine: WorldActionModel) -> PathHead:
@@ -165,8 +169,9 @@ def initial_path_head(engine: WorldActionModel) -> PathHead:
 
 
 def path_logits(features: tuple[Tensor, Tensor, Tensor], prior: Tensor | None = None) -> Logits:
-    """The decisions' logits of the states ``rows`` of ``path_features``, plus ``prior`` (states,
-    decisions) where given (a scene term, ``scene_terms``: fixed while the head is fitted)."""
+    """The decisions' logits of the states ``rows`` of ``features`` (``encodings``' two and
+    ``state_points``), plus ``prior`` (states, decisions) where given (a scene term,
+    ``scene_terms``: fixed while the head is fitted)."""
     H, frames, points = features
     if prior is None:
         return lambda term, head, rows: H[rows] @ head.T + term(frames[rows], points[rows])
@@ -175,7 +180,7 @@ def path_logits(features: tuple[Tensor, Tensor, Tensor], prior: Tensor | None = 
 
 def scene_terms(head: SceneHead, vocab: DecisionVocabulary, frames: Tensor, speeds: Tensor, batch: int = 64) -> Tensor:
     """(N, decisions) the scene head's term (``model_core.scene_head``) of every state, fp32: the
-    context frames' grids ``frames`` (``path_features``) at the states' speeds (N,)."""
+    context frames' grids ``frames`` (``encodings``) at the states' speeds (N,)."""
     out = []
     with torch.no_grad():
         for k in range(0, len(frames), batch):

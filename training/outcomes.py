@@ -28,7 +28,8 @@ capped at the expert's) are broken toward the expert's own path (``targets``), a
 States whose decisions all score within ``MIN_SPREAD`` of each other carry no preference and are
 left out.
 The backbone is kept: the decision query's hidden state (``policy.decision_hidden``) is computed
-once per state and only the head (d x decisions) is fitted, in seconds, from the initial model's
+once per state (kept on disk per root and split for a fit again, ``cached_encodings``, in
+``--cache``) and only the head (d x decisions) is fitted, in seconds, from the initial model's
 own head; by default on a smooth basis over the decision grid (``decision_basis``: neighbouring
 decisions have neighbouring outcomes), which generalises to the validation states better than
 400 free rows (``docs/experiments.md``). With ``--path-head`` the head's path term
@@ -45,6 +46,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -59,18 +61,18 @@ from torch import Tensor
 from model_core import WorldActionModel, load_checkpoint, save_checkpoint
 from model_core.config import PATH_SETS
 from model_core.decisions import DecisionVocabulary
-from model_core.policy import decision_hidden
 
 from .configs import FitConfig, StatesConfig, add_flags, from_flags
 from .decision_heads import (
     all_logits,
     contexts,
+    encodings,
     fit_early_stopped,
     initial_path_head,
     initial_tower,
-    path_features,
     path_logits,
     scene_terms,
+    state_points,
     tower_logits,
 )
 from .grpo.states import State
@@ -89,6 +91,11 @@ MIN_SPREAD = 1e-3  # states whose decisions' scores all lie within this carry no
 # chose among them at random and drove 2 m/s^2 faster each replan (docs/experiments.md)
 TIE_BREAK_PER_M = 0.01
 BASIS_WIDTH = 0.7  # the basis bumps' width, in their spacing (``decision_basis``)
+# the heads that read the states' encodings (``decision_heads.encodings``) and take no part in them:
+# a fit's or another head's weights there leave a cache of the encodings valid (``backbone_digest``)
+ENCODING_READERS = (
+    "decision_head", "path_head", "scene_head", "vision_head", "action_head", "pos_x_head", "pos_y_head", "special_head"
+)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- states
@@ -137,12 +144,53 @@ def load_states(root: str | Path, split: str) -> list[State]:
     return out
 
 
-def split_states(roots: list[str], split: str) -> list[State]:
-    """The states of a split under every root (``load_states``); none is an error naming where."""
-    states = [s for root in roots for s in load_states(root, split)]
-    if not states:
+def states_by_root(roots: list[str], split: str) -> dict[str, list[State]]:
+    """The states of a split under each root (``load_states``); none at all is an error naming where."""
+    by_root = {root: load_states(root, split) for root in roots}
+    if not any(by_root.values()):
         raise SystemExit(f"no states under {', '.join(str(Path(r) / split) for r in roots)}")
-    return states
+    return by_root
+
+
+def joined(by_root: dict[str, list[State]]) -> list[State]:
+    """Every root's states (``states_by_root``), in the roots' order."""
+    return [s for states in by_root.values() for s in states]
+
+
+def backbone_digest(engine: WorldActionModel) -> str:
+    """A digest of the weights the states' encodings depend on: all but ``ENCODING_READERS``'."""
+    h = hashlib.sha1()
+    for name, p in sorted(engine.model.state_dict().items()):
+        if name.split(".")[0] not in ENCODING_READERS:
+            h.update(name.encode())
+            h.update(p.detach().float().cpu().numpy().tobytes())
+    return h.hexdigest()
+
+
+def cached_encodings(
+    engine: WorldActionModel, by_root: dict[str, list[State]], split: str, weights: str, cache: Path
+) -> tuple[Tensor, Tensor]:
+    """``decision_heads.encodings`` of every root's states (``states_by_root``), in their order,
+    each root's kept in ``cache`` for the same states and weights (``weights``: the engine's
+    ``backbone_digest``): a fit again, with other settings, other roots beside, or from a model
+    that differs in a head only, encodes none of them again."""
+    H, frames = [], []
+    for root, states in by_root.items():
+        if not states:
+            continue
+        path = cache / f"encodings-{str(Path(root)).strip('/').replace('/', '+')}-{split}.pt"
+        key = {"states": [s.name for s in states], "weights": weights}
+        if path.exists() and (kept := torch.load(path, weights_only=False))["key"] == key:
+            h, f = kept["H"], kept["frames"]
+        else:
+            t0 = time.perf_counter()
+            h, f = encodings(engine, states)
+            print(f"{root} {split}: {len(states)} states encoded in {time.perf_counter() - t0:.0f} s", flush=True)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            torch.save({"key": key, "H": h, "frames": f}, path)
+        H.append(h)
+        frames.append(f)
+    return torch.cat(H), torch.cat(frames)
 
 
 def record(args: StatesConfig) -> None:
@@ -185,16 +233,6 @@ def _outcome(job: tuple[DecisionVocabulary, State]) -> np.ndarray:
 def state_speed(s: State) -> float:
     """The speed every decision's coarse trajectory starts from: the scene's, as the model is served."""
     return float(np.hypot(*s.scene.velocity))
-
-
-def hidden_states(engine: WorldActionModel, states: list[State], batch: int = 32) -> Tensor:
-    """The decision query's hidden state of every state's scene (states, d), fp32."""
-    out = []
-    with torch.inference_mode():
-        for k in range(0, len(states), batch):
-            ctx = engine.runs.context([s.scene for s in states[k : k + batch]])
-            out.append(decision_hidden(engine.runs, engine.runs.policy_layout, ctx, use_cache=False)[2].float())
-    return torch.cat(out)
 
 
 def expert_distances(vocab: DecisionVocabulary, states: list[State]) -> np.ndarray:
@@ -299,25 +337,26 @@ def fit(args: FitConfig) -> None:
     vocab = DecisionVocabulary(cfg)
     run = Path(args.out).parent
     run.mkdir(parents=True, exist_ok=True)
-    data = {}
+    data, weights = {}, backbone_digest(engine)
     for split in ("train", "val"):
-        states = split_states(args.states, split)
+        by_root = states_by_root(args.states, split)
+        states = joined(by_root)
         R, R_old = cached_outcomes(
             engine, vocab, states, run / f"outcomes-{split}.pt", args.workers or os.cpu_count() or 1
         )
-        t0 = time.perf_counter()
         if args.tower:
+            t0 = time.perf_counter()
             feats = tower_logits(engine, contexts(engine, states))
-        elif args.path_head:
-            feats = path_features(engine, vocab, states)
+            print(f"{split}: {len(states)} contexts in {time.perf_counter() - t0:.0f} s", flush=True)
+        else:
+            H, frames = cached_encodings(engine, by_root, split, weights, Path(args.cache or run))
+            feats = H
+        if args.path_head:
             scene = engine.model.scene_head
             speeds = torch.tensor([state_speed(s) for s in states])
             # a model's scene term is fixed while the head is fitted: the head learns what it leaves
-            prior = None if scene is None else scene_terms(copy.deepcopy(scene).float().cpu(), vocab, feats[1], speeds)
-            feats = path_logits(feats, prior)
-        else:
-            feats = hidden_states(engine, states)
-        print(f"{split}: {len(states)} states encoded in {time.perf_counter() - t0:.0f} s", flush=True)
+            prior = None if scene is None else scene_terms(copy.deepcopy(scene).float().cpu(), vocab, frames, speeds)
+            feats = path_logits((H, frames, state_points(vocab, speeds)), prior)
         data[split] = (states, R, R_old, feats)
     states, R, _, feats = data["train"]
     keep = informative(R)

@@ -13,7 +13,7 @@ embeddings (``path_head.frame_grid``, computed once per state) and is fitted by 
 cross-entropy of cars and road (a car's cell weighted ``car_weight``: cars' centres lie in
 about 1.6 of 128 cells a state, and unweighted the head finds half of them), with the smooth L1
 of a car's centre and velocity in the cells that hold one; the backbone and every other head stay
-as they are. The states' encodings are kept (``cached_features``, in ``cache``) for a fit again
+as they are. The states' encodings are kept (``outcomes.cached_encodings``, in ``cache``) for a fit again
 with other settings.
 
 Reported on the validation states (``report``): the cars' cell AUROC, precision and recall at
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import os
 import time
@@ -40,7 +39,6 @@ from torch import Tensor
 
 from model_core import WorldActionModel, load_checkpoint, save_checkpoint
 from model_core.geometry import DT
-from model_core.path_head import decision_poses, path_points
 from model_core.scene_head import (
     CAR_THRESHOLD,
     ROAD_SUBCELLS,
@@ -51,16 +49,19 @@ from model_core.scene_head import (
 )
 
 from .configs import SceneConfig, add_flags, from_flags
-from .decision_heads import all_logits, initial_path_head, path_features, path_logits, scene_terms
+from .decision_heads import all_logits, initial_path_head, path_logits, scene_terms, state_points
 from .grpo.states import State
 from .outcomes import (
     agreement,
     agreement_by_scenario,
+    backbone_digest,
+    cached_encodings,
     cached_outcomes,
     informative,
+    joined,
     scenario_of,
-    split_states,
     state_speed,
+    states_by_root,
 )
 from .scoring import _on_raster
 from .world_metrics import auroc
@@ -169,8 +170,9 @@ def fit(args: SceneConfig) -> None:
     run.mkdir(parents=True, exist_ok=True)
     data, weights = {}, backbone_digest(engine)
     for split in ("train", "val"):
-        states = split_states(args.states, split)
-        H, frames = cached_features(engine, states, weights, Path(args.cache or run) / f"features-{split}.pt")
+        by_root = states_by_root(args.states, split)
+        states = joined(by_root)
+        H, frames = cached_encodings(engine, by_root, split, weights, Path(args.cache or run))
         speeds = torch.tensor([state_speed(s) for s in states])
         data[split] = (states, H, frames, speeds, scene_labels(cfg, states))
     _, _, frames, speeds, y = data["train"]
@@ -205,31 +207,6 @@ def fit(args: SceneConfig) -> None:
     print(f"wrote {args.out}")
 
 
-def backbone_digest(engine: WorldActionModel) -> str:
-    """A digest of the engine's weights but the scene head's: what the frames' features depend on."""
-    h = hashlib.sha1()
-    for name, p in sorted(engine.model.state_dict().items()):
-        if not name.startswith("scene_head."):
-            h.update(name.encode())
-            h.update(p.detach().float().cpu().numpy().tobytes())
-    return h.hexdigest()
-
-
-def cached_features(engine: WorldActionModel, states: list[State], weights: str, cache: Path) -> tuple[Tensor, Tensor]:
-    """The states' decision-query states and context-frame grids (``path_features``), kept in
-    ``cache`` for the same states and the same weights (``weights``: the engine's
-    ``backbone_digest``; a fit again with other settings reuses them)."""
-    key = {"states": [s.name for s in states], "weights": weights}
-    if cache.exists() and (kept := torch.load(cache, weights_only=False))["key"] == key:
-        return kept["H"], kept["frames"]
-    t0 = time.perf_counter()
-    H, frames, _ = path_features(engine, engine.decisions, states)
-    print(f"{len(states)} states encoded in {time.perf_counter() - t0:.0f} s", flush=True)
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"key": key, "H": H, "frames": frames}, cache)
-    return H, frames
-
-
 def served_agreement(
     engine: WorldActionModel,
     head: SceneHead,
@@ -247,7 +224,7 @@ def served_agreement(
         engine, engine.decisions, states, run / f"outcomes-{split}.pt", workers or os.cpu_count() or 1
     )
     keep = np.flatnonzero(informative(R))
-    features = (H, frames, path_points(decision_poses(engine.decisions, speeds.tolist())))
+    features = (H, frames, state_points(engine.decisions, speeds))
     weight = engine.model.decision_head.weight.float().cpu()
     own = all_logits(initial_path_head(engine), weight, path_logits(features), keep)
     served = own + scene_terms(head, engine.decisions, frames[keep], speeds[keep])

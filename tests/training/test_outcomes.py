@@ -13,6 +13,7 @@ from model_core.decisions import DecisionVocabulary
 pytest.importorskip("highway_env")
 
 from training import outcomes  # noqa: E402
+from training.decision_heads import encodings  # noqa: E402
 from training.grpo.states import State  # noqa: E402
 
 
@@ -81,8 +82,9 @@ def test_every_replan_keeps_its_scene_and_the_privileged_future(recorded, engine
     R = outcomes.outcomes(DecisionVocabulary(engine.cfg, "arcs-8m"), states)
     assert R.shape == (4, engine.cfg.n_decisions) and R.min() >= 0 and R.max() <= 1
     assert outcomes.informative(R).all()
-    H = outcomes.hidden_states(engine, states, batch=3)
+    H, frames = encodings(engine, states, batch=3)
     assert H.shape == (4, engine.cfg.d_model) and H.dtype == torch.float32
+    assert frames.shape == (4, *engine.cfg.grid_hw, engine.cfg.n_context_frames * engine.cfg.d_model)
 
 
 @pytest.mark.parametrize("extra", ["--no-path-head", "--tower", "--path-head"])

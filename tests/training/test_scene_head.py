@@ -3,6 +3,7 @@
 
 import dataclasses
 import pickle
+import shutil
 
 import numpy as np
 import pytest
@@ -24,6 +25,7 @@ from model_core.scene_head import (
 )
 from model_core.scene_head import time_on_road as served_time_on_road
 from training.configs import SceneConfig
+from training.decision_heads import encodings
 from training.scoring import ScoringScene, box_corners, boxes_overlap, no_collision, time_on_road, time_to_collision
 
 
@@ -142,7 +144,7 @@ def test_the_fit_writes_a_checkpoint_with_the_scene_head_and_a_head_fit_keeps_it
         (tmp_path / "states" / split).mkdir(parents=True)
         with (tmp_path / "states" / split / "merge-00002.pkl").open("wb") as f:
             pickle.dump({"states": states, "outcome": outcome}, f)
-    save_checkpoint(engine.model, tmp_path / "init")
+    save_checkpoint(engine.model, tmp_path / "init", dtype=torch.bfloat16)  # as the checkpoints it fits
     out = tmp_path / "run" / "checkpoint"
     scene.main(["--init", str(tmp_path / "init"), "--states", str(tmp_path / "states"), "--steps", "30",
                 "--batch", "4", "--out", str(out)])  # fmt: skip
@@ -160,17 +162,25 @@ def test_the_fit_writes_a_checkpoint_with_the_scene_head_and_a_head_fit_keeps_it
     assert report["car_weight"] == SceneConfig.car_weight
     (plan,) = fitted.plan([states[0].scene], PlanOptions(rounds=2))
     assert plan.samples[0].poses.shape == (40, 3)
-    # a fit again from the same weights and states reads their encodings from the cache
-    assert (out.parent / "features-train.pt").exists() and (out.parent / "features-val.pt").exists()
+    # a fit again from the same weights reads the encodings of the states it has seen from the
+    # cache (one file per root and split), and encodes only another root's
+    slug = str(tmp_path / "states").strip("/").replace("/", "+")
+    assert {p.name for p in out.parent.glob("encodings-*.pt")} == {f"encodings-{slug}-{s}.pt" for s in ("train", "val")}
+    shutil.copytree(tmp_path / "states", tmp_path / "more")
+    encoded = []
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(scene, "path_features", lambda *a, **k: pytest.fail("encoded again"))
+        mp.setattr(outcomes, "encodings", lambda e, states: encoded.append(len(states)) or encodings(e, states))
         again = tmp_path / "run" / "weighted"
-        scene.main(["--init", str(tmp_path / "init"), "--states", str(tmp_path / "states"), "--steps", "5",
-                    "--batch", "4", "--car-weight", "3", "--cache", str(out.parent), "--out", str(again)])  # fmt: skip
-    assert load_checkpoint(again).card["scene_head"]["car_weight"] == 3
-    head_out = tmp_path / "head" / "checkpoint"
-    outcomes.main(["fit", "--init", str(out), "--states", str(tmp_path / "states"), "--steps", "20", "--lr", "0.01",
-                   "--batch", "4", "--out", str(head_out)])  # fmt: skip
+        scene.main(["--init", str(tmp_path / "init"), "--states", str(tmp_path / "states"), str(tmp_path / "more"),
+                    "--steps", "5", "--batch", "4", "--car-weight", "3", "--cache", str(out.parent),
+                    "--out", str(again)])  # fmt: skip
+        assert encoded == [len(states), len(states)]  # the second root's train and val states
+        assert load_checkpoint(again).card["scene_head"]["car_weight"] == 3
+        # the head's fit from the scene's checkpoint: its weights differ in the scene head only
+        head_out = tmp_path / "head" / "checkpoint"
+        outcomes.main(["fit", "--init", str(out), "--states", str(tmp_path / "states"), "--steps", "20",
+                       "--lr", "0.01", "--batch", "4", "--cache", str(out.parent), "--out", str(head_out)])  # fmt: skip
+        assert len(encoded) == 2
     refit = load_checkpoint(head_out)
     assert refit.cfg.decision_scene_head and refit.cfg.decision_path_head
     for name, p in refit.model.scene_head.state_dict().items():
