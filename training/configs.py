@@ -169,7 +169,7 @@ class FitConfig:
     """``training.outcomes fit``: the default's last fit (the path term, from the basis-fitted head)."""
 
     init: str  # the checkpoint whose head is fitted (its backbone kept)
-    out: str  # the fitted checkpoint (its run directory: the parent, with the outcome caches)
+    out: str  # the fitted checkpoint (its run directory: the parent, with its report)
     states: list[str] = field(default_factory=lambda: ["data/outcomes"])  # roots of recorded states
     paths: str = "arcs-8m"  # the decision vocabulary's path set (ModelConfig.decision_paths)
     tube: float = 0.3  # the decision tube, m/s^2 (ModelConfig.decision_tube_mps2)
@@ -180,7 +180,7 @@ class FitConfig:
     tower: bool = False  # fit a decision tower with the head (training.decision_heads)
     path_head: bool = True  # fit the head's path term (model_core.path_head)
     batch: int = 128  # states per step of a tower's or path term's fit
-    cache: str = ""  # where the states' encodings are kept (outcomes.cached_encodings); "": the run's directory
+    cache: str = ""  # the states' encodings and outcomes, per root (outcomes.cache_file); "": the run's directory
     workers: int = 0  # processes that score; 0: one per core
 
 
@@ -189,14 +189,14 @@ class SceneConfig:
     """``training.scene``: the decision head's scene term (the default's fit)."""
 
     init: str  # the checkpoint the scene head is added to (every other weight kept)
-    out: str  # the checkpoint with the head (its run directory: the parent, with the outcome caches)
+    out: str  # the checkpoint with the head (its run directory: the parent, with its report)
     states: list[str] = field(default_factory=lambda: ["data/outcomes"])  # roots of recorded states
     steps: int = 2500  # Adam steps (one-cycle schedule)
     lr: float = 1e-3  # the schedule's peak learning rate
     batch: int = 64  # states per step
     layers: int = 4  # the head's 3 x 3 convolutions (ModelConfig.scene_head_layers)
     car_weight: float = 4.0  # the weight of a car's cell in the cars' cross-entropy (its pos_weight)
-    cache: str = ""  # where the states' encodings are kept (outcomes.cached_encodings); "": the run's directory
+    cache: str = ""  # the states' encodings and outcomes, per root (outcomes.cache_file); "": the run's directory
     workers: int = 0  # processes that score the outcomes; 0: one per core
 
 

@@ -28,8 +28,8 @@ capped at the expert's) are broken toward the expert's own path (``targets``), a
 States whose decisions all score within ``MIN_SPREAD`` of each other carry no preference and are
 left out.
 The backbone is kept: the decision query's hidden state (``policy.decision_hidden``) is computed
-once per state (kept on disk per root and split for a fit again, ``cached_encodings``, in
-``--cache``) and only the head (d x decisions) is fitted, in seconds, from the initial model's
+once per state (kept on disk per root and split for a fit again, as the outcomes are,
+``cache_file``, in ``--cache``) and only the head (d x decisions) is fitted, in seconds, from the initial model's
 own head; by default on a smooth basis over the decision grid (``decision_basis``: neighbouring
 decisions have neighbouring outcomes), which generalises to the validation states better than
 400 free rows (``docs/experiments.md``). With ``--path-head`` the head's path term
@@ -167,6 +167,11 @@ def backbone_digest(engine: WorldActionModel) -> str:
     return h.hexdigest()
 
 
+def cache_file(cache: Path, kind: str, root: str, split: str) -> Path:
+    """Where ``kind`` ("encodings", "outcomes") of a root's states of a split are kept in ``cache``."""
+    return cache / f"{kind}-{str(Path(root)).strip('/').replace('/', '+')}-{split}.pt"
+
+
 def cached_encodings(
     engine: WorldActionModel, by_root: dict[str, list[State]], split: str, weights: str, cache: Path
 ) -> tuple[Tensor, Tensor]:
@@ -178,7 +183,7 @@ def cached_encodings(
     for root, states in by_root.items():
         if not states:
             continue
-        path = cache / f"encodings-{str(Path(root)).strip('/').replace('/', '+')}-{split}.pt"
+        path = cache_file(cache, "encodings", root, split)
         key = {"states": [s.name for s in states], "weights": weights}
         if path.exists() and (kept := torch.load(path, weights_only=False))["key"] == key:
             h, f = kept["H"], kept["frames"]
@@ -310,20 +315,33 @@ def fit_head(
     return make(param).detach()
 
 
-def cached_outcomes(engine, vocab: DecisionVocabulary, states: list[State], cache: Path, workers: int) -> tuple:
-    """(R under ``vocab``, R under the engine's own vocabulary), kept in ``cache`` for the same
-    states and vocabularies (a fit again with other settings or from another model reuses them)."""
-    key = {"states": [s.name for s in states], "paths": vocab.profiles.tolist()}
-    key["own"] = engine.decisions.profiles.tolist()
-    if cache.exists() and (kept := torch.load(cache, weights_only=False))["key"] == key:
-        return kept["R"], kept["R_old"]
-    t0 = time.perf_counter()
-    R = outcomes(vocab, states, workers)
-    same = np.array_equal(engine.decisions.profiles, vocab.profiles)
-    R_old = R if same else outcomes(engine.decisions, states, workers)
-    print(f"{len(states)} states scored in {time.perf_counter() - t0:.0f} s", flush=True)
-    torch.save({"key": key, "R": R, "R_old": R_old}, cache)
-    return R, R_old
+def cached_outcomes(
+    engine, vocab: DecisionVocabulary, by_root: dict[str, list[State]], split: str, cache: Path, workers: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(R under ``vocab``, R under the engine's own vocabulary) of every root's states
+    (``states_by_root``), in their order, each root's kept in ``cache`` for the same states and
+    vocabularies (a fit again with other settings, other roots beside or from another model
+    scores none of them again)."""
+    R, R_old = [], []
+    for root, states in by_root.items():
+        if not states:
+            continue
+        path = cache_file(cache, "outcomes", root, split)
+        key = {"states": [s.name for s in states], "paths": vocab.profiles.tolist()}
+        key["own"] = engine.decisions.profiles.tolist()
+        if path.exists() and (kept := torch.load(path, weights_only=False))["key"] == key:
+            r, r_old = kept["R"], kept["R_old"]
+        else:
+            t0 = time.perf_counter()
+            r = outcomes(vocab, states, workers)
+            same = np.array_equal(engine.decisions.profiles, vocab.profiles)
+            r_old = r if same else outcomes(engine.decisions, states, workers)
+            print(f"{root} {split}: {len(states)} states scored in {time.perf_counter() - t0:.0f} s", flush=True)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            torch.save({"key": key, "R": r, "R_old": r_old}, path)
+        R.append(r)
+        R_old.append(r_old)
+    return np.concatenate(R), np.concatenate(R_old)
 
 
 def fit(args: FitConfig) -> None:
@@ -341,15 +359,14 @@ def fit(args: FitConfig) -> None:
     for split in ("train", "val"):
         by_root = states_by_root(args.states, split)
         states = joined(by_root)
-        R, R_old = cached_outcomes(
-            engine, vocab, states, run / f"outcomes-{split}.pt", args.workers or os.cpu_count() or 1
-        )
+        cache = Path(args.cache or run)
+        R, R_old = cached_outcomes(engine, vocab, by_root, split, cache, args.workers or os.cpu_count() or 1)
         if args.tower:
             t0 = time.perf_counter()
             feats = tower_logits(engine, contexts(engine, states))
             print(f"{split}: {len(states)} contexts in {time.perf_counter() - t0:.0f} s", flush=True)
         else:
-            H, frames = cached_encodings(engine, by_root, split, weights, Path(args.cache or run))
+            H, frames = cached_encodings(engine, by_root, split, weights, cache)
             feats = H
         if args.path_head:
             scene = engine.model.scene_head

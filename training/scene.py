@@ -13,8 +13,8 @@ embeddings (``path_head.frame_grid``, computed once per state) and is fitted by 
 cross-entropy of cars and road (a car's cell weighted ``car_weight``: cars' centres lie in
 about 1.6 of 128 cells a state, and unweighted the head finds half of them), with the smooth L1
 of a car's centre and velocity in the cells that hold one; the backbone and every other head stay
-as they are. The states' encodings are kept (``outcomes.cached_encodings``, in ``cache``) for a fit again
-with other settings.
+as they are. The states' encodings and outcomes are kept per root (``outcomes.cache_file``, in ``cache``) for a
+fit again with other settings.
 
 Reported on the validation states (``report``): the cars' cell AUROC, precision and recall at
 ``CAR_THRESHOLD`` (recall also by scenario), their centre and velocity errors (beside every car
@@ -168,13 +168,13 @@ def fit(args: SceneConfig) -> None:
     cfg = dataclasses.replace(engine.cfg, decision_scene_head=True, scene_head_layers=args.layers)
     run = Path(args.out).parent
     run.mkdir(parents=True, exist_ok=True)
-    data, weights = {}, backbone_digest(engine)
+    data, weights, cache = {}, backbone_digest(engine), Path(args.cache or run)
     for split in ("train", "val"):
         by_root = states_by_root(args.states, split)
         states = joined(by_root)
-        H, frames = cached_encodings(engine, by_root, split, weights, Path(args.cache or run))
+        H, frames = cached_encodings(engine, by_root, split, weights, cache)
         speeds = torch.tensor([state_speed(s) for s in states])
-        data[split] = (states, H, frames, speeds, scene_labels(cfg, states))
+        data[split] = (by_root, H, frames, speeds, scene_labels(cfg, states))
     _, _, frames, speeds, y = data["train"]
     head = SceneHead(cfg)
     opt = torch.optim.Adam(head.parameters(), lr=args.lr)
@@ -195,9 +195,9 @@ def fit(args: SceneConfig) -> None:
     head = head.to(dtype).float()  # as the checkpoint will hold it
     result = {"steps": args.steps, "lr": args.lr, "batch": args.batch, "layers": args.layers}
     result["car_weight"] = args.car_weight
-    for split, (states, H, frames, speeds, y) in data.items():
-        result[split] = report(head, frames, speeds, y, states)
-        result[split] |= served_agreement(engine, head, states, H, frames, speeds, run, split, args.workers)
+    for split, (by_root, H, frames, speeds, y) in data.items():
+        result[split] = report(head, frames, speeds, y, joined(by_root))
+        result[split] |= served_agreement(engine, head, by_root, H, frames, speeds, cache, split, args.workers)
         print(split, json.dumps(result[split]), flush=True)
     model = engine.model
     model.scene_head = head.to(device=model.decision_head.weight.device, dtype=dtype)
@@ -210,19 +210,19 @@ def fit(args: SceneConfig) -> None:
 def served_agreement(
     engine: WorldActionModel,
     head: SceneHead,
-    states: list[State],
+    by_root: dict[str, list[State]],
     H: Tensor,
     frames: Tensor,
     speeds: Tensor,
-    run: Path,
+    cache: Path,
     split: str,
     workers: int,
 ) -> dict:
     """The served decision's agreement with the oracle (``outcomes.agreement``) without the scene
-    term and with it, over the states that carry a preference, and by scenario with it."""
-    R, _ = cached_outcomes(
-        engine, engine.decisions, states, run / f"outcomes-{split}.pt", workers or os.cpu_count() or 1
-    )
+    term and with it, over the states (``outcomes.states_by_root``) that carry a preference, and by
+    scenario with it; the outcomes kept in ``cache`` (``outcomes.cached_outcomes``)."""
+    states = joined(by_root)
+    R, _ = cached_outcomes(engine, engine.decisions, by_root, split, cache, workers or os.cpu_count() or 1)
     keep = np.flatnonzero(informative(R))
     features = (H, frames, state_points(engine.decisions, speeds))
     weight = engine.model.decision_head.weight.float().cpu()

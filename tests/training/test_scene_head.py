@@ -162,10 +162,11 @@ def test_the_fit_writes_a_checkpoint_with_the_scene_head_and_a_head_fit_keeps_it
     assert report["car_weight"] == SceneConfig.car_weight
     (plan,) = fitted.plan([states[0].scene], PlanOptions(rounds=2))
     assert plan.samples[0].poses.shape == (40, 3)
-    # a fit again from the same weights reads the encodings of the states it has seen from the
-    # cache (one file per root and split), and encodes only another root's
+    # a fit again from the same weights reads the encodings (and outcomes) of the states it has
+    # seen from the cache (one file per root and split), and encodes only another root's
     slug = str(tmp_path / "states").strip("/").replace("/", "+")
-    assert {p.name for p in out.parent.glob("encodings-*.pt")} == {f"encodings-{slug}-{s}.pt" for s in ("train", "val")}
+    kept = {f"{kind}-{slug}-{s}.pt" for kind in ("encodings", "outcomes") for s in ("train", "val")}
+    assert {p.name for p in out.parent.glob("*.pt")} == kept
     shutil.copytree(tmp_path / "states", tmp_path / "more")
     encoded = []
     with pytest.MonkeyPatch.context() as mp:
