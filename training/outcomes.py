@@ -52,6 +52,7 @@ import multiprocessing as mp
 import os
 import pickle
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -172,30 +173,44 @@ def cache_file(cache: Path, kind: str, root: str, split: str) -> Path:
     return cache / f"{kind}-{str(Path(root)).strip('/').replace('/', '+')}-{split}.pt"
 
 
-def cached_encodings(
-    engine: WorldActionModel, by_root: dict[str, list[State]], split: str, weights: str, cache: Path
-) -> tuple[Tensor, Tensor]:
-    """``decision_heads.encodings`` of every root's states (``states_by_root``), in their order,
-    each root's kept in ``cache`` for the same states and weights (``weights``: the engine's
-    ``backbone_digest``): a fit again, with other settings, other roots beside, or from a model
-    that differs in a head only, encodes none of them again."""
-    H, frames = [], []
+def cached(
+    cache: Path, kind: str, by_root: dict[str, list[State]], split: str, key: dict, compute: Callable[[list], dict]
+) -> list[dict]:
+    """For each root's states of ``by_root`` (``states_by_root``; the roots without any left out),
+    ``compute(states)`` (a dict of arrays), kept in ``cache`` (``cache_file``) under ``key`` and the
+    states' names, and read back where both are the same."""
+    out = []
     for root, states in by_root.items():
         if not states:
             continue
-        path = cache_file(cache, "encodings", root, split)
-        key = {"states": [s.name for s in states], "weights": weights}
-        if path.exists() and (kept := torch.load(path, weights_only=False))["key"] == key:
-            h, f = kept["H"], kept["frames"]
-        else:
-            t0 = time.perf_counter()
-            h, f = encodings(engine, states)
-            print(f"{root} {split}: {len(states)} states encoded in {time.perf_counter() - t0:.0f} s", flush=True)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            torch.save({"key": key, "H": h, "frames": f}, path)
-        H.append(h)
-        frames.append(f)
-    return torch.cat(H), torch.cat(frames)
+        path = cache_file(cache, kind, root, split)
+        full = {**key, "states": [s.name for s in states]}
+        if path.exists() and (kept := torch.load(path, weights_only=False))["key"] == full:
+            out.append(kept)
+            continue
+        t0 = time.perf_counter()
+        kept = {"key": full, **compute(states)}
+        print(f"{root} {split}: {len(states)} states' {kind} in {time.perf_counter() - t0:.0f} s", flush=True)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(kept, path)
+        out.append(kept)
+    return out
+
+
+def cached_encodings(
+    engine: WorldActionModel, by_root: dict[str, list[State]], split: str, weights: str, cache: Path
+) -> tuple[Tensor, Tensor]:
+    """``decision_heads.encodings`` of every root's states, in their order, each root's kept in
+    ``cache`` (``cached``) for the same weights (``weights``: the engine's ``backbone_digest``): a
+    fit again, with other settings, other roots beside, or from a model that differs in a head
+    only, encodes none of them again."""
+
+    def compute(states: list[State]) -> dict:
+        H, frames = encodings(engine, states)
+        return {"H": H, "frames": frames}
+
+    parts = cached(cache, "encodings", by_root, split, {"weights": weights}, compute)
+    return torch.cat([p["H"] for p in parts]), torch.cat([p["frames"] for p in parts])
 
 
 def record(args: StatesConfig) -> None:
@@ -318,30 +333,18 @@ def fit_head(
 def cached_outcomes(
     engine, vocab: DecisionVocabulary, by_root: dict[str, list[State]], split: str, cache: Path, workers: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(R under ``vocab``, R under the engine's own vocabulary) of every root's states
-    (``states_by_root``), in their order, each root's kept in ``cache`` for the same states and
-    vocabularies (a fit again with other settings, other roots beside or from another model
-    scores none of them again)."""
-    R, R_old = [], []
-    for root, states in by_root.items():
-        if not states:
-            continue
-        path = cache_file(cache, "outcomes", root, split)
-        key = {"states": [s.name for s in states], "paths": vocab.profiles.tolist()}
-        key["own"] = engine.decisions.profiles.tolist()
-        if path.exists() and (kept := torch.load(path, weights_only=False))["key"] == key:
-            r, r_old = kept["R"], kept["R_old"]
-        else:
-            t0 = time.perf_counter()
-            r = outcomes(vocab, states, workers)
-            same = np.array_equal(engine.decisions.profiles, vocab.profiles)
-            r_old = r if same else outcomes(engine.decisions, states, workers)
-            print(f"{root} {split}: {len(states)} states scored in {time.perf_counter() - t0:.0f} s", flush=True)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            torch.save({"key": key, "R": r, "R_old": r_old}, path)
-        R.append(r)
-        R_old.append(r_old)
-    return np.concatenate(R), np.concatenate(R_old)
+    """(R under ``vocab``, R under the engine's own vocabulary) of every root's states, in their
+    order, each root's kept in ``cache`` (``cached``) for the same vocabularies (a fit again with
+    other settings, other roots beside or from another model scores none of them again)."""
+    same = np.array_equal(engine.decisions.profiles, vocab.profiles)
+
+    def compute(states: list[State]) -> dict:
+        R = outcomes(vocab, states, workers)
+        return {"R": R, "R_old": R if same else outcomes(engine.decisions, states, workers)}
+
+    key = {"paths": vocab.profiles.tolist(), "own": engine.decisions.profiles.tolist()}
+    parts = cached(cache, "outcomes", by_root, split, key, compute)
+    return np.concatenate([p["R"] for p in parts]), np.concatenate([p["R_old"] for p in parts])
 
 
 def fit(args: FitConfig) -> None:
