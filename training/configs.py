@@ -174,7 +174,8 @@ class FitConfig:
     paths: str = "arcs-8m"  # the decision vocabulary's path set (ModelConfig.decision_paths)
     tube: float = 0.3  # the decision tube, m/s^2 (ModelConfig.decision_tube_mps2)
     tau: float = 0.05  # the soft targets' temperature
-    steps: int = 1200  # Adam steps (the validation states' agreement chooses the one kept)
+    steps: int = 1200  # Adam steps (the validation states' ``select`` chooses the one kept)
+    select: str = "agreement"  # what chooses the step: "agreement" or "score" (outcomes.SELECT)
     lr: float = 1e-3  # learning rate
     basis: int = 10  # basis centres per axis (decision_basis); 0: free rows
     tower: bool = False  # fit a decision tower with the head (training.decision_heads)

@@ -12,8 +12,8 @@ the states as well (``docs/experiments.md``).
   ``state_points``).
 The backbone, its action tokens and the world model stay as they are. Both start where the
 initial model is (the tower as the backbone's copy, the path term at zero) and are fitted with
-the head's rows by Adam in batches of states; the validation states' agreement chooses the step
-(``fit_early_stopped``).
+the head's rows by Adam in batches of states; the validation states' agreement (or the served
+pick's mean outcome) chooses the step (``fit_early_stopped``).
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def fit_early_stopped(
     module: nn.Module,
     train: tuple[Logits, np.ndarray, np.ndarray],
     val: tuple[Logits, np.ndarray, np.ndarray],
-    agreement: Callable[[Tensor, np.ndarray], float],
+    measure: Callable[[Tensor, np.ndarray], float],
     tau: float,
     steps: int,
     lr: float,
@@ -57,21 +57,22 @@ def fit_early_stopped(
     """``module`` and the head's rows (decisions, d, from the engine's head) fitted to
     softmax(targets / tau) of the training rows (``train`` = (their logits, the targets of every
     state, the rows to fit)) by Adam on the cross-entropy, ``batch`` states a step; every
-    ``eval_every`` steps the agreement of the validation rows (``val`` = (their logits, the
-    outcomes R of every state, the rows to judge)) is measured, and the best step's module and
-    head are returned with the history."""
+    ``eval_every`` steps the validation rows (``val`` = (their logits, the outcomes R of every
+    state, the rows to judge)) are judged by ``measure`` (logits, R; higher is better:
+    ``outcomes.agreement`` or ``outcomes.served_score``), and the best step's module and head are
+    returned with the history."""
     logits, targets, rows = train
     target = torch.softmax(torch.from_numpy(targets[rows] / tau), -1).float()
     head = engine.model.decision_head.weight.detach().float().cpu().clone().requires_grad_(True)
     opt = torch.optim.Adam([*module.parameters(), head], lr=lr)
     g = torch.Generator().manual_seed(seed)
 
-    def val_agreement() -> float:
-        return agreement(all_logits(module, head.detach(), val[0], val[2]), val[1][val[2]])
+    def judged() -> float:
+        return measure(all_logits(module, head.detach(), val[0], val[2]), val[1][val[2]])
 
-    best = (val_agreement(), 0, copy.deepcopy(module.state_dict()), head.detach().clone())
+    best = (judged(), 0, copy.deepcopy(module.state_dict()), head.detach().clone())
     history = [(0, None, best[0])]
-    log(f"step 0: validation agreement {best[0]:.3f}")
+    log(f"step 0: validation {measure.__name__} {best[0]:.3f}")
     for step in range(1, steps + 1):
         j = torch.randint(0, len(rows), (batch,), generator=g).numpy()
         loss = soft_ce(logits(module, head, rows[j]), target[j])
@@ -79,9 +80,9 @@ def fit_early_stopped(
         loss.backward()
         opt.step()
         if step % eval_every == 0 or step == steps:
-            a = val_agreement()
+            a = judged()
             history.append((step, loss.item(), a))
-            log(f"step {step}: cross-entropy {loss.item():.4f}, validation agreement {a:.3f}")
+            log(f"step {step}: cross-entropy {loss.item():.4f}, validation {measure.__name__} {a:.3f}")
             if a > best[0]:
                 best = (a, step, copy.deepcopy(module.state_dict()), head.detach().clone())
     module.load_state_dict(best[2])

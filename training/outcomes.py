@@ -288,6 +288,17 @@ def agreement(logits: Tensor, R: np.ndarray, tol: float = AGREEMENT_TOL) -> floa
     return float(np.mean(R[np.arange(len(R)), best] >= R.max(1) - tol))
 
 
+def served_score(logits: Tensor, R: np.ndarray) -> float:
+    """The mean outcome of the states' argmax decisions: the decision-level objective E[R] at the
+    served pick, where ``agreement`` counts the picks within a tolerance of the best (a pick that
+    collides and one a little behind the best weigh alike there)."""
+    best = logits.argmax(-1).numpy()
+    return float(R[np.arange(len(R)), best].mean())
+
+
+SELECT = {"agreement": agreement, "score": served_score}  # FitConfig.select: what chooses the fit's step
+
+
 def soft_targets(R: np.ndarray, tau: float) -> Tensor:
     """p* = softmax(R / tau) per state: the optimum of E_p[R] + tau H(p)."""
     return torch.softmax(torch.from_numpy(R / tau), -1).float()
@@ -382,7 +393,7 @@ def fit(args: FitConfig) -> None:
     keep = informative(R)
     print(f"train: {int(keep.sum())} of {len(R)} states carry a preference")
     head = engine.model.decision_head.weight
-    report = {"tau": args.tau, "steps": args.steps, "lr": args.lr, "paths": args.paths}
+    report = {"tau": args.tau, "steps": args.steps, "lr": args.lr, "paths": args.paths, "select": args.select}
     report["tie_break_per_m"] = TIE_BREAK_PER_M
     if args.tower or args.path_head:
         torch.manual_seed(0)
@@ -393,7 +404,7 @@ def fit(args: FitConfig) -> None:
         train = (feats, targets(vocab, states, R), np.flatnonzero(keep))
         val = (val_logits, Rv, np.flatnonzero(informative(Rv)))
         module, w, report["fitted"] = fit_early_stopped(
-            engine, copy.deepcopy(start), train, val, agreement, args.tau, args.steps, args.lr, args.batch
+            engine, copy.deepcopy(start), train, val, SELECT[args.select], args.tau, args.steps, args.lr, args.batch
         )
         module = module.to(head.dtype).float()  # as the checkpoint will hold it
         w = w.to(head.dtype).float()
@@ -411,6 +422,7 @@ def fit(args: FitConfig) -> None:
             "states": len(states),
             "informative": int(k.sum()),
             "agreement": agreement(logits[split][k], R[k]),
+            "served_score": served_score(logits[split][k], R[k]),
             "agreement_by_scenario": agreement_by_scenario(
                 logits[split][k], R[k], [s for s, keep in zip(states, k, strict=True) if keep]
             ),
@@ -441,7 +453,7 @@ def main(argv: list[str] | None = None) -> None:
     st = sub.add_parser("states", help="drive episodes and keep every replan's state (configs.StatesConfig)")
     add_flags(st, StatesConfig, {"split": list(SPLITS), "paths": sorted(PATH_SETS), "scenarios": sorted(SCENARIOS)})
     ft = sub.add_parser("fit", help="fit the decision head to every decision's outcome (configs.FitConfig)")
-    add_flags(ft, FitConfig, {"paths": sorted(PATH_SETS)})
+    add_flags(ft, FitConfig, {"paths": sorted(PATH_SETS), "select": sorted(SELECT)})
     args = ap.parse_args(argv)
     if args.command == "states":
         record(from_flags(StatesConfig, args))

@@ -18,11 +18,12 @@ from training.grpo.states import State  # noqa: E402
 
 
 def test_agreement_and_informative_states():
-    """Agreement: the argmax decision within the tolerance of the best; states whose decisions all
-    score alike are left out."""
+    """Agreement: the argmax decision within the tolerance of the best; the served score: its
+    outcome; states whose decisions all score alike are left out."""
     R = np.array([[0.0, 1.0, 0.97], [0.5, 0.5, 0.5], [1.0, 0.0, 0.0]])
     logits = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     assert outcomes.agreement(logits, R) == pytest.approx(2 / 3)  # 0.97 is within 0.05 of 1; 0 is not
+    assert outcomes.served_score(logits, R) == pytest.approx((0.97 + 0.5 + 0.0) / 3)  # the picks' mean outcome
     assert outcomes.informative(R).tolist() == [True, False, True]
     named = [State(n, None, None, None) for n in ("highway-dense-01002@0", "merge-00001@3", "highway-dense-01002@7")]
     assert [outcomes.scenario_of(s) for s in named] == ["highway-dense", "merge", "highway-dense"]
@@ -103,7 +104,7 @@ def test_fit_writes_a_checkpoint_with_the_head_the_paths_and_the_tube(recorded, 
     outcomes.main(
         ["fit", "--init", str(tmp_path / "init"), "--states", str(tmp_path / "states"), "--steps", "50",
          "--lr", "0.01", "--tube", "0.5", "--out", str(out), "--batch", "4"]
-        + ([extra] if extra != "--tower" else ["--tower", "--no-path-head"])
+        + ([extra] if extra != "--tower" else ["--tower", "--no-path-head", "--select", "score"])
     )  # fmt: skip
     fitted = load_checkpoint(out)
     want = dataclasses.replace(engine.cfg, decision_paths="arcs-8m", decision_tube_mps2=0.5)
@@ -117,6 +118,10 @@ def test_fit_writes_a_checkpoint_with_the_head_the_paths_and_the_tube(recorded, 
     assert report["train"]["states"] == 4 and 0 <= report["val"]["agreement"] <= 1
     assert report["val"]["agreement_by_scenario"] == {"merge": report["val"]["agreement"]}
     assert report["train"]["agreement"] >= report["train"]["initial_agreement"]
+    assert report["select"] == ("score" if extra == "--tower" else "agreement")
+    for split in ("train", "val"):  # the served pick's mean outcome lies between the worst and the best
+        R = outcomes.outcomes(DecisionVocabulary(engine.cfg, "arcs-8m"), states)
+        assert R.min(1).mean() - 1e-9 <= report[split]["served_score"] <= R.max(1).mean() + 1e-9
     if extra != "--no-path-head":
         assert report["fitted"]["history"][0][0] == 0 and len(report["fitted"]["history"]) == 2
     if extra == "--tower":
