@@ -112,9 +112,13 @@ def decision_head_card(run: Path, base: Path, commands: list[str], made_by: dict
             raise SystemExit(f"{path}: not the validation closed loop's seeds {val['seeds']}")
         beside[f"oracle, {r['vocabulary']}"] = r["oracle"]
         beside.setdefault("expert", r.get("expert"))
-    heads = {"decision_head": {**own["decision_head"], "init": str(base)}}
-    if "scene_head" in own:  # a scene term added to the base's head (``training.scene``): the head is the base's
-        heads = {"decision_head": base_card["decision_head"], "scene_head": {**own["scene_head"], "init": str(base)}}
+    # each head's report: the base's where the run kept its head, the run's own (made from the base) where
+    # it fitted one (``training.outcomes fit``, ``training.scene``)
+    heads = {
+        name: own[name] if own[name] == base_card.get(name) else {**own[name], "init": str(base)}
+        for name in ("decision_head", "scene_head")
+        if name in own
+    }
     if "risk" in own:  # the counterfactuals' risk calibrated on it (``training.risk``)
         heads["risk"] = own["risk"]
     return {

@@ -85,11 +85,18 @@ def markdown(card: dict, config: dict | None = None, n_parameters: int | None = 
     if dh := card.get("decision_head"):
         terms = " with its path term" if (config or {}).get("decision_path_head") else ""
         tube = (config or {}).get("decision_tube_mps2")
+        objective = (
+            ", by the decision-level objective E_p[R] + tau H(p) (the decision best on average among the "
+            "states that look alike)"
+            if dh.get("objective") == "reward"
+            else ""
+        )
+        score = f", its pick scoring {dh['val']['served_score']:.3f} on average" if "served_score" in dh["val"] else ""
         lines.append(
             f"- Decision head{terms}: fitted to every decision's outcome ({dh['paths']}) on "
-            f"{dh['train']['states']} states (`training.outcomes`); it agrees with the privileged oracle "
+            f"{dh['train']['states']} states (`training.outcomes`{objective}); it agrees with the privileged oracle "
             f"(within 0.05 of the best score) on {_pct(dh['val']['agreement'])} of {dh['val']['informative']} "
-            "validation states"
+            f"validation states{score}"
             + (f"; every plan keeps within {tube:g} m/s^2 of its decision's controls (the tube)." if tube else ".")
         )
     if sc := card.get("scene_head"):

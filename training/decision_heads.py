@@ -23,6 +23,7 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model_core import WorldActionModel
@@ -40,6 +41,21 @@ from .train import soft_ce
 Logits = Callable[[nn.Module, Tensor, np.ndarray], Tensor]
 
 
+def expected_outcome_loss(logits: Tensor, R: Tensor, tau: float) -> Tensor:
+    """-(E_p[R] + tau H(p)) per state, averaged: the decision-level objective itself, with the whole
+    vocabulary as the group (its gradient p(d) (A(d) - E_p[A]), A = R - tau log p, reaches every
+    decision; ``FitConfig.objective`` "reward"). Per state its optimum is the cross-entropy's,
+    softmax(R / tau); over states that look alike it is softmax(E[R | what they show] / tau), the
+    decision best on average, where the cross-entropy fits the mean of their targets, the decision
+    most often best (which may collide in the others). Decisions a fixed term rules out (p near 0)
+    cost it nothing, where the cross-entropy pulls their logits up wherever R is not 0."""
+    logp = F.log_softmax(logits.float(), -1)
+    return -(logp.exp() * (R - tau * logp)).sum(-1).mean()
+
+
+OBJECTIVES = ("ce", "reward")  # cross-entropy to softmax(R / tau), or ``expected_outcome_loss``
+
+
 def fit_early_stopped(
     engine: WorldActionModel,
     module: nn.Module,
@@ -50,19 +66,24 @@ def fit_early_stopped(
     steps: int,
     lr: float,
     batch: int = 128,
+    objective: str = "ce",
     eval_every: int = 50,
     seed: int = 0,
     log=print,
 ) -> tuple[nn.Module, Tensor, dict]:
-    """``module`` and the head's rows (decisions, d, from the engine's head) fitted to
-    softmax(targets / tau) of the training rows (``train`` = (their logits, the targets of every
-    state, the rows to fit)) by Adam on the cross-entropy, ``batch`` states a step; every
+    """``module`` and the head's rows (decisions, d, from the engine's head) fitted to the targets
+    of the training rows (``train`` = (their logits, the targets of every state, the rows to fit))
+    by Adam, ``batch`` states a step, on the cross-entropy to softmax(targets / tau) or, with
+    ``objective`` "reward", on ``expected_outcome_loss``; every
     ``eval_every`` steps the validation rows (``val`` = (their logits, the outcomes R of every
     state, the rows to judge)) are judged by ``measure`` (logits, R; higher is better:
     ``outcomes.agreement`` or ``outcomes.served_score``), and the best step's module and head are
     returned with the history."""
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
     logits, targets, rows = train
-    target = torch.softmax(torch.from_numpy(targets[rows] / tau), -1).float()
+    R = torch.from_numpy(targets[rows]).float()
+    target = torch.softmax(R / tau, -1)
     head = engine.model.decision_head.weight.detach().float().cpu().clone().requires_grad_(True)
     opt = torch.optim.Adam([*module.parameters(), head], lr=lr)
     g = torch.Generator().manual_seed(seed)
@@ -75,14 +96,15 @@ def fit_early_stopped(
     log(f"step 0: validation {measure.__name__} {best[0]:.3f}")
     for step in range(1, steps + 1):
         j = torch.randint(0, len(rows), (batch,), generator=g).numpy()
-        loss = soft_ce(logits(module, head, rows[j]), target[j])
+        z = logits(module, head, rows[j])
+        loss = soft_ce(z, target[j]) if objective == "ce" else expected_outcome_loss(z, R[j], tau)
         opt.zero_grad()
         loss.backward()
         opt.step()
         if step % eval_every == 0 or step == steps:
             a = judged()
             history.append((step, loss.item(), a))
-            log(f"step {step}: cross-entropy {loss.item():.4f}, validation {measure.__name__} {a:.3f}")
+            log(f"step {step}: loss {loss.item():.4f}, validation {measure.__name__} {a:.3f}")
             if a > best[0]:
                 best = (a, step, copy.deepcopy(module.state_dict()), head.detach().clone())
     module.load_state_dict(best[2])

@@ -65,6 +65,7 @@ from model_core.decisions import DecisionVocabulary
 
 from .configs import FitConfig, StatesConfig, add_flags, from_flags
 from .decision_heads import (
+    OBJECTIVES,
     all_logits,
     contexts,
     encodings,
@@ -394,6 +395,7 @@ def fit(args: FitConfig) -> None:
     print(f"train: {int(keep.sum())} of {len(R)} states carry a preference")
     head = engine.model.decision_head.weight
     report = {"tau": args.tau, "steps": args.steps, "lr": args.lr, "paths": args.paths, "select": args.select}
+    report["objective"] = args.objective
     report["tie_break_per_m"] = TIE_BREAK_PER_M
     if args.tower or args.path_head:
         torch.manual_seed(0)
@@ -404,7 +406,16 @@ def fit(args: FitConfig) -> None:
         train = (feats, targets(vocab, states, R), np.flatnonzero(keep))
         val = (val_logits, Rv, np.flatnonzero(informative(Rv)))
         module, w, report["fitted"] = fit_early_stopped(
-            engine, copy.deepcopy(start), train, val, SELECT[args.select], args.tau, args.steps, args.lr, args.batch
+            engine,
+            copy.deepcopy(start),
+            train,
+            val,
+            SELECT[args.select],
+            args.tau,
+            args.steps,
+            args.lr,
+            args.batch,
+            args.objective,
         )
         module = module.to(head.dtype).float()  # as the checkpoint will hold it
         w = w.to(head.dtype).float()
@@ -453,7 +464,7 @@ def main(argv: list[str] | None = None) -> None:
     st = sub.add_parser("states", help="drive episodes and keep every replan's state (configs.StatesConfig)")
     add_flags(st, StatesConfig, {"split": list(SPLITS), "paths": sorted(PATH_SETS), "scenarios": sorted(SCENARIOS)})
     ft = sub.add_parser("fit", help="fit the decision head to every decision's outcome (configs.FitConfig)")
-    add_flags(ft, FitConfig, {"paths": sorted(PATH_SETS), "select": sorted(SELECT)})
+    add_flags(ft, FitConfig, {"paths": sorted(PATH_SETS), "select": sorted(SELECT), "objective": list(OBJECTIVES)})
     args = ap.parse_args(argv)
     if args.command == "states":
         record(from_flags(StatesConfig, args))

@@ -204,8 +204,9 @@ def test_a_scene_term_card_keeps_the_bases_head_and_its_oracle_rows(tmp_path):
     """card --decision-head on a run that added the scene term (``training.scene``): the head is
     the base's, the scene head's report is the run's (its init the base), the validation closed
     loop keeps the base's oracle and expert rows on the same seeds, and the card says what the
-    term found."""
+    term found; on a run that fitted the head again on that, the head's report is the run's."""
     import json
+    import shutil
 
     from model_core import ModelConfig, build_model, load_checkpoint, save_checkpoint
     from training import card as card_module
@@ -254,3 +255,17 @@ def test_a_scene_term_card_keeps_the_bases_head_and_its_oracle_rows(tmp_path):
     assert card["risk"] == risk and card["evaluation"]["surprise"] == surprise
     assert "calibrated on 7 counterfactuals of 3 validation scenes" in text and "AUROC 0.96" in text
     assert "of the risk 0.93 (expected calibration error 0.033)" in text and "| 0.0-0.1 | 7 | 0.04 | 0.00 |" in text
+    # the head fitted again on that model (``outcomes fit --objective reward``): the head's report is
+    # the new run's (its init that model), the scene term's stays
+    refit = {**head, "objective": "reward", "val": {**head["val"], "served_score": 0.903}}
+    again = tmp_path / "refit"
+    save_checkpoint(model, again / "checkpoint", card={**card, "decision_head": refit})
+    shutil.copytree(run / "eval-test", again / "eval-test")
+    shutil.copytree(run / "eval-val", again / "eval-val")
+    card_module.main(["--decision-head", str(again), "--base", str(tmp_path / "default"), "--recipe", recipe,
+                      "--out", str(tmp_path / "next")])  # fmt: skip
+    fitted = load_checkpoint(tmp_path / "next").card
+    assert fitted["decision_head"] == {**refit, "init": str(tmp_path / "default")}
+    assert fitted["scene_head"] == card["scene_head"] and fitted["risk"] == risk
+    text = (tmp_path / "next" / "MODEL_CARD.md").read_text()
+    assert "by the decision-level objective E_p[R]" in text and "its pick scoring 0.903 on average" in text

@@ -6,6 +6,7 @@ import pickle
 import numpy as np
 import pytest
 import torch
+from torch import Tensor
 
 from model_core import load_checkpoint, save_checkpoint
 from model_core.decisions import DecisionVocabulary
@@ -13,8 +14,9 @@ from model_core.decisions import DecisionVocabulary
 pytest.importorskip("highway_env")
 
 from training import outcomes  # noqa: E402
-from training.decision_heads import encodings  # noqa: E402
+from training.decision_heads import encodings, expected_outcome_loss  # noqa: E402
 from training.grpo.states import State  # noqa: E402
+from training.train import soft_ce  # noqa: E402
 
 
 def test_agreement_and_informative_states():
@@ -45,6 +47,32 @@ def test_the_soft_targets_teach_a_head_every_decisions_outcome():
     w = outcomes.fit_head(H[:750], R[:750], w0, tau=0.02, steps=300, lr=0.05, log=lambda *_: None)
     after = outcomes.agreement(H[750:] @ w.T, R[750:])
     assert before < 0.1 and after > 0.6, (before, after)  # 0.004 and 0.75 here
+
+
+def test_the_reward_objective_chooses_the_decision_best_on_average():
+    """Per state the optimum of ``expected_outcome_loss`` is softmax(R / tau), the cross-entropy's;
+    over states that look alike (one set of logits) it is the decision best on average, where the
+    cross-entropy's is the one most often best: here a gap taken in 3 of 4 states and a collision in
+    the fourth (0.75 on average), against a slower decision that scores 0.8 in all."""
+    tau = 0.05
+    R = torch.rand(3, 5, generator=torch.Generator().manual_seed(0))
+
+    def optimum(loss, R, shared: bool) -> Tensor:
+        z = torch.zeros(1 if shared else len(R), R.shape[1], requires_grad=True)
+        opt = torch.optim.Adam([z], lr=0.1)
+        for _ in range(1500):
+            value = loss(z.expand(len(R), -1), R)
+            opt.zero_grad()
+            value.backward()
+            opt.step()
+        return torch.softmax(z.detach(), -1)
+
+    reward = lambda z, R: expected_outcome_loss(z, R, tau)  # noqa: E731
+    ce = lambda z, R: soft_ce(z, torch.softmax(R / tau, -1))  # noqa: E731
+    assert torch.allclose(optimum(reward, R, shared=False), torch.softmax(R / tau, -1), atol=1e-3)
+    alike = torch.tensor([[1.0, 0.8]] * 3 + [[0.0, 0.8]])
+    assert optimum(reward, alike, shared=True)[0].argmax() == 1
+    assert optimum(ce, alike, shared=True)[0].argmax() == 0
 
 
 def test_a_head_on_the_smooth_basis_stays_in_it_and_learns():
