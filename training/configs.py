@@ -177,6 +177,7 @@ class FitConfig:
     steps: int = 1200  # Adam steps (the validation states' ``select`` chooses the one kept)
     select: str = "agreement"  # what chooses the step: "agreement" or "score" (outcomes.SELECT)
     objective: str = "ce"  # of a path term's or tower's fit: "ce" or "reward" (decision_heads.OBJECTIVES)
+    tie_break: float = 0.01  # the targets' pull toward the expert's path, per metre (outcomes.targets)
     lr: float = 1e-3  # learning rate
     basis: int = 10  # basis centres per axis (decision_basis); 0: free rows
     tower: bool = False  # fit a decision tower with the head (training.decision_heads)

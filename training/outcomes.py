@@ -23,7 +23,12 @@ closed loop punishes: contact within a margin, time on the road, PDMS's progress
 comfort), R (states, decisions), at each state's speed. The objective: the decision-level
 objective regularised by entropy, max_p E_p[R] + tau H(p), has its optimum at p* = softmax(R /
 tau); the head is fitted to p* by cross-entropy, whose gradient p - p* reaches every decision of
-every state in one pass, with no sampled plan and no sampling noise. Ties (common: progress is
+every state in one pass, with no sampled plan and no sampling noise. With ``--objective reward`` a
+path term's or tower's fit follows the objective itself (``decision_heads.expected_outcome_loss``),
+whose optimum over states that look alike is the decision best on average, where the
+cross-entropy's is the one most often best; with ``--select score`` the step is chosen by the
+served pick's mean outcome (``served_score``), which orders heads as the closed loop does where
+the agreement does not (``docs/experiments.md``). Ties (common: progress is
 capped at the expert's) are broken toward the expert's own path (``targets``), as the oracle's.
 States whose decisions all score within ``MIN_SPREAD`` of each other carry no preference and are
 left out.
@@ -91,7 +96,7 @@ MIN_SPREAD = 1e-3  # states whose decisions' scores all lie within this carry no
 # decisions score alike (on the highway often 40 at 1.0: progress is capped at the expert's), and
 # the oracle breaks such ties toward the expert (``scoring.label_decision``); without it the head
 # chose among them at random and drove 2 m/s^2 faster each replan (docs/experiments.md)
-TIE_BREAK_PER_M = 0.01
+TIE_BREAK_PER_M = FitConfig.tie_break
 BASIS_WIDTH = 0.7  # the basis bumps' width, in their spacing (``decision_basis``)
 # the heads that read the states' encodings (``decision_heads.encodings``) and take no part in them:
 # a fit's or another head's weights there leave a cache of the encodings valid (``backbone_digest``)
@@ -262,9 +267,12 @@ def expert_distances(vocab: DecisionVocabulary, states: list[State]) -> np.ndarr
     return np.stack([reference_distance(vocab.trajectories(state_speed(s)), s.scoring) for s in states])
 
 
-def targets(vocab: DecisionVocabulary, states: list[State], R: np.ndarray) -> np.ndarray:
-    """What the head is fitted to: the outcomes with ties broken toward the expert's path."""
-    return R - TIE_BREAK_PER_M * expert_distances(vocab, states)
+def targets(
+    vocab: DecisionVocabulary, states: list[State], R: np.ndarray, per_m: float = TIE_BREAK_PER_M
+) -> np.ndarray:
+    """What the head is fitted to: the outcomes with ties broken toward the expert's path, ``per_m``
+    a metre of mean distance."""
+    return R - per_m * expert_distances(vocab, states)
 
 
 def informative(R: np.ndarray) -> np.ndarray:
@@ -365,6 +373,8 @@ def fit(args: FitConfig) -> None:
     cfg = dataclasses.replace(engine.cfg, decision_paths=args.paths, decision_tube_mps2=args.tube)
     if args.tower and args.path_head:
         raise SystemExit("fit a tower or a path term, not both at once")
+    if not (args.tower or args.path_head) and (args.objective, args.select) != ("ce", "agreement"):
+        raise SystemExit("--objective and --select are a path term's or a tower's fit (the head alone: --no-path-head)")
     cfg = dataclasses.replace(cfg, decision_tower=cfg.decision_tower or args.tower)
     cfg = dataclasses.replace(cfg, decision_path_head=cfg.decision_path_head or args.path_head)
     vocab = DecisionVocabulary(cfg)
@@ -396,14 +406,14 @@ def fit(args: FitConfig) -> None:
     head = engine.model.decision_head.weight
     report = {"tau": args.tau, "steps": args.steps, "lr": args.lr, "paths": args.paths, "select": args.select}
     report["objective"] = args.objective
-    report["tie_break_per_m"] = TIE_BREAK_PER_M
+    report["tie_break_per_m"] = args.tie_break
     if args.tower or args.path_head:
         torch.manual_seed(0)
         start = initial_tower(engine) if args.tower else initial_path_head(engine)
         every = {split: np.arange(len(d[1])) for split, d in data.items()}
         initial = {split: all_logits(start, head.float(), d[3], every[split]) for split, d in data.items()}
         _, Rv, _, val_logits = data["val"]
-        train = (feats, targets(vocab, states, R), np.flatnonzero(keep))
+        train = (feats, targets(vocab, states, R, args.tie_break), np.flatnonzero(keep))
         val = (val_logits, Rv, np.flatnonzero(informative(Rv)))
         module, w, report["fitted"] = fit_early_stopped(
             engine,
@@ -422,7 +432,9 @@ def fit(args: FitConfig) -> None:
         logits = {split: all_logits(module, w, d[3], every[split]) for split, d in data.items()}
     else:
         basis = decision_basis(cfg.n_lateral, cfg.n_longitudinal, args.basis) if args.basis else None
-        w = fit_head(feats[keep], targets(vocab, states, R)[keep], head, args.tau, args.steps, args.lr, basis)
+        w = fit_head(
+            feats[keep], targets(vocab, states, R, args.tie_break)[keep], head, args.tau, args.steps, args.lr, basis
+        )
         w = w.to(head.dtype).float()  # as the checkpoint will hold it
         report["basis"] = args.basis
         logits = {split: H @ w.T for split, (_, _, _, H) in data.items()}

@@ -121,7 +121,8 @@ def test_fit_writes_a_checkpoint_with_the_head_the_paths_and_the_tube(recorded, 
     """``fit``: the initial weights with the fitted head (with ``--tower`` a decision tower, with
     ``--path-head``, the default, the head's path term);
     its config serves the path set and the tube; the report gives the agreement before and after
-    on both splits. The backbone and the action head are kept."""
+    on both splits, and the settings (the tower's fit: the decision-level objective, its step
+    chosen by the served score, another tie-break). The backbone and the action head are kept."""
     states, outcome = recorded
     for split in ("train", "val"):
         (tmp_path / "states" / split).mkdir(parents=True)
@@ -132,7 +133,8 @@ def test_fit_writes_a_checkpoint_with_the_head_the_paths_and_the_tube(recorded, 
     outcomes.main(
         ["fit", "--init", str(tmp_path / "init"), "--states", str(tmp_path / "states"), "--steps", "50",
          "--lr", "0.01", "--tube", "0.5", "--out", str(out), "--batch", "4"]
-        + ([extra] if extra != "--tower" else ["--tower", "--no-path-head", "--select", "score"])
+        + ([extra] if extra != "--tower" else ["--tower", "--no-path-head", "--objective", "reward",
+                                               "--select", "score", "--tie-break", "0.02"])
     )  # fmt: skip
     fitted = load_checkpoint(out)
     want = dataclasses.replace(engine.cfg, decision_paths="arcs-8m", decision_tube_mps2=0.5)
@@ -147,6 +149,8 @@ def test_fit_writes_a_checkpoint_with_the_head_the_paths_and_the_tube(recorded, 
     assert report["val"]["agreement_by_scenario"] == {"merge": report["val"]["agreement"]}
     assert report["train"]["agreement"] >= report["train"]["initial_agreement"]
     assert report["select"] == ("score" if extra == "--tower" else "agreement")
+    assert report["tie_break_per_m"] == (0.02 if extra == "--tower" else outcomes.TIE_BREAK_PER_M)
+    assert report["objective"] == ("reward" if extra == "--tower" else "ce")
     for split in ("train", "val"):  # the served pick's mean outcome lies between the worst and the best
         R = outcomes.outcomes(DecisionVocabulary(engine.cfg, "arcs-8m"), states)
         assert R.min(1).mean() - 1e-9 <= report[split]["served_score"] <= R.max(1).mean() + 1e-9
