@@ -67,6 +67,7 @@ from torch import Tensor
 from model_core import WorldActionModel, load_checkpoint, save_checkpoint
 from model_core.config import PATH_SETS
 from model_core.decisions import DecisionVocabulary
+from model_core.geometry import DT
 
 from .configs import FitConfig, StatesConfig, add_flags, from_flags
 from .decision_heads import (
@@ -267,12 +268,30 @@ def expert_distances(vocab: DecisionVocabulary, states: list[State]) -> np.ndarr
     return np.stack([reference_distance(vocab.trajectories(state_speed(s)), s.scoring) for s in states])
 
 
+def speed_deficits(vocab: DecisionVocabulary, states: list[State]) -> np.ndarray:
+    """(states, decisions) how much slower (m/s; 0 where not) each decision's coarse trajectory
+    ends the 4 s than the expert's own path (``ScoringScene.reference``)."""
+    out = []
+    for s in states:
+        trajs, ref = vocab.trajectories(state_speed(s)), s.scoring.reference
+        end = np.hypot(*(trajs[:, -1, :2] - trajs[:, -2, :2]).T) / DT
+        out.append(np.maximum(0.0, np.hypot(*(ref[-1, :2] - ref[-2, :2])) / DT - end))
+    return np.stack(out)
+
+
 def targets(
-    vocab: DecisionVocabulary, states: list[State], R: np.ndarray, per_m: float = TIE_BREAK_PER_M
+    vocab: DecisionVocabulary,
+    states: list[State],
+    R: np.ndarray,
+    per_m: float = TIE_BREAK_PER_M,
+    per_mps: float = 0.0,
 ) -> np.ndarray:
     """What the head is fitted to: the outcomes with ties broken toward the expert's path, ``per_m``
-    a metre of mean distance."""
-    return R - per_m * expert_distances(vocab, states)
+    a metre of mean distance, and, with ``per_mps``, that much less per m/s a decision ends the 4 s
+    slower than the expert (``speed_deficits``: the scorer's 4 s progress prices a little slowing
+    at little, replan after replan)."""
+    out = R - per_m * expert_distances(vocab, states)
+    return out - per_mps * speed_deficits(vocab, states) if per_mps else out
 
 
 def informative(R: np.ndarray) -> np.ndarray:
@@ -407,13 +426,14 @@ def fit(args: FitConfig) -> None:
     report = {"tau": args.tau, "steps": args.steps, "lr": args.lr, "paths": args.paths, "select": args.select}
     report["objective"] = args.objective
     report["tie_break_per_m"] = args.tie_break
+    report["speed_deficit_per_mps"] = args.speed_deficit
     if args.tower or args.path_head:
         torch.manual_seed(0)
         start = initial_tower(engine) if args.tower else initial_path_head(engine)
         every = {split: np.arange(len(d[1])) for split, d in data.items()}
         initial = {split: all_logits(start, head.float(), d[3], every[split]) for split, d in data.items()}
         _, Rv, _, val_logits = data["val"]
-        train = (feats, targets(vocab, states, R, args.tie_break), np.flatnonzero(keep))
+        train = (feats, targets(vocab, states, R, args.tie_break, args.speed_deficit), np.flatnonzero(keep))
         val = (val_logits, Rv, np.flatnonzero(informative(Rv)))
         module, w, report["fitted"] = fit_early_stopped(
             engine,
@@ -433,7 +453,13 @@ def fit(args: FitConfig) -> None:
     else:
         basis = decision_basis(cfg.n_lateral, cfg.n_longitudinal, args.basis) if args.basis else None
         w = fit_head(
-            feats[keep], targets(vocab, states, R, args.tie_break)[keep], head, args.tau, args.steps, args.lr, basis
+            feats[keep],
+            targets(vocab, states, R, args.tie_break, args.speed_deficit)[keep],
+            head,
+            args.tau,
+            args.steps,
+            args.lr,
+            basis,
         )
         w = w.to(head.dtype).float()  # as the checkpoint will hold it
         report["basis"] = args.basis

@@ -108,9 +108,15 @@ def test_every_replan_keeps_its_scene_and_the_privileged_future(recorded, engine
         assert s.name.startswith("merge-00002@")
         assert s.scene.frame_tokens.shape == (engine.cfg.n_context_frames, engine.cfg.tokens_per_frame)
         assert s.scoring.agents.shape[0] == 41 and s.scoring.reference.shape == (40, 3)
-    R = outcomes.outcomes(DecisionVocabulary(engine.cfg, "arcs-8m"), states)
+    vocab = DecisionVocabulary(engine.cfg, "arcs-8m")
+    R = outcomes.outcomes(vocab, states)
     assert R.shape == (4, engine.cfg.n_decisions) and R.min() >= 0 and R.max() <= 1
     assert outcomes.informative(R).all()
+    # the targets' price of ending slower than the expert: none for the fastest decisions, most for the slowest
+    D = outcomes.speed_deficits(vocab, states)
+    lon = np.arange(engine.cfg.n_decisions) % engine.cfg.n_longitudinal  # ascending accelerations
+    assert D.shape == R.shape and (D >= 0).all() and D[:, lon == 0].mean() > D[:, lon == lon.max()].mean()
+    np.testing.assert_allclose(outcomes.targets(vocab, states, R, 0.0, 0.1), R - 0.1 * D)
     H, frames = encodings(engine, states, batch=3)
     assert H.shape == (4, engine.cfg.d_model) and H.dtype == torch.float32
     assert frames.shape == (4, *engine.cfg.grid_hw, engine.cfg.n_context_frames * engine.cfg.d_model)
