@@ -178,9 +178,7 @@ class FitConfig:
     select: str = "agreement"  # what chooses the step: "agreement" or "score" (outcomes.SELECT)
     objective: str = "ce"  # of a path term's or tower's fit: "ce" or "reward" (decision_heads.OBJECTIVES)
     tie_break: float = 0.01  # the targets' pull toward the expert's path, per metre (outcomes.targets)
-    speed_deficit: float = (
-        0.0  # the targets' price of ending the 4 s slower than the expert, per m/s (outcomes.targets)
-    )
+    speed_deficit: float = 0.0  # the targets' price per m/s of ending slower than the expert (outcomes.targets)
     lr: float = 1e-3  # learning rate
     basis: int = 10  # basis centres per axis (decision_basis); 0: free rows
     tower: bool = False  # fit a decision tower with the head (training.decision_heads)

@@ -74,11 +74,10 @@ def fit_early_stopped(
     """``module`` and the head's rows (decisions, d, from the engine's head) fitted to the targets
     of the training rows (``train`` = (their logits, the targets of every state, the rows to fit))
     by Adam, ``batch`` states a step, on the cross-entropy to softmax(targets / tau) or, with
-    ``objective`` "reward", on ``expected_outcome_loss``; every
-    ``eval_every`` steps the validation rows (``val`` = (their logits, the outcomes R of every
-    state, the rows to judge)) are judged by ``measure`` (logits, R; higher is better:
-    ``outcomes.agreement`` or ``outcomes.served_score``), and the best step's module and head are
-    returned with the history."""
+    ``objective`` "reward", on ``expected_outcome_loss``; every ``eval_every`` steps the validation
+    rows (``val`` = (their logits, the outcomes R of every state, the rows to judge)) are judged by
+    ``measure`` (logits, R; higher is better: ``outcomes.agreement`` or ``outcomes.served_score``),
+    and the best step's module and head are returned with the history."""
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
     logits, targets, rows = train
