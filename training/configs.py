@@ -184,7 +184,7 @@ class FitConfig:
     tower: bool = False  # fit a decision tower with the head (training.decision_heads)
     path_head: bool = True  # fit the head's path term (model_core.path_head)
     batch: int = 128  # states per step of a tower's or path term's fit
-    cache: str = ""  # the states' encodings and outcomes, per root (outcomes.cache_file); "": the run's directory
+    cache: str = ""  # the states' encodings and outcomes, per root (state_cache.cache_file); "": the run's directory
     workers: int = 0  # processes that score; 0: one per core
 
 
@@ -200,7 +200,7 @@ class SceneConfig:
     batch: int = 64  # states per step
     layers: int = 4  # the head's 3 x 3 convolutions (ModelConfig.scene_head_layers)
     car_weight: float = 4.0  # the weight of a car's cell in the cars' cross-entropy (its pos_weight)
-    cache: str = ""  # the states' encodings and outcomes, per root (outcomes.cache_file); "": the run's directory
+    cache: str = ""  # the states' encodings and outcomes, per root (state_cache.cache_file); "": the run's directory
     workers: int = 0  # processes that score the outcomes; 0: one per core
 
 

@@ -34,7 +34,7 @@ States whose decisions all score within ``MIN_SPREAD`` of each other carry no pr
 left out.
 The backbone is kept: the decision query's hidden state (``policy.decision_hidden``) is computed
 once per state (kept on disk per root and split for a fit again, as the outcomes are,
-``cache_file``, in ``--cache``) and only the head (d x decisions) is fitted, in seconds, from the initial model's
+``state_cache``, in ``--cache``) and only the head (d x decisions) is fitted, in seconds, from the initial model's
 own head; by default on a smooth basis over the decision grid (``decision_basis``: neighbouring
 decisions have neighbouring outcomes), which generalises to the validation states better than
 400 free rows (``docs/experiments.md``). With ``--path-head`` the head's path term
@@ -51,20 +51,18 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
-import hashlib
 import json
 import multiprocessing as mp
 import os
 import pickle
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from model_core import WorldActionModel, load_checkpoint, save_checkpoint
+from model_core import load_checkpoint, save_checkpoint
 from model_core.config import PATH_SETS
 from model_core.decisions import DecisionVocabulary
 from model_core.geometry import DT
@@ -74,7 +72,6 @@ from .decision_heads import (
     OBJECTIVES,
     all_logits,
     contexts,
-    encodings,
     fit_early_stopped,
     initial_path_head,
     initial_tower,
@@ -89,6 +86,7 @@ from .scoring import label_decision, rank, reference_distance
 from .sim.driver import ModelDriver, drive
 from .sim.env import SCENARIOS
 from .sim.oracle import privileged_scene
+from .state_cache import backbone_digest, cached, cached_encodings, joined, states_by_root
 from .train import soft_ce
 
 AGREEMENT_TOL = 0.05  # a served decision agrees with the oracle within this much of the best score
@@ -99,11 +97,6 @@ MIN_SPREAD = 1e-3  # states whose decisions' scores all lie within this carry no
 # chose among them at random and drove 2 m/s^2 faster each replan (docs/experiments.md)
 TIE_BREAK_PER_M = FitConfig.tie_break
 BASIS_WIDTH = 0.7  # the basis bumps' width, in their spacing (``decision_basis``)
-# the heads that read the states' encodings (``decision_heads.encodings``) and take no part in them:
-# a fit's or another head's weights there leave a cache of the encodings valid (``backbone_digest``)
-ENCODING_READERS = (
-    "decision_head", "path_head", "scene_head", "vision_head", "action_head", "pos_x_head", "pos_y_head", "special_head"
-)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- states
@@ -142,82 +135,6 @@ def record_episode(engine, scenario: str, seed: int, seconds: float, beta: float
     for s in states:
         s.name = f"{scenario}-{seed:05d}@{s.name}"
     return states, outcome
-
-
-def load_states(root: str | Path, split: str) -> list[State]:
-    out: list[State] = []
-    for path in sorted((Path(root) / split).glob("*.pkl")):
-        with path.open("rb") as f:
-            out += pickle.load(f)["states"]
-    return out
-
-
-def states_by_root(roots: list[str], split: str) -> dict[str, list[State]]:
-    """The states of a split under each root (``load_states``); none at all is an error naming where."""
-    by_root = {root: load_states(root, split) for root in roots}
-    if not any(by_root.values()):
-        raise SystemExit(f"no states under {', '.join(str(Path(r) / split) for r in roots)}")
-    return by_root
-
-
-def joined(by_root: dict[str, list[State]]) -> list[State]:
-    """Every root's states (``states_by_root``), in the roots' order."""
-    return [s for states in by_root.values() for s in states]
-
-
-def backbone_digest(engine: WorldActionModel) -> str:
-    """A digest of the weights the states' encodings depend on: all but ``ENCODING_READERS``'."""
-    h = hashlib.sha1()
-    for name, p in sorted(engine.model.state_dict().items()):
-        if name.split(".")[0] not in ENCODING_READERS:
-            h.update(name.encode())
-            h.update(p.detach().float().cpu().numpy().tobytes())
-    return h.hexdigest()
-
-
-def cache_file(cache: Path, kind: str, root: str, split: str) -> Path:
-    """Where ``kind`` ("encodings", "outcomes") of a root's states of a split are kept in ``cache``."""
-    return cache / f"{kind}-{str(Path(root)).strip('/').replace('/', '+')}-{split}.pt"
-
-
-def cached(
-    cache: Path, kind: str, by_root: dict[str, list[State]], split: str, key: dict, compute: Callable[[list], dict]
-) -> list[dict]:
-    """For each root's states of ``by_root`` (``states_by_root``; the roots without any left out),
-    ``compute(states)`` (a dict of arrays), kept in ``cache`` (``cache_file``) under ``key`` and the
-    states' names, and read back where both are the same."""
-    out = []
-    for root, states in by_root.items():
-        if not states:
-            continue
-        path = cache_file(cache, kind, root, split)
-        full = {**key, "states": [s.name for s in states]}
-        if path.exists() and (kept := torch.load(path, weights_only=False))["key"] == full:
-            out.append(kept)
-            continue
-        t0 = time.perf_counter()
-        kept = {"key": full, **compute(states)}
-        print(f"{root} {split}: {len(states)} states' {kind} in {time.perf_counter() - t0:.0f} s", flush=True)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save(kept, path)
-        out.append(kept)
-    return out
-
-
-def cached_encodings(
-    engine: WorldActionModel, by_root: dict[str, list[State]], split: str, weights: str, cache: Path
-) -> tuple[Tensor, Tensor]:
-    """``decision_heads.encodings`` of every root's states, in their order, each root's kept in
-    ``cache`` (``cached``) for the same weights (``weights``: the engine's ``backbone_digest``): a
-    fit again, with other settings, other roots beside, or from a model that differs in a head
-    only, encodes none of them again."""
-
-    def compute(states: list[State]) -> dict:
-        H, frames = encodings(engine, states)
-        return {"H": H, "frames": frames}
-
-    parts = cached(cache, "encodings", by_root, split, {"weights": weights}, compute)
-    return torch.cat([p["H"] for p in parts]), torch.cat([p["frames"] for p in parts])
 
 
 def record(args: StatesConfig) -> None:
@@ -373,7 +290,7 @@ def cached_outcomes(
     engine, vocab: DecisionVocabulary, by_root: dict[str, list[State]], split: str, cache: Path, workers: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """(R under ``vocab``, R under the engine's own vocabulary) of every root's states, in their
-    order, each root's kept in ``cache`` (``cached``) for the same vocabularies (a fit again with
+    order, each root's kept in ``cache`` (``state_cache.cached``) for the same vocabularies (a fit again with
     other settings, other roots beside or from another model scores none of them again)."""
     same = np.array_equal(engine.decisions.profiles, vocab.profiles)
 

@@ -13,7 +13,7 @@ embeddings (``path_head.frame_grid``, computed once per state) and is fitted by 
 cross-entropy of cars and road (a car's cell weighted ``car_weight``: cars' centres lie in
 about 1.6 of 128 cells a state, and unweighted the head finds half of them), with the smooth L1
 of a car's centre and velocity in the cells that hold one; the backbone and every other head stay
-as they are. The states' encodings and outcomes are kept per root (``outcomes.cache_file``, in ``cache``) for a
+as they are. The states' encodings and outcomes are kept per root (``state_cache.cache_file``, in ``cache``) for a
 fit again with other settings.
 
 Reported on the validation states (``report``): the cars' cell AUROC, precision and recall at
@@ -51,19 +51,9 @@ from model_core.scene_head import (
 from .configs import SceneConfig, add_flags, from_flags
 from .decision_heads import all_logits, initial_path_head, path_logits, scene_terms, state_points
 from .grpo.states import State
-from .outcomes import (
-    agreement,
-    agreement_by_scenario,
-    backbone_digest,
-    cached_encodings,
-    cached_outcomes,
-    informative,
-    joined,
-    scenario_of,
-    state_speed,
-    states_by_root,
-)
+from .outcomes import agreement, agreement_by_scenario, cached_outcomes, informative, scenario_of, state_speed
 from .scoring import _on_raster
+from .state_cache import backbone_digest, cached_encodings, joined, states_by_root
 from .world_metrics import auroc
 
 MAX_CAR_SPEED_MPS = 50.0  # a label's velocity above this is another car's row (``scene_labels``)
@@ -219,7 +209,7 @@ def served_agreement(
     workers: int,
 ) -> dict:
     """The served decision's agreement with the oracle (``outcomes.agreement``) without the scene
-    term and with it, over the states (``outcomes.states_by_root``) that carry a preference, and by
+    term and with it, over the states (``state_cache.states_by_root``) that carry a preference, and by
     scenario with it; the outcomes kept in ``cache`` (``outcomes.cached_outcomes``)."""
     states = joined(by_root)
     R, _ = cached_outcomes(engine, engine.decisions, by_root, split, cache, workers or os.cpu_count() or 1)

@@ -137,7 +137,7 @@ def test_the_labels_put_each_car_in_its_cell_and_the_ego_on_the_road(recorded, e
 def test_the_fit_writes_a_checkpoint_with_the_scene_head_and_a_head_fit_keeps_it(recorded, engine, tmp_path):
     """``training.scene``: the initial weights with a fitted scene head, its report on both splits;
     ``outcomes fit`` from it fits the head beside the fixed scene term and keeps the term."""
-    from training import outcomes, scene
+    from training import outcomes, scene, state_cache
 
     states, outcome = recorded
     for split in ("train", "val"):
@@ -170,7 +170,7 @@ def test_the_fit_writes_a_checkpoint_with_the_scene_head_and_a_head_fit_keeps_it
     shutil.copytree(tmp_path / "states", tmp_path / "more")
     encoded = []
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(outcomes, "encodings", lambda e, states: encoded.append(len(states)) or encodings(e, states))
+        mp.setattr(state_cache, "encodings", lambda e, states: encoded.append(len(states)) or encodings(e, states))
         again = tmp_path / "run" / "weighted"
         scene.main(["--init", str(tmp_path / "init"), "--states", str(tmp_path / "states"), str(tmp_path / "more"),
                     "--steps", "5", "--batch", "4", "--car-weight", "3", "--cache", str(out.parent),
